@@ -1,0 +1,20 @@
+# The milling machine of the paper (Sec. 5): three basis materials milled from substrate
+# blocks, at most three layers of at least 1 mm, voxels 1.0 x 1.0 x 0.1 mm, a 130 mm cube.
+# The material measurements are illustrative samples (config/samples/measurements/).
+#   snakemake --configfile config/mill.yaml
+
+run:
+  name: mill
+
+materials:
+  - {name: white, measurement: config/samples/measurements/white.exr}
+  - {name: translucent, measurement: config/samples/measurements/translucent.exr}
+  - {name: red, measurement: config/samples/measurements/red.exr}
+
+hardware:
+  name: mill
+  kind: mill
+  n_layers: 3
+  min_layer_mm: 1.0
+  voxel_mm: [1.0, 1.0, 0.1]
+  volume_mm: [130.0, 130.0, 130.0]

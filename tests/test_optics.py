@@ -1,0 +1,155 @@
+"""Optics of slabs and stacks, against limits that do not depend on the module's own formulas.
+
+* a thick slab is the dipole of Jensen et al. (2001), written in space;
+* the closed-form frequency-domain slab equals a finite-difference solution
+  of the same 1D two-point problem, and energy is conserved;
+* a slab split into two layers of one material agrees with the unsplit slab
+  as far as diffusion adding allows (see the test for the tolerance);
+* the numerical Hankel transform of a sampled profile agrees with the exact one.
+"""
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from sssfab import bssrdf, optics
+
+# Jensen et al. (2001) measured coefficients (mm^-1): sigma_s', sigma_a per channel.
+MARBLE = (np.array([2.19, 2.62, 3.00]), np.array([0.0021, 0.0041, 0.0071]))
+SKIM_MILK = (np.array([0.70, 1.22, 1.90]), np.array([0.0014, 0.0025, 0.0142]))
+SKIN1 = (np.array([0.74, 0.88, 1.01]), np.array([0.032, 0.17, 0.48]))
+KETCHUP = (np.array([0.18, 0.07, 0.03]), np.array([0.061, 0.97, 1.45]))
+
+
+def jensen_dipole(sigma_s_prime, sigma_a, r, eta):
+    """Jensen et al. (2001) Eq. 4, written out here independently of sssfab.optics."""
+    sigma_t = sigma_a + sigma_s_prime
+    alpha = sigma_s_prime / sigma_t
+    sigma_tr = np.sqrt(3 * sigma_a * sigma_t)
+    f_dr = -1.440 / eta**2 + 0.710 / eta + 0.668 + 0.0636 * eta
+    a = (1 + f_dr) / (1 - f_dr)
+    z_r = 1 / sigma_t
+    z_v = z_r * (1 + 4 * a / 3)
+    r = r[:, None]
+    d_r, d_v = np.hypot(r, z_r), np.hypot(r, z_v)
+    return alpha / (4 * np.pi) * (
+        z_r * (1 + sigma_tr * d_r) * np.exp(-sigma_tr * d_r) / d_r**3
+        + z_v * (1 + sigma_tr * d_v) * np.exp(-sigma_tr * d_v) / d_v**3
+    )
+
+
+@pytest.mark.parametrize("material", [MARBLE, SKIM_MILK, SKIN1, KETCHUP], ids=["marble", "skimmilk", "skin1", "ketchup"])
+@pytest.mark.parametrize("thickness", [np.inf, 2000.0])
+def test_a_thick_slab_is_the_dipole(material, thickness):
+    sigma_s, sigma_a = material
+    r = np.linspace(0.005, 30.0, 400)
+    expected = jensen_dipole(sigma_s, sigma_a, r, 1.5)
+    profile = optics.layered_profile(sigma_a[None], sigma_s[None], [thickness], r, eta=1.5)
+    significant = expected > 1e-6 * expected.max(axis=0)  # the transform is exact to ~1e-13 of the peak
+    np.testing.assert_allclose(profile[significant], expected[significant], rtol=1e-5)
+    total = optics.layered_total_reflectance(sigma_a[None], sigma_s[None], [thickness], eta=1.5)
+    np.testing.assert_allclose(total, optics.dipole_total_reflectance(sigma_a, sigma_s, 1.5), rtol=1e-9)
+
+
+def finite_difference_slab(sigma_a, sigma_s_prime, thickness, k, a_top, a_bottom, n=20000):
+    """The 1D two-point problem of one channel solved on a fine grid: (R, T, absorbed) per unit entering power.
+
+    -D phi'' + (sigma_a + D k^2) phi = sources, phi = 0 at the extrapolated boundaries
+    (z_b = 2 A D outside each face); the source is the slab's first-scatter point source.
+    Fluxes are D phi'(0) and -D phi'(d) by one-sided second-order differences.
+    """
+    sigma_t = sigma_a + sigma_s_prime
+    albedo = sigma_s_prime / sigma_t
+    diffusion = 1 / (3 * sigma_t)
+    tau = sigma_t * thickness
+    depth = 1 / sigma_t - thickness * np.exp(-tau) / (1 - np.exp(-tau))
+    strength = albedo * (1 - np.exp(-tau))
+    z_top, z_bottom = -2 * a_top * diffusion, thickness + 2 * a_bottom * diffusion
+    z = np.linspace(z_top, z_bottom, n)
+    h = z[1] - z[0]
+    inner = z[1:-1]
+    main = np.full(inner.size, 2 * diffusion / h**2 + sigma_a + diffusion * k**2)
+    off = np.full(inner.size - 1, -diffusion / h**2)
+    rhs = np.zeros(inner.size)
+    # The point source shared linearly between its two neighbouring nodes.
+    position = (depth - z_top) / h - 1
+    left = int(np.floor(position))
+    rhs[left] += strength * (1 - (position - left)) / h
+    rhs[left + 1] += strength * (position - left) / h
+    phi = np.zeros(n)
+    phi[1:-1] = scipy.linalg.solve_banded((1, 1), np.vstack([np.r_[0, off], main, np.r_[off, 0]]), rhs)
+    derivative = np.gradient(phi, h, edge_order=2)
+    reflect = diffusion * np.interp(0.0, z, derivative)
+    transmit = -diffusion * np.interp(thickness, z, derivative)
+    inside = (z >= 0) & (z <= thickness)
+    absorbed = sigma_a * np.trapezoid(phi[inside], z[inside])
+    return reflect, transmit, absorbed, np.exp(-tau), (1 - albedo) * (1 - np.exp(-tau))
+
+
+@pytest.mark.parametrize("k", [0.0, 0.3, 2.0])
+@pytest.mark.parametrize("thickness", [0.3, 2.0, 8.0])
+def test_the_closed_form_slab_solves_its_diffusion_problem(k, thickness):
+    sigma_s, sigma_a = np.array([1.5, 0.8, 3.0]), np.array([0.01, 0.2, 0.05])
+    a_air = optics.boundary_coefficient(1.5)
+    spectra = optics.slab_spectra(sigma_a, sigma_s, thickness, np.array([k]), a_air, 1.0)
+    for c in range(3):
+        fd = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0)
+        reflect, transmit_diffuse, absorbed, ballistic, first_absorbed = fd
+        assert spectra.r_down[0, c] == pytest.approx(reflect, rel=2e-3)
+        assert spectra.t_down[0, c] == pytest.approx(transmit_diffuse + ballistic, rel=2e-3)
+        fd_up = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, 1.0, a_air)
+        assert spectra.r_up[0, c] == pytest.approx(fd_up[0], rel=2e-3)
+        assert spectra.t_up[0, c] == pytest.approx(fd_up[1] + fd_up[3], rel=2e-3)
+        if k == 0.0:
+            # Energy: reflected + transmitted + absorbed (diffuse and at first interaction) = entering.
+            total = spectra.r_down[0, c] + spectra.t_down[0, c] + absorbed + first_absorbed
+            assert total == pytest.approx(1.0, abs=2e-3)
+            assert spectra.r_down[0, c] + spectra.t_down[0, c] < 1.0
+
+
+def test_totals_with_absorption_are_below_one_and_fall_with_absorption():
+    sigma_s = np.full((1, 3), 2.0)
+    totals = [optics.layered_total_reflectance(np.full((1, 3), a), sigma_s, [np.inf])[0] for a in (0.0, 0.01, 0.1, 1.0)]
+    assert totals[0] == pytest.approx(1.0, abs=1e-9)  # no absorption, semi-infinite: all light comes back
+    assert all(b < a for a, b in zip(totals, totals[1:]))
+    reflect, transmit = optics.slab_totals(np.array([0.05, 0.1, 0.2]), np.array([1.0, 1.0, 1.0]), 3.0)
+    assert np.all(reflect + transmit < 1.0) and np.all(reflect > 0) and np.all(transmit > 0)
+
+
+def test_splitting_a_slab_into_two_layers_of_one_material():
+    """Diffusion adding re-emits the light crossing an inner face from the next layer's
+    first-scatter source, which is exact only when each layer is thick compared with its
+    transport mean free path; with every sub-layer at least 3 mean free paths thick the
+    split stack is within 3 percent in total reflectance and 1e-2 in Eq. 5 of the unsplit
+    slab, and the directional rule is closer than the classical one."""
+    sigma_s, sigma_a = np.array([1.0, 1.5, 2.0]), np.array([0.01, 0.02, 0.05])
+    r = np.linspace(0.0, 30.0, 1201)
+    whole = bssrdf.RadialProfile(r, optics.layered_profile(sigma_a[None], sigma_s[None], [10.0], r))
+    whole_total = optics.layered_total_reflectance(sigma_a[None], sigma_s[None], [10.0])
+    stack_a, stack_s = np.stack([sigma_a, sigma_a]), np.stack([sigma_s, sigma_s])
+    for top in (3.0, 5.0, 7.0):  # 3 mm is 3 mean free paths in the red channel
+        errors = {}
+        for rule in ("directional", "classical"):
+            split = bssrdf.RadialProfile(r, optics.layered_profile(stack_a, stack_s, [top, 10.0 - top], r, rule=rule))
+            total = optics.layered_total_reflectance(stack_a, stack_s, [top, 10.0 - top], rule=rule)
+            errors[rule] = (bssrdf.relative_error(whole, split), np.abs(total / whole_total - 1).max())
+        assert errors["directional"][0] < 1e-2 and errors["directional"][1] < 0.03
+        assert errors["directional"][1] < errors["classical"][1]
+
+
+def test_a_sampled_profile_transforms_to_the_exact_spectrum():
+    sigma_s, sigma_a = MARBLE
+    r = np.linspace(0.0, 300.0, 60001)
+    k = np.geomspace(1e-3, 50.0, 40)
+    sampled = bssrdf.RadialProfile(r, optics.dipole_profile(sigma_a, sigma_s, r)).spectrum(k)
+    exact = optics.layered_spectrum(sigma_a[None], sigma_s[None], [np.inf], k)
+    np.testing.assert_allclose(sampled, exact, rtol=2e-3, atol=1e-5)
+
+
+def test_bad_stacks_are_rejected_with_the_reason():
+    with pytest.raises(ValueError, match="n_layers"):
+        optics.layered_profile(np.zeros((2, 3)), np.ones((1, 3)), [1.0], [0.0, 1.0])
+    with pytest.raises(ValueError, match="thickness"):
+        optics.layered_profile(np.zeros((2, 3)), np.ones((2, 3)), [np.inf, 1.0], [0.0, 1.0])
+    with pytest.raises(ValueError, match="non-negative"):
+        optics.layered_profile(-np.ones((1, 3)), np.ones((1, 3)), [1.0], [0.0, 1.0])

@@ -1,0 +1,266 @@
+"""The workflow's DAG, read from Snakemake dry runs of the real Snakefile.
+
+Each test works in a temporary copy of the workflow (Snakefile, workflow/,
+config/, profiles/, envs/), runs ``python -m snakemake`` in it as a user would,
+and reads the jobs a dry run plans (rule and ``{key}`` of each). Where outputs
+must exist, the workflow really runs on the tiny config (the real rules,
+scripts, library and Snakemake bookkeeping in seconds), so a later dry run
+plans exactly the jobs Snakemake would rerun under its default rerun triggers.
+"""
+
+import json
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from sssfab.gamut import Gamut
+from sssfab.volume import LayeredVolume
+
+REPO = Path(__file__).resolve().parents[1]
+TINY = "tests/configs/tiny.yaml"
+STAGES = ("calibrate", "gamut", "homogeneous")
+JOB = re.compile(r"^(?:local)?rule (\w+):\n((?:    .*\n?)*)", re.MULTILINE)
+KEY = re.compile(r"^    wildcards: key=(\w+)$", re.MULTILINE)
+NOTHING_TO_DO = "Nothing to be done"
+
+
+def copy_workflow(destination: Path) -> Path:
+    destination.mkdir(parents=True, exist_ok=True)
+    shutil.copy2(REPO / "Snakefile", destination)
+    ignore = shutil.ignore_patterns("__pycache__", "sssfab")  # the installed library is used
+    for folder in ("workflow", "config", "profiles", "envs", "tests/configs"):
+        shutil.copytree(REPO / folder, destination / folder, ignore=ignore)
+    return destination
+
+
+def snakemake(workdir: Path, *configfiles: str, dry_run: bool = True) -> str:
+    """Run Snakemake in ``workdir`` with the default workflow profile; return its output (stdout + stderr)."""
+    command = [sys.executable, "-m", "snakemake", "--configfile", *configfiles]
+    if dry_run:
+        command.append("--dry-run")
+    env = dict(os.environ, PYTHONDONTWRITEBYTECODE="1")
+    done = subprocess.run(command, cwd=workdir, env=env, capture_output=True, text=True, timeout=300)
+    output = done.stdout + done.stderr
+    if done.returncode != 0:
+        raise SnakemakeFailed(output)
+    return output
+
+
+class SnakemakeFailed(Exception):
+    pass
+
+
+def planned(output: str) -> dict[str, set[str]]:
+    """Rule -> keys of the jobs a dry run lists (rule all has none)."""
+    jobs = {}
+    for rule, body in JOB.findall(output):
+        jobs.setdefault(rule, set()).update(KEY.findall(body))
+    return jobs
+
+
+def overrides(workdir: Path, name: str, settings: dict) -> str:
+    """Write a config file of ``settings`` (merged over the others on the command line)."""
+    path = workdir / "overrides" / f"{name}.yaml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(yaml.safe_dump(settings))
+    return str(path.relative_to(workdir))
+
+
+def run_index(workdir: Path, run: str) -> dict:
+    return json.loads((workdir / "results" / "runs" / run / "index.json").read_text())
+
+
+def keys_of(workdir: Path, run: str) -> dict[str, str]:
+    return {stage: entry["key"] for stage, entry in run_index(workdir, run)["stages"].items()}
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory) -> Path:
+    """A copy of the workflow in which the tiny config has run (do not change it)."""
+    workdir = copy_workflow(tmp_path_factory.mktemp("made"))
+    snakemake(workdir, TINY, dry_run=False)
+    return workdir
+
+
+def test_a_fresh_config_plans_each_stage_once_with_the_default_profile(tmp_path):
+    output = snakemake(copy_workflow(tmp_path), TINY)
+    assert "Using workflow specific profile profiles/default" in output
+    jobs = planned(output)
+    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == dict.fromkeys(STAGES, 1)
+
+
+def test_a_run_writes_its_index_pointing_at_the_keyed_outputs(made):
+    index = run_index(made, "tiny")
+    for stage, entry in index["stages"].items():
+        assert entry["dir"] == f"results/{stage}/{entry['key']}"
+        assert all((made / path).is_file() for path in entry["outputs"].values())
+        link = made / "results" / "runs" / "tiny" / stage
+        assert link.resolve() == (made / entry["dir"]).resolve()
+    assert index["config"]["hardware"]["n_layers"] == 2
+
+
+def test_the_stages_receive_their_config_sections_as_params(made):
+    keys = keys_of(made, "tiny")
+    calibrate = json.loads((made / f"results/calibrate/{keys['calibrate']}/materials.json").read_text())
+    assert [m["name"] for m in calibrate["materials"]] == ["white", "red"]
+    assert all(m["eta"] == 1.5 for m in calibrate["materials"])
+    gamut = Gamut.load(made / f"results/gamut/{keys['gamut']}/gamut.npz")
+    assert gamut.hardware.n_layers == 2 and gamut.settings["seed"] == 0 and gamut.settings["n_k"] == 16
+    metrics = json.loads((made / f"results/homogeneous/{keys['homogeneous']}/metrics.json").read_text())
+    assert metrics["target"] == "marble"
+    volume = LayeredVolume.load(made / f"results/homogeneous/{keys['homogeneous']}/volume.npz")
+    layout = [(entry["material"], entry["thickness_mm"]) for entry in metrics["layout"]]
+    assert volume.materials.shape == (8, 8, 2) and sum(t for _, t in layout) == pytest.approx(4.0)
+
+
+def test_a_made_config_plans_nothing(made):
+    assert NOTHING_TO_DO in snakemake(made, TINY)
+
+
+def test_changing_a_mapping_setting_reruns_only_the_mapping(made):
+    jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"mapping": {"n_probe": 8}})))
+    assert set(jobs) == {"homogeneous", "all"}
+    assert jobs["homogeneous"].isdisjoint({keys_of(made, "tiny")["homogeneous"]})
+
+
+def test_changing_the_layer_count_reruns_the_gamut_and_what_follows_but_not_calibrate(made):
+    jobs = planned(snakemake(made, TINY, overrides(made, "three-layers", {"hardware": {"n_layers": 3}})))
+    assert set(jobs) == {"gamut", "homogeneous", "all"}
+    assert jobs["gamut"].isdisjoint({keys_of(made, "tiny")["gamut"]})
+
+
+def test_spelling_the_same_settings_differently_keeps_every_key(made):
+    tiny = yaml.safe_load((made / TINY).read_text())
+    respelled = {section: tiny[section] for section in reversed(list(tiny))}
+    respelled["hardware"] = {"volume_mm": [4, 4, 4], "voxel_mm": [0.5, 0.5, 0.5], "min_layer_mm": 0.5,
+                             "n_layers": 2, "kind": "printer", "name": "tiny"}
+    respelled["gamut"] = {"map": {"n": 4.0, "log_spacing": True}, "n_k": 16.0, "cluster_tolerance": 0.01}
+    respelled["mapping"] = {"n_probe": 4}
+    respelled["materials"][0]["measurement"] = None
+    path = made / "overrides" / "respelled.yaml"
+    path.parent.mkdir(exist_ok=True)
+    path.write_text(yaml.safe_dump(respelled, sort_keys=False))
+    assert NOTHING_TO_DO in snakemake(made, str(path.relative_to(made)))
+
+
+def test_switching_back_to_an_earlier_config_reruns_nothing(tmp_path):
+    workdir = copy_workflow(tmp_path)
+    snakemake(workdir, TINY, dry_run=False)
+    first = keys_of(workdir, "tiny")
+    made_first = {path: path.stat().st_mtime_ns for stage in STAGES for path in (workdir / "results" / stage).glob("*/*")}
+    more_probes = overrides(workdir, "more-probes", {"mapping": {"n_probe": 8}})
+    snakemake(workdir, TINY, more_probes, dry_run=False)
+    assert keys_of(workdir, "tiny")["homogeneous"] != first["homogeneous"]
+
+    assert NOTHING_TO_DO in snakemake(workdir, TINY)
+    assert NOTHING_TO_DO in snakemake(workdir, TINY, dry_run=False)
+    assert keys_of(workdir, "tiny") == first  # the index follows the config, though no job ran
+    assert {path: path.stat().st_mtime_ns for path in made_first} == made_first
+
+
+def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
+    sweep = overrides(made, "sweep", {
+        "run": {"name": "tiny-sweep"},
+        "sweep": {
+            "two-marble": {},
+            "two-skin": {"target": {"preset": "skin1"}},
+            "three-marble": {"hardware": {"n_layers": 3}},
+            "three-skin": {"hardware": {"n_layers": 3}, "target": {"preset": "skin1"}},
+        },
+    })
+    jobs = planned(snakemake(made, TINY, sweep))
+    # two-marble is the tiny config already made: only the other variants' new stages run,
+    # and the two three-layer variants share one gamut
+    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {"gamut": 1, "homogeneous": 3}
+    assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
+
+
+@pytest.mark.parametrize(
+    "configfiles, counts",
+    [
+        (["config/config.yaml"], dict.fromkeys(STAGES, 1)),
+        (["config/mill.yaml"], dict.fromkeys(STAGES, 1)),
+        (["config/printer.yaml"], dict.fromkeys(STAGES, 1)),
+        (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"], {"calibrate": 1, "gamut": 2, "homogeneous": 4}),
+    ],
+)
+def test_the_shipped_configs_plan_their_stages(tmp_path, configfiles, counts):
+    workdir = copy_workflow(tmp_path)
+    for name in ("white", "translucent", "red", "resin", "support"):  # stand-ins until the samples exist
+        measurement = workdir / "config" / "samples" / "measurements" / f"{name}.exr"
+        if not measurement.exists():
+            measurement.parent.mkdir(parents=True, exist_ok=True)
+            measurement.write_bytes(name.encode())
+    jobs = planned(snakemake(workdir, *configfiles))
+    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == counts
+
+
+def test_the_calibrate_key_follows_the_measurement_and_sidecar_content_not_timestamps(tmp_path):
+    workdir = copy_workflow(tmp_path)
+    measurement = workdir / "white.exr"
+    measurement.write_bytes(b"first")
+    tiny = yaml.safe_load((workdir / TINY).read_text())
+    tiny["materials"][0] = {"name": "white", "measurement": "white.exr"}
+    measured = overrides(workdir, "measured", {"materials": tiny["materials"]})
+
+    def calibrate_key():
+        (key,) = planned(snakemake(workdir, TINY, measured))["calibrate"]
+        return key
+
+    first = calibrate_key()
+    os.utime(measurement, ns=(0, 0))
+    assert calibrate_key() == first
+    measurement.write_bytes(b"second")
+    second = calibrate_key()
+    assert second != first
+    (workdir / "white.exr.yaml").write_text("pitch_mm: 0.05\n")  # a sidecar overrides header values
+    assert calibrate_key() not in {first, second}
+
+
+INVALID = [
+    ("wrong type", {"hardware": {"n_layers": "three"}}, ["'three' is not of type 'integer'", "['hardware']['n_layers']"]),
+    ("unknown key", {"hardware": {"n_layer": 3}}, ["'n_layer' was unexpected", "['hardware']"]),
+    ("negative thickness", {"hardware": {"min_layer_mm": -1}}, ["-1 is less than or equal to the minimum of 0", "['min_layer_mm']"]),
+    ("zero volume", {"hardware": {"volume_mm": [4, 4, 0]}}, ["0 is less than or equal to the minimum of 0", "['volume_mm']"]),
+    ("thickness not a whole number of voxels", {"hardware": {"volume_mm": [4, 4, 4.25]}},
+     ["hardware.volume_mm[2] = 4.25 mm is not a whole number of z steps hardware.voxel_mm[2] = 0.5 mm"]),
+    ("layers thicker than the volume", {"hardware": {"n_layers": 9}},
+     ["hardware.n_layers * hardware.min_layer_mm = 9 * 0.5 mm exceeds the volume thickness hardware.volume_mm[2] = 4.0 mm"]),
+    ("one material, two layers",
+     {"materials": [{"name": "white", "sigma_a": [0.01, 0.01, 0.02], "sigma_s_prime": [2, 2, 2]}]},
+     ["hardware.n_layers = 2 cannot be filled with the single material 'white'"]),
+    ("material without values", {"materials": [{"name": "white"}, {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
+     ["materials[0] ('white'): give a measurement, or both sigma_a and sigma_s_prime"]),
+    ("missing measurement",
+     {"materials": [{"name": "white", "measurement": "nowhere/white.exr"}, {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
+     ["materials[0].measurement: file 'nowhere/white.exr' does not exist"]),
+    ("unknown preset", {"target": {"preset": "marbel"}}, ["target.preset: 'marbel' is not in config/reference/jensen2001.csv"]),
+    ("two targets", {"target": {"sigma_a": [0.1, 0.1, 0.1], "sigma_s_prime": [1, 1, 1], "eta": 1.5}},
+     ["target: give exactly one of preset, sigma_a with sigma_s_prime, or measurement (found: preset, sigma_a/sigma_s_prime)"]),
+    ("invalid sweep variant", {"sweep": {"bad": {"hardware": {"n_layers": 0}}}},
+     ["sweep.bad: its overrides make an invalid config", "['hardware']['n_layers']"]),
+    ("impossible sweep variant", {"sweep": {"deep": {"hardware": {"n_layers": 9}}}},
+     ["Invalid config for run 'tiny/deep'", "hardware.n_layers * hardware.min_layer_mm"]),
+]
+
+
+@pytest.fixture(scope="module")
+def pristine(tmp_path_factory) -> Path:
+    return copy_workflow(tmp_path_factory.mktemp("pristine"))
+
+
+@pytest.mark.parametrize("settings, messages", [case[1:] for case in INVALID], ids=[case[0] for case in INVALID])
+def test_an_invalid_config_stops_before_any_job_naming_the_key(pristine, settings, messages):
+    with pytest.raises(SnakemakeFailed) as failure:
+        snakemake(pristine, TINY, overrides(pristine, "invalid", settings))
+    output = str(failure.value)
+    for message in messages:
+        assert message in output
+    assert not planned(output) and "Job stats" not in output
+    assert not (pristine / "results").exists() and not (pristine / "logs").exists()

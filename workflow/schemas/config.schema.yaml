@@ -1,0 +1,287 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: sssfab workflow configuration
+description: >
+  Every key of the workflow's config, with its default. Units: lengths in mm,
+  coefficients in mm^-1, three channels R G B. Relative paths are relative to
+  the working directory (the repository root when run as typed). Config files
+  given with --configfile and sweep overrides are deep-merged onto
+  config/config.yaml: mappings merge key by key, lists and scalars replace.
+type: object
+additionalProperties: false
+
+$defs:
+  name:
+    type: string
+    pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+  rgb_coefficients:
+    description: One coefficient per channel R G B (mm^-1).
+    type: array
+    items: {type: number, minimum: 0}
+    minItems: 3
+    maxItems: 3
+  positive_xyz:
+    description: Extent along x, y, z (mm).
+    type: array
+    items: {type: number, exclusiveMinimum: 0}
+    minItems: 3
+    maxItems: 3
+  positive_range:
+    description: "[min, max] (mm^-1); min < max."
+    type: array
+    items: {type: number, exclusiveMinimum: 0}
+    minItems: 2
+    maxItems: 2
+
+properties:
+  run:
+    description: Naming of this run (does not affect any result).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      name:
+        description: >
+          Name of the run; the readable index of its outputs is written to
+          results/runs/<name>/ (with a sweep, results/runs/<name>/<variant>/).
+        $ref: "#/$defs/name"
+        default: sample
+
+  seed:
+    description: Seed of every random choice (k-means of the gamut, sample noise, Monte Carlo).
+    type: integer
+    minimum: 0
+    default: 0
+
+  eta:
+    description: Refractive index shared by all basis materials (the paper uses 1.5).
+    type: number
+    minimum: 1.0
+    default: 1.5
+
+  materials:
+    description: >
+      The basis materials the machine can use, in order (a layout refers to them
+      by name). Each gives either a measurement or sigma_a and sigma_s_prime.
+    type: array
+    minItems: 1
+    default:
+      - {name: marble, sigma_a: [0.0021, 0.0041, 0.0071], sigma_s_prime: [2.19, 2.62, 3.00]}
+      - {name: skimmilk, sigma_a: [0.0014, 0.0025, 0.0142], sigma_s_prime: [0.70, 1.22, 1.90]}
+    items:
+      type: object
+      additionalProperties: false
+      required: [name]
+      properties:
+        name:
+          description: Name of the material, unique in the list.
+          $ref: "#/$defs/name"
+        measurement:
+          description: >
+            Measured spot profile (EXR with header attributes pitch_mm,
+            power_r, power_g, power_b, eta, material) fitted by the calibrate
+            stage; null when sigma_a and sigma_s_prime are given.
+          type: [string, "null"]
+          minLength: 1
+          default: null
+        sigma_a:
+          description: Absorption coefficient per channel (mm^-1); null when measured.
+          oneOf: [{$ref: "#/$defs/rgb_coefficients"}, {type: "null"}]
+          default: null
+        sigma_s_prime:
+          description: Reduced scattering coefficient per channel (mm^-1); null when measured.
+          oneOf: [{$ref: "#/$defs/rgb_coefficients"}, {type: "null"}]
+          default: null
+
+  calibration:
+    description: >
+      Fit of sigma_a and sigma_s_prime per channel of the dipole (Jensen et
+      al. 2001) to each measured spot profile; the materials' eta is the
+      top-level eta.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      r_min_mfp:
+        description: >
+          The fit starts this many transport mean free paths (1 / sigma_t')
+          from the spot, where the diffusion model is poor closer in.
+        type: number
+        minimum: 0
+        default: 1.0
+      r_max_mm:
+        description: >
+          The fit ends at this radius (mm) at the latest; null: where the
+          signal drops into the noise (see noise_floor).
+        oneOf: [{type: number, exclusiveMinimum: 0}, {type: "null"}]
+        default: null
+      noise_floor:
+        description: >
+          An annulus of the measured profile counts as signal while its mean
+          is above this many standard errors; the fit ends before the first
+          that is not.
+        type: number
+        exclusiveMinimum: 0
+        default: 10.0
+
+  hardware:
+    description: The machine and its layout constraints.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      name:
+        description: Name of the machine (free text, for the records).
+        type: string
+        minLength: 1
+        default: mill
+      kind:
+        description: How the layers are made.
+        enum: [mill, printer]
+        default: mill
+      n_layers:
+        description: >
+          Number of layers of a column. Adjacent layers of the same material
+          are one layer, so a single material can fill only one.
+        type: integer
+        minimum: 1
+        default: 3
+      min_layer_mm:
+        description: Minimal thickness of a layer (mm); at least the voxel's z size.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      voxel_mm:
+        description: Voxel size along x, y, z (mm); z is the step of layer boundaries.
+        $ref: "#/$defs/positive_xyz"
+        default: [1.0, 1.0, 0.1]
+      volume_mm:
+        description: Size of the output volume along x, y, z (mm); z is its thickness.
+        $ref: "#/$defs/positive_xyz"
+        default: [130.0, 130.0, 130.0]
+
+  gamut:
+    description: The precomputed layouts (paper Sec. 4.1) and the gamut map (Figure 4). Its k-means uses the top-level seed.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      cluster_tolerance:
+        description: >
+          k-means splits a cluster until every member is within this
+          distance of its representative, relative to the representative's
+          norm (Eq. 3).
+        type: number
+        exclusiveMinimum: 0
+        default: 0.01
+      max_clusters:
+        description: >
+          At most this many clusters per construction level (and in the final
+          set): bounds the gamut's time and size when the tolerance would ask
+          for more; the query's refinement makes up the difference.
+        type: integer
+        minimum: 1
+        default: 2000
+      n_k:
+        description: Number of spatial-frequency samples of the Hankel-domain profiles.
+        type: integer
+        minimum: 8
+        default: 64
+      map:
+        description: The grid of homogeneous materials over which the gamut map is drawn.
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          sigma_s_prime:
+            description: "[min, max] of the reduced scattering coefficient axis (mm^-1)."
+            $ref: "#/$defs/positive_range"
+            default: [0.1, 10.0]
+          sigma_a:
+            description: "[min, max] of the absorption coefficient axis (mm^-1)."
+            $ref: "#/$defs/positive_range"
+            default: [0.001, 1.0]
+          n:
+            description: Number of samples per axis.
+            type: integer
+            minimum: 2
+            default: 16
+          log_spacing:
+            description: Space the samples logarithmically (else linearly).
+            type: boolean
+            default: true
+          max_relative_error:
+            description: A material is in the gamut when its best layout's relative error (Eq. 5) is below this (the paper uses 1e-4).
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0e-4
+
+  target:
+    description: >
+      The homogeneous BSSRDF to reproduce: exactly one of preset,
+      sigma_a with sigma_s_prime, or measurement (set the others to null when
+      overriding a config that gives one).
+    type: object
+    additionalProperties: false
+    default: {preset: marble}
+    properties:
+      preset:
+        description: A material of the preset table (e.g. marble, skin1, ketchup).
+        type: [string, "null"]
+        default: null
+      preset_table:
+        description: CSV of preset coefficients (the Jensen et al. 2001 table shipped with the repository).
+        type: string
+        minLength: 1
+        default: config/reference/jensen2001.csv
+      sigma_a:
+        description: Absorption coefficient per channel (mm^-1), with sigma_s_prime.
+        oneOf: [{$ref: "#/$defs/rgb_coefficients"}, {type: "null"}]
+        default: null
+      sigma_s_prime:
+        description: Reduced scattering coefficient per channel (mm^-1), with sigma_a.
+        oneOf: [{$ref: "#/$defs/rgb_coefficients"}, {type: "null"}]
+        default: null
+      eta:
+        description: >
+          Refractive index of the target; required with sigma_a and
+          sigma_s_prime; null takes the preset's or the measurement's.
+        oneOf: [{type: number, minimum: 1.0}, {type: "null"}]
+        default: null
+      measurement:
+        description: A measured spot profile of the target (EXR, same format as a material's).
+        type: [string, "null"]
+        minLength: 1
+        default: null
+
+  mapping:
+    description: Homogeneous mapping of the target to a layout (paper Sec. 4.1).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      n_probe:
+        description: Number of nearest clusters whose layouts are searched.
+        type: integer
+        minimum: 1
+        default: 4
+      n_starts:
+        description: >
+          Number of the best layouts found in those clusters that are each
+          refined by moving layer boundaries; the best result is kept.
+        type: integer
+        minimum: 1
+        default: 3
+
+  sweep:
+    description: >
+      Variants run together in one invocation: variant name -> overrides
+      deep-merged onto this config (without run and sweep). Empty: the config
+      itself is the only variant. Stages whose inputs agree across variants
+      share one key and run once.
+    type: object
+    default: {}
+    propertyNames: {$ref: "#/$defs/name"}
+    additionalProperties:
+      description: Overrides of this variant (any keys above except run and sweep).
+      type: object
+      propertyNames: {not: {enum: [run, sweep]}}

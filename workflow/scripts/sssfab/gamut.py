@@ -1,0 +1,602 @@
+"""The gamut of a machine: every homogeneous layer layout and its BSSRDF (paper Sec. 4.1).
+
+All layouts share the machine's volume thickness N (in z steps), at most N_l
+layers, each at least the minimal thickness, adjacent layers of different
+materials. Their profiles live in the frequency domain, where layers are added
+(Eq. 6): a profile is the spectrum R^(k) [n_k, 3] on a geometric k grid,
+embedded as the vector R^(k_j) sqrt(k_j^2 dlnk / 2 pi), so that by Parseval
+(int |R|^2 2 pi r dr = 1/(2 pi) int |R^|^2 k dk) squared Euclidean distances
+are the paper's Eq. 3 and ratios of them Eq. 5.
+
+Construction, bottom to top (Sec. 4.1):
+
+* M^1: slabs of each material from the minimal thickness to N in single steps,
+  clustered by k-means (:func:`cluster_by_tolerance`) until every member lies
+  within ``cluster_tolerance`` (relative L2) of its cluster's mean; a cluster
+  is then cut into runs of consecutive thickness, so that it stands for one
+  material and an interval of thicknesses;
+* M^{i+1}: every pair (M^1 cluster on top, M^i cluster below) with different
+  materials at the junction and room left is a *group*; its reflectance is
+  Eq. 6 applied to the two representatives (cluster means), once per group
+  rather than once per layout. Groups are clustered again, per top material,
+  on their reflectance as seen through an index-matched top (the quantity the
+  next layer on top needs);
+* the final set: the groups (and single slabs) that contain a layout of
+  thickness exactly N, with the reflectance seen through the air-facing top,
+  clustered once more. Each final group is realised by one concrete layout
+  (a witness) whose exact spectrum is stored.
+
+Query (:meth:`Gamut.query`): the nearest final clusters by their
+representatives, the best concrete layout among their members by exact
+spectra, then a local refinement that moves single layer boundaries and keeps
+every improvement (exact evaluations, all constraints kept).
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from sklearn.cluster import KMeans
+
+from . import io, optics
+from .bssrdf import RadialProfile, relative_error
+from .materials import Material
+from .volume import Hardware, LayeredVolume, Layout, check_layout
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class SpectralSpace:
+    """Geometric k grid (rad/mm) and the Parseval weights sqrt(k^2 dlnk / 2 pi) (mm^-1)."""
+
+    k: np.ndarray
+    weights: np.ndarray
+
+    @classmethod
+    def create(cls, k_min: float, k_max: float, n_k: int) -> "SpectralSpace":
+        k = np.geomspace(k_min, k_max, n_k)
+        dln = np.log(k_max / k_min) / (n_k - 1)
+        ends = np.ones(n_k)
+        ends[[0, -1]] = 0.5
+        return cls(k=k, weights=np.sqrt(k**2 * dln * ends / (2.0 * np.pi)))
+
+    @classmethod
+    def for_materials(cls, materials, hardware: Hardware, n_k: int) -> "SpectralSpace":
+        """A grid resolving the slowest (absorption) and fastest (shallowest source) scales."""
+        sigma_t = np.array([m.sigma_t_prime for m in materials])
+        sigma_tr = np.array([m.sigma_tr for m in materials])
+        shallowest = min(1.0 / sigma_t.max(), 0.5 * hardware.min_steps * hardware.z_step_mm)
+        k_min = 0.05 * min(sigma_tr.min(), 1.0 / hardware.volume_mm[2], 1.0)
+        return cls.create(k_min, 25.0 / shallowest, n_k)
+
+    def embed(self, spectrum: np.ndarray) -> np.ndarray:
+        """[..., n_k, 3] spectra to [..., 3 n_k] vectors whose squared distances are Eq. 3."""
+        weighted = spectrum * self.weights[:, None]
+        return weighted.reshape(weighted.shape[:-2] + (-1,))
+
+
+def relative_errors(target: np.ndarray, candidates: np.ndarray) -> np.ndarray:
+    """Eq. 5 between embedded target(s) [..., D] and candidates [..., D] (broadcast)."""
+    return np.sum((candidates - target) ** 2, axis=-1) / np.sum(target**2, axis=-1)
+
+
+def cluster_by_tolerance(
+    vectors: np.ndarray, tolerance: float, seed: int, max_clusters: int | None = None, branching: int = 8
+) -> np.ndarray:
+    """k-means clusters whose members all lie within ``tolerance`` (relative L2) of their mean.
+
+    The widest cluster (largest member distance from its mean, relative to the
+    mean's norm) is split by k-means (scikit-learn) into up to ``branching``
+    parts, again and again, until every cluster meets the tolerance or there
+    are ``max_clusters`` of them. Returns labels [n] (0 .. n_clusters-1).
+    """
+    def entry(members):
+        points = vectors[members]
+        centre = points.mean(axis=0)
+        spread = np.sqrt(np.max(np.sum((points - centre) ** 2, axis=1)))
+        return (-spread / max(np.linalg.norm(centre), 1e-300), len(heap_ids), members)
+
+    heap_ids: list = []
+    heap = [entry(np.arange(len(vectors)))]
+    heap_ids.append(0)
+    done = []
+    while heap:
+        relative_spread, _, members = heapq.heappop(heap)
+        full = max_clusters is not None and len(heap) + len(done) + branching > max_clusters
+        if len(members) == 1 or -relative_spread <= tolerance or full:
+            done.append(members)
+            continue
+        split = KMeans(n_clusters=min(branching, len(members)), n_init=1, random_state=seed).fit_predict(vectors[members])
+        parts = np.unique(split)
+        if parts.size == 1:  # identical points under floating-point noise
+            done.append(members)
+            continue
+        for part in parts:
+            heapq.heappush(heap, entry(members[split == part]))
+            heap_ids.append(0)
+    labels = np.empty(len(vectors), dtype=np.int64)
+    for label, members in enumerate(sorted(done, key=lambda m: m[0])):
+        labels[members] = label
+    return labels
+
+
+@dataclass
+class _Slabs:
+    """Exact spectra of every single slab, indexed [material, thickness in steps]: [n_mat, N+1, n_k, 3]."""
+
+    air: optics.SlabSpectra  # top layer: air above, index-matched below
+    buried: optics.SlabSpectra  # inner layer: index-matched on both sides
+
+    @classmethod
+    def compute(cls, materials, hardware: Hardware, space: SpectralSpace, eta: float) -> "_Slabs":
+        sigma_a = np.array([m.sigma_a for m in materials])[:, None, :]
+        sigma_s = np.array([m.sigma_s_prime for m in materials])[:, None, :]
+        thickness = np.arange(hardware.total_steps + 1) * hardware.z_step_mm
+        thickness[0] = hardware.z_step_mm  # placeholder: zero-thickness slabs are never used
+        shape = (len(materials), len(thickness), 3)
+        sa, ss = np.broadcast_to(sigma_a, shape), np.broadcast_to(sigma_s, shape)
+        th = np.broadcast_to(thickness, shape[:2])
+        air = optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta), 1.0)
+        buried = optics.slab_spectra(sa, ss, th, space.k, 1.0, 1.0)
+        return cls(air=air, buried=buried)
+
+
+def _buried_over(top_r, top_t, below):
+    """Eq. 6 for an inner layer (index-matched on both sides, so R and T are the same both ways)."""
+    return top_r + top_t**2 * below / (1.0 - top_r * below)
+
+
+def _dilate(sets: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """Thickness sets [..., N+1] of a base after putting a layer of lo..hi steps on top."""
+    n = sets.shape[-1]
+    cumulative = np.concatenate([np.zeros(sets.shape[:-1] + (1,), dtype=np.int64), np.cumsum(sets, axis=-1)], -1)
+    t = np.arange(n)
+    upper = np.clip(t - lo + 1, 0, n)
+    lower = np.clip(t - hi, 0, n)
+    return (cumulative[..., upper] - cumulative[..., lower]) > 0
+
+
+@dataclass
+class _Level:
+    """Clusters of layouts with a given number of layers (level 1: single slabs).
+
+    Level 1 clusters are (material, lo..hi steps); higher levels are made of
+    groups (top: level-1 cluster, base: cluster of the level below).
+    """
+
+    top_material: np.ndarray  # [C]
+    sets: np.ndarray  # [C, N+1] bool: thicknesses (steps) that members have
+    buried: np.ndarray  # [C, n_k, 3] representative reflectance through an index-matched top
+    group_top: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    group_base: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    group_cluster: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    lo: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # level 1 only
+    hi: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # level 1 only
+
+
+class Gamut:
+    """The precomputed gamut of one machine and material set (see module docstring)."""
+
+    def __init__(self, materials, hardware: Hardware, settings: dict, eta: float):
+        self.materials = list(materials)
+        self.hardware = hardware
+        self.settings = dict(settings)
+        self.eta = eta
+        self.space = SpectralSpace.for_materials(self.materials, hardware, int(settings["n_k"]))
+        self.slabs = _Slabs.compute(self.materials, hardware, self.space, eta)
+        self.levels: list[_Level] = []
+        self.final_layouts = np.zeros((0, hardware.n_layers, 2), dtype=np.int32)
+        self.final_exact = np.zeros((0, 3 * len(self.space.k)))
+        self.final_labels = np.zeros(0, dtype=np.int64)
+        self.final_centres = np.zeros((0, 3 * len(self.space.k)))
+        self.counts: dict[str, int] = {}
+
+    # ----------------------------------------------------------------- exact spectra
+    def layout_spectra(self, layouts: np.ndarray) -> np.ndarray:
+        """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads."""
+        layouts = np.asarray(layouts)
+        below = np.zeros(layouts.shape[:1] + self.space.k.shape + (3,))
+        for layer in range(layouts.shape[1] - 1, -1, -1):
+            mat, steps = layouts[:, layer, 0], layouts[:, layer, 1]
+            present = mat >= 0
+            m, s = np.where(present, mat, 0), np.where(present, steps, 1)
+            if layer == 0:
+                air = self.slabs.air
+                top = optics.SlabSpectra(air.r_down[m, s], air.t_down[m, s], air.r_up[m, s], air.t_up[m, s])
+                new = optics.add_layer(top, below, "directional")
+            else:
+                new = _buried_over(self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s], below)
+            below = np.where(present[:, None, None], new, below)
+        return below
+
+    def embed_layouts(self, layouts: np.ndarray) -> np.ndarray:
+        return self.space.embed(self.layout_spectra(layouts))
+
+    # ----------------------------------------------------------------- construction
+    def build(self) -> "Gamut":
+        hw, seed, tol = self.hardware, int(self.settings["seed"]), float(self.settings["cluster_tolerance"])
+        self._cap = int(self.settings["max_clusters"])
+        n, n_min = hw.total_steps, hw.min_steps
+        self.counts = {"slab_spectra": len(self.materials) * (n - n_min + 1), "group_spectra": 0}
+        self.levels = [self._first_level(tol, seed)]
+        log.info("M^1: %d slabs in %d clusters", self.counts["slab_spectra"], len(self.levels[0].top_material))
+        finals = [("slab", mat) for mat in range(len(self.materials))]
+        for level_index in range(1, hw.n_layers):
+            groups, reaches_n = self._next_level(self.levels[-1], tol, seed)
+            if groups is None:
+                break
+            self.levels.append(groups)
+            groups_final = np.flatnonzero(reaches_n)
+            finals.extend(("group", level_index, g) for g in groups_final)
+            log.info(
+                "M^%d: %d groups in %d clusters, %d groups reach the volume thickness",
+                level_index + 1, len(groups.group_top), len(groups.top_material), len(groups_final),
+            )
+        self._finalise(finals, tol, seed)
+        return self
+
+    def _first_level(self, tol: float, seed: int) -> _Level:
+        hw = self.hardware
+        steps = np.arange(hw.min_steps, hw.total_steps + 1)
+        mats, los, his = [], [], []
+        for mat in range(len(self.materials)):
+            vectors = self.space.embed(self.slabs.buried.r_down[mat, steps])
+            labels = cluster_by_tolerance(vectors, tol, seed)
+            # Cut clusters into runs of consecutive thickness: each cluster is then (material, lo..hi).
+            run_start = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
+            run_end = np.r_[run_start[1:], len(steps)] - 1
+            mats.extend([mat] * len(run_start))
+            los.extend(steps[run_start])
+            his.extend(steps[run_end])
+        lo, hi = np.array(los), np.array(his)
+        sets = np.zeros((len(lo), hw.total_steps + 1), dtype=bool)
+        for c, (a, b) in enumerate(zip(lo, hi)):
+            sets[c, a : b + 1] = True
+        level = _Level(top_material=np.array(mats), sets=sets, buried=np.zeros((len(lo),) + self.slabs.buried.r_down.shape[2:]), lo=lo, hi=hi)
+        self._reps = {}
+        for name in ("r_down", "t_down", "r_up", "t_up"):
+            self._reps["air_" + name] = self._mean_over_runs(getattr(self.slabs.air, name), level)
+        self._reps["buried_r"] = self._mean_over_runs(self.slabs.buried.r_down, level)
+        self._reps["buried_t"] = self._mean_over_runs(self.slabs.buried.t_down, level)
+        level.buried = self._reps["buried_r"]
+        return level
+
+    @staticmethod
+    def _mean_over_runs(table, level: _Level) -> np.ndarray:
+        return np.stack([table[m, a : b + 1].mean(axis=0) for m, a, b in zip(level.top_material, level.lo, level.hi)])
+
+    def _next_level(self, base: _Level, tol: float, seed: int):
+        """Groups (level-1 cluster on top of a ``base`` cluster) and their clusters."""
+        hw, first = self.hardware, self.levels[0]
+        n = hw.total_steps
+        tops, bases, sets = [], [], []
+        for a in range(len(first.lo)):
+            lo, hi = first.lo[a], first.hi[a]
+            candidates = np.flatnonzero(base.top_material != first.top_material[a])
+            dilated = _dilate(base.sets[candidates], lo, hi)
+            keep = dilated.any(axis=1)
+            tops.append(np.full(keep.sum(), a))
+            bases.append(candidates[keep])
+            sets.append(dilated[keep])
+        if not tops or sum(len(t) for t in tops) == 0:
+            return None, None
+        top, base_index = np.concatenate(tops), np.concatenate(bases)
+        group_sets = np.concatenate(sets)
+        below = base.buried[base_index]
+        buried = _buried_over(self._reps["buried_r"][top], self._reps["buried_t"][top], below)
+        self.counts["group_spectra"] += len(top)
+        # Cluster per top material on the reflectance the next layer up will see.
+        extendable = group_sets[:, : n - hw.min_steps + 1].any(axis=1)
+        group_cluster = np.full(len(top), -1)
+        top_material = first.top_material[top]
+        offset = 0
+        for mat in range(len(self.materials)):
+            members = np.flatnonzero((top_material == mat) & extendable)
+            if members.size == 0:
+                continue
+            share = max(1, int(self._cap * members.size / extendable.sum()))
+            labels = cluster_by_tolerance(self.space.embed(buried[members]), tol, seed, share)
+            group_cluster[members] = labels + offset
+            offset += labels.max() + 1
+        clustered = group_cluster >= 0
+        counts = np.bincount(group_cluster[clustered], minlength=offset)
+        cluster_buried = np.zeros((offset,) + buried.shape[1:])
+        np.add.at(cluster_buried, group_cluster[clustered], buried[clustered])
+        cluster_buried /= np.maximum(counts, 1)[:, None, None]
+        cluster_sets = np.zeros((offset, n + 1), dtype=bool)
+        np.logical_or.at(cluster_sets, group_cluster[clustered], group_sets[clustered])
+        cluster_top = np.zeros(offset, dtype=np.int64)
+        cluster_top[group_cluster[clustered]] = top_material[clustered]
+        level = _Level(
+            top_material=cluster_top, sets=cluster_sets, buried=cluster_buried,
+            group_top=top, group_base=base_index, group_cluster=group_cluster,
+        )
+        level.group_sets = group_sets
+        order = np.argsort(group_cluster, kind="stable")
+        bounds = np.searchsorted(group_cluster[order], np.arange(offset + 1))
+        level.cluster_groups = [order[bounds[c] : bounds[c + 1]] for c in range(offset)]
+        return level, group_sets[:, n]
+
+    # ----------------------------------------------------------------- witnesses and final set
+    def _witness(self, level_index: int, cluster: int, steps: int, memo: dict):
+        """One concrete layout (tuple top first) of ``cluster`` at ``level_index`` with ``steps`` total."""
+        key = (level_index, cluster, steps)
+        if key in memo:
+            return memo[key]
+        first = self.levels[0]
+        result = None
+        if level_index == 0:
+            if first.lo[cluster] <= steps <= first.hi[cluster]:
+                result = ((int(first.top_material[cluster]), int(steps)),)
+        else:
+            level = self.levels[level_index]
+            groups = level.cluster_groups[cluster]
+            for g in groups[level.group_sets[groups, steps]]:
+                result = self._group_witness(level_index, int(g), steps, memo)
+                if result is not None:
+                    break
+        memo[key] = result
+        return result
+
+    def _group_witness(self, level_index: int, group: int, steps: int, memo: dict):
+        level, first = self.levels[level_index], self.levels[0]
+        top, base = level.group_top[group], level.group_base[group]
+        base_sets = self.levels[level_index - 1].sets[base]
+        lo, hi = first.lo[top], first.hi[top]
+        options = [t for t in range(lo, hi + 1) if 0 <= steps - t < len(base_sets) and base_sets[steps - t]]
+        for t_top in sorted(options, key=lambda t: abs(t - 0.5 * (lo + hi))):
+            rest = self._witness(level_index - 1, int(base), steps - t_top, memo)
+            if rest is not None:
+                return ((int(first.top_material[top]), int(t_top)),) + rest
+        return None
+
+    def _finalise(self, finals, tol: float, seed: int) -> None:
+        hw = self.hardware
+        memo: dict = {}
+        layouts = []
+        for item in finals:
+            if item[0] == "slab":
+                layouts.append(((item[1], hw.total_steps),))
+            else:
+                layout = self._group_witness(item[1], item[2], hw.total_steps, memo)
+                if layout is None:  # the group's thickness set promised a layout: this cannot happen
+                    raise RuntimeError(f"no layout realises final group {item}")
+                layouts.append(layout)
+        array = np.full((len(layouts), hw.n_layers, 2), -1, dtype=np.int32)
+        for i, layout in enumerate(layouts):
+            array[i, : len(layout)] = layout
+        array[:, :, 1] = np.where(array[:, :, 0] < 0, 0, array[:, :, 1])
+        self.final_layouts = array
+        self.final_exact = self.embed_layouts(array)
+        self.counts["final_spectra"] = len(array)
+        self.final_labels = cluster_by_tolerance(self.final_exact, tol, seed, self._cap)
+        n_clusters = self.final_labels.max() + 1
+        centres = np.zeros((n_clusters, self.final_exact.shape[1]))
+        np.add.at(centres, self.final_labels, self.final_exact)
+        self.final_centres = centres / np.bincount(self.final_labels)[:, None]
+        log.info("final set: %d layouts in %d clusters", len(array), n_clusters)
+        for level in self.levels[1:]:
+            del level.group_sets, level.cluster_groups  # only needed while realising witnesses
+
+    # ----------------------------------------------------------------- queries
+    def query(self, targets: np.ndarray, n_probe: int = 4, n_starts: int = 3, refine: bool = True, channel=None):
+        """Best layouts for embedded target spectra [n_q, D].
+
+        Searches the ``n_probe`` final clusters nearest to each target, takes the
+        ``n_starts`` best of their layouts by exact spectra and refines each
+        (:meth:`refine`). With ``channel`` (0, 1, 2) only that channel counts.
+        Returns (layouts [n_q, N_l, 2], Eq. 5 errors [n_q]).
+        """
+        dims = slice(None) if channel is None else slice(channel, None, 3)
+        targets = np.atleast_2d(targets)[:, dims]
+        exact, centres = self.final_exact[:, dims], self.final_centres[:, dims]
+        n_probe = min(n_probe, len(centres))
+        centre_d = (
+            np.sum(targets**2, axis=1)[:, None] - 2.0 * targets @ centres.T + np.sum(centres**2, axis=1)[None, :]
+        )
+        probed = np.argpartition(centre_d, n_probe - 1, axis=1)[:, :n_probe]
+        order = np.argsort(self.final_labels, kind="stable")
+        bounds = np.searchsorted(self.final_labels[order], np.arange(len(self.final_centres) + 1))
+        starts = np.empty((len(targets), n_starts), dtype=np.int64)
+        for q, clusters in enumerate(probed):
+            items = np.concatenate([order[bounds[c] : bounds[c + 1]] for c in clusters])
+            d = np.sum((exact[items] - targets[q]) ** 2, axis=1)
+            best = items[np.argsort(d)[:n_starts]]
+            starts[q] = np.resize(best, n_starts)
+        layouts = self.final_layouts[starts].reshape(-1, self.hardware.n_layers, 2)
+        repeated = np.repeat(targets, n_starts, axis=0)
+        errors = relative_errors(repeated, exact[starts.ravel()])
+        if refine:
+            layouts, errors = self.refine(repeated, layouts, errors, dims)
+        errors = errors.reshape(len(targets), n_starts)
+        pick = np.argmin(errors, axis=1)
+        layouts = layouts.reshape(len(targets), n_starts, self.hardware.n_layers, 2)
+        return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
+
+    def refine(self, targets, layouts, errors, dims=slice(None), max_rounds: int = 50):
+        """Move single layer boundaries by +-2^j steps while the exact Eq. 5 error drops (batched)."""
+        hw = self.hardware
+        layouts, errors = layouts.copy(), errors.copy()
+        active = np.ones(len(targets), dtype=bool)
+        shifts = [s for j in range(int(np.log2(max(hw.total_steps, 1))) + 1) for s in (2**j, -(2**j))]
+        for _ in range(max_rounds):
+            idx = np.flatnonzero(active)
+            if idx.size == 0:
+                break
+            candidates = []
+            for boundary in range(hw.n_layers - 1):
+                for shift in shifts:
+                    moved = layouts[idx].copy()
+                    moved[:, boundary, 1] += shift
+                    moved[:, boundary + 1, 1] -= shift
+                    candidates.append(moved)
+            cand = np.stack(candidates, axis=1)  # [n_active, n_cand, N_l, 2]
+            present = cand[..., 0] >= 0
+            steps = cand[..., 1]
+            valid = np.all(np.where(present, (steps >= hw.min_steps) & (steps <= hw.total_steps), steps == 0), axis=-1)
+            flat_safe = cand.reshape(-1, hw.n_layers, 2).copy()
+            flat_safe[..., 1] = np.clip(flat_safe[..., 1], 1, hw.total_steps)
+            spectra = self.embed_layouts(flat_safe)[:, dims].reshape(cand.shape[:2] + (-1,))
+            err = relative_errors(targets[idx][:, None, :], spectra)
+            err = np.where(valid, err, np.inf)
+            pick = np.argmin(err, axis=1)
+            improved = err[np.arange(len(idx)), pick] < errors[idx] * (1.0 - 1e-12)
+            chosen = idx[improved]
+            layouts[chosen] = cand[np.flatnonzero(improved), pick[improved]]
+            errors[chosen] = err[np.flatnonzero(improved), pick[improved]]
+            active[idx[~improved]] = False
+            self.counts["refine_spectra"] = self.counts.get("refine_spectra", 0) + int(valid.sum())
+        return layouts, errors
+
+    # ----------------------------------------------------------------- persistence
+    def save(self, path) -> None:
+        header = {
+            "materials": [m.to_dict() for m in self.materials],
+            "hardware": self.hardware.__dict__,
+            "settings": self.settings,
+            "eta": self.eta,
+            "counts": self.counts,
+        }
+        with io.atomic_path(path) as tmp:
+            np.savez_compressed(
+                tmp, header=np.array(json.dumps(header)), final_layouts=self.final_layouts,
+                final_labels=self.final_labels, final_centres=self.final_centres,
+            )
+
+    @classmethod
+    def load(cls, path) -> "Gamut":
+        try:
+            with np.load(path) as data:
+                header = json.loads(str(data["header"]))
+                arrays = {name: data[name] for name in ("final_layouts", "final_labels", "final_centres")}
+        except (OSError, KeyError, ValueError) as error:
+            raise io.InputError(f"{path}: not a gamut file ({error})") from error
+        hardware = dict(header["hardware"])
+        hardware["voxel_mm"], hardware["volume_mm"] = tuple(hardware["voxel_mm"]), tuple(hardware["volume_mm"])
+        gamut = cls([Material.from_dict(m) for m in header["materials"]], Hardware(**hardware), header["settings"], header["eta"])
+        gamut.final_layouts = arrays["final_layouts"]
+        gamut.final_labels = arrays["final_labels"]
+        gamut.final_centres = arrays["final_centres"]
+        gamut.final_exact = gamut.embed_layouts(gamut.final_layouts)
+        gamut.counts = header["counts"]
+        return gamut
+
+
+def build_gamut(materials, hardware_section: dict, settings: dict) -> Gamut:
+    """The gamut of ``materials`` on the machine of a config's ``hardware`` section."""
+    etas = {float(m.eta) for m in materials}
+    if len(etas) != 1:
+        raise ValueError(f"the basis materials must share one refractive index, got {sorted(etas)}")
+    return Gamut(materials, Hardware.from_config(hardware_section), settings, etas.pop()).build()
+
+
+@dataclass(frozen=True)
+class HomogeneousResult:
+    """The layout chosen for a homogeneous target, as a volume, with its predicted profile and errors."""
+
+    target: "object"
+    layout: Layout
+    volume: LayeredVolume
+    predicted: RadialProfile
+    relative_error: float
+    spectral_relative_error: float
+
+    def to_dict(self) -> dict:
+        names = self.volume.material_names
+        return {
+            "target": self.target.name,
+            "layout": [{"material": names[m], "thickness_mm": steps * self.volume.voxel_mm[2]} for m, steps in self.layout],
+            "relative_error": self.relative_error,
+            "spectral_relative_error": self.spectral_relative_error,
+        }
+
+
+def map_homogeneous(gamut: Gamut, target, settings: dict) -> HomogeneousResult:
+    """Map a homogeneous target (:class:`sssfab.targets.HomogeneousTarget`) to its best layout.
+
+    The returned ``relative_error`` is Eq. 5 on the target's r grid, computed
+    from :func:`sssfab.optics.layered_profile` of the chosen layout, independently
+    of the frequency-domain search (whose own value is ``spectral_relative_error``).
+    """
+    spectrum = gamut.space.embed(target.spectrum(gamut.space.k))
+    layouts, errors = gamut.query(spectrum[None], int(settings["n_probe"]), int(settings["n_starts"]))
+    layout = tuple((int(m), int(steps)) for m, steps in layouts[0] if m >= 0)
+    check_layout(layout, gamut.hardware, len(gamut.materials))
+    mats = [gamut.materials[m] for m, _ in layout]
+    predicted = RadialProfile(
+        target.profile.r,
+        optics.layered_profile(
+            np.array([m.sigma_a for m in mats]), np.array([m.sigma_s_prime for m in mats]),
+            np.array([steps for _, steps in layout]) * gamut.hardware.z_step_mm, target.profile.r, gamut.eta,
+        ),
+    )
+    names = [m.name for m in gamut.materials]
+    return HomogeneousResult(
+        target=target, layout=layout, volume=LayeredVolume.homogeneous(layout, gamut.hardware, names),
+        predicted=predicted, relative_error=relative_error(target.profile, predicted),
+        spectral_relative_error=float(errors[0]),
+    )
+
+
+def scattering_radius(sigma_a, sigma_s_prime, eta: float, fraction: float = 0.9) -> np.ndarray:
+    """Radius (mm) holding ``fraction`` of a semi-infinite material's diffuse reflectance, per channel."""
+    sigma_a, sigma_s_prime = np.atleast_1d(sigma_a), np.atleast_1d(sigma_s_prime)
+    sigma_t = sigma_a + sigma_s_prime
+    r = np.geomspace(1e-4, 1.0, 2000)[:, None] * (50.0 / np.sqrt(3.0 * sigma_a * sigma_t) + 50.0 / sigma_t)
+    profile = np.stack([optics.dipole_profile(np.full(3, a), np.full(3, s), r[:, i], eta)[:, 0]
+                        for i, (a, s) in enumerate(zip(sigma_a, sigma_s_prime))], axis=1)
+    cumulative = np.concatenate([np.zeros((1, r.shape[1])), np.cumsum(np.diff(r, axis=0) * np.pi * (r[1:] * profile[1:] + r[:-1] * profile[:-1]), axis=0)])
+    return np.array([np.interp(fraction * cumulative[-1, i], cumulative[:, i], r[:, i]) for i in range(r.shape[1])])
+
+
+@dataclass(frozen=True)
+class GamutMap:
+    """Membership of homogeneous grey materials in the gamut, per channel (paper Fig. 4).
+
+    ``errors`` [3, n_s, n_a]: Eq. 5 of the best layout for a semi-infinite
+    material with sigma_s_prime[i], sigma_a[j] (mm^-1) in that channel;
+    ``inside``: errors below ``max_relative_error``; ``radius_mm`` [n_s, n_a]:
+    the material's 90 percent scattering radius (below 1 mm it scatters little).
+    """
+
+    sigma_s_prime: np.ndarray
+    sigma_a: np.ndarray
+    errors: np.ndarray
+    max_relative_error: float
+    radius_mm: np.ndarray
+    basis_sigma_s_prime: np.ndarray
+    basis_sigma_a: np.ndarray
+
+    @property
+    def inside(self) -> np.ndarray:
+        return self.errors < self.max_relative_error
+
+    def save(self, path) -> None:
+        with io.atomic_path(path) as tmp:
+            np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.__dataclass_fields__})
+
+
+def gamut_map(gamut: Gamut, settings: dict) -> GamutMap:
+    """Map a grid of grey homogeneous materials per channel (``settings``: the config's gamut.map)."""
+    space = np.geomspace if settings["log_spacing"] else np.linspace
+    sigma_s = space(*settings["sigma_s_prime"], int(settings["n"]))
+    sigma_a = space(*settings["sigma_a"], int(settings["n"]))
+    grid_s, grid_a = np.meshgrid(sigma_s, sigma_a, indexing="ij")
+    grey = np.repeat(np.stack([grid_a.ravel(), grid_s.ravel()], axis=1)[:, :, None], 3, axis=2)
+    spectra = np.stack([
+        gamut.space.embed(optics.layered_spectrum(a[None], s[None], [np.inf], gamut.space.k, gamut.eta))
+        for a, s in grey
+    ])
+    errors = np.stack([gamut.query(spectra, channel=c)[1] for c in range(3)]).reshape(3, *grid_s.shape)
+    log.info("gamut map: %d of %d grid points inside per channel", int((errors < settings["max_relative_error"]).sum() / 3), grid_s.size)
+    return GamutMap(
+        sigma_s_prime=sigma_s, sigma_a=sigma_a, errors=errors, max_relative_error=float(settings["max_relative_error"]),
+        radius_mm=scattering_radius(grid_a.ravel(), grid_s.ravel(), gamut.eta).reshape(grid_s.shape),
+        basis_sigma_s_prime=np.array([m.sigma_s_prime for m in gamut.materials]),
+        basis_sigma_a=np.array([m.sigma_a for m in gamut.materials]),
+    )

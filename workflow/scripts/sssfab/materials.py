@@ -1,0 +1,482 @@
+"""Basis materials and their calibration from a measured spot profile (paper Sec. 5).
+
+A basis material is homogeneous: reduced scattering sigma_s' and absorption
+sigma_a per channel (mm^-1) and a refractive index eta. The paper measures
+them as Jensen et al. (2001) do: a laser spot at normal incidence on a thick
+block, the radial profile of the light leaving the surface around it, and a
+fit of the dipole (:func:`sssfab.optics.dipole_profile`) to that profile.
+
+Calibration (:func:`calibrate`), per channel:
+
+1. The spot centre is the sub-pixel centroid of the peak region
+   (:func:`sssfab.io.spot_centre`); the image divided by the power entering
+   is R(r) in mm^-2, averaged over one-pixel-wide annuli out to the largest
+   circle inside the image (:func:`sssfab.bssrdf.radial_average`).
+2. The model of each annulus is the dipole averaged over the same pixels,
+   each pixel integrated over its area (``SUPERSAMPLE`` x ``SUPERSAMPLE``
+   points): a pixel's value is the exitance averaged over the pixel, and near
+   the spot the dipole curves too much across a pixel for its centre value to
+   stand for it.
+3. The fit minimises sum_b (log R_meas(r_b) - log R_model(r_b))^2 over the fit
+   range, in x = (log sigma_a, log sigma_s') within ``SIGMA_A_BOUNDS`` and
+   ``SIGMA_S_PRIME_BOUNDS``: a coarse grid over the bounds gives the start,
+   nlopt's BOBYQA the optimum.
+4. The fit range starts at ``r_min_mfp`` transport mean free paths
+   1/sigma_t' (the dipole does not hold near the source; sigma_t' comes from
+   the fit, so fit and range are iterated until the range is stable), and at
+   least ``MIN_FIT_RADIUS_PX`` pixels (inside that the centre estimate's error
+   dominates). It ends where the signal drops into the noise: at the first
+   annulus, outward from the one of best signal-to-noise ratio, whose mean is
+   below ``noise_floor`` times its standard error (the scatter of its pixels
+   over the square root of their number; this follows shot noise, which grows
+   with the signal, where one noise level taken from the image's corners
+   would not), or at ``r_max_mm``, whichever comes first.
+
+A coefficient that ends on its bound is not determined by the measurement
+(typically sigma_a of a material whose absorption length 1/sigma_tr is much
+longer than the field of view); :func:`calibrate` logs a warning then.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+import nlopt
+import numpy as np
+import scipy.sparse
+
+from . import optics
+from .bssrdf import RadialProfile, radial_average
+from .io import CHANNEL_NAMES, InputError, SpotMeasurement, full_circle_radius_px, read_spot_measurement
+
+CHANNELS = 3
+LOG = logging.getLogger(__name__)
+
+SIGMA_A_BOUNDS = (1e-5, 10.0)
+SIGMA_S_PRIME_BOUNDS = (0.01, 100.0)
+SUPERSAMPLE = 4
+MIN_FIT_RADIUS_PX = 2.0
+MIN_FIT_SAMPLES = 5
+_NODES_PER_PIXEL = 8
+_GRID_STEP_DECADES = 0.2
+_MAX_RANGE_ITERATIONS = 6
+_MIN_NOISE_PIXELS = 8
+
+
+def _channel_vector(value, material: str, field: str) -> np.ndarray:
+    try:
+        vector = np.array(value, dtype=float)
+    except (TypeError, ValueError):
+        raise ValueError(f"material {material!r}: {field} = {value!r}: expected 3 numbers (R, G, B) in mm^-1")
+    if vector.shape != (CHANNELS,) or not np.all(np.isfinite(vector)):
+        raise ValueError(f"material {material!r}: {field} = {value!r}: expected 3 finite numbers (R, G, B) in mm^-1")
+    vector.flags.writeable = False
+    return vector
+
+
+@dataclass(frozen=True)
+class Material:
+    """A homogeneous basis material: sigma_a, sigma_s_prime [3] in mm^-1, refractive index eta.
+
+    ``source`` says where the values came from: ``"config"`` or ``"measured <file>"``.
+    The arrays are read-only; materials compare and hash by value.
+    """
+
+    name: str
+    sigma_a: np.ndarray
+    sigma_s_prime: np.ndarray
+    eta: float = 1.5
+    source: str = "config"
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise ValueError(f"material name {self.name!r}: expected a non-empty string")
+        sigma_a = _channel_vector(self.sigma_a, self.name, "sigma_a")
+        sigma_s_prime = _channel_vector(self.sigma_s_prime, self.name, "sigma_s_prime")
+        if np.any(sigma_a < 0):
+            raise ValueError(f"material {self.name!r}: sigma_a = {sigma_a.tolist()}: expected values >= 0 (mm^-1)")
+        if np.any(sigma_s_prime <= 0):
+            raise ValueError(
+                f"material {self.name!r}: sigma_s_prime = {sigma_s_prime.tolist()}: expected values > 0 (mm^-1)"
+            )
+        if isinstance(self.eta, bool) or not isinstance(self.eta, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(self.eta) and self.eta >= 1.0):
+            raise ValueError(f"material {self.name!r}: eta = {self.eta!r}: expected a refractive index >= 1")
+        if not isinstance(self.source, str):
+            raise ValueError(f"material {self.name!r}: source = {self.source!r}: expected a string")
+        object.__setattr__(self, "sigma_a", sigma_a)
+        object.__setattr__(self, "sigma_s_prime", sigma_s_prime)
+        object.__setattr__(self, "eta", float(self.eta))
+
+    def _key(self):
+        return (self.name, tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta, self.source)
+
+    def __eq__(self, other):
+        return isinstance(other, Material) and self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
+
+    @property
+    def sigma_t_prime(self) -> np.ndarray:
+        """Reduced extinction sigma_a + sigma_s' [3], mm^-1."""
+        return self.sigma_a + self.sigma_s_prime
+
+    @property
+    def sigma_tr(self) -> np.ndarray:
+        """Effective transport coefficient sqrt(3 sigma_a sigma_t') [3], mm^-1 (Jensen et al. 2001)."""
+        return np.sqrt(3.0 * self.sigma_a * self.sigma_t_prime)
+
+    @property
+    def albedo(self) -> np.ndarray:
+        """Reduced scattering albedo sigma_s' / sigma_t' [3]."""
+        return self.sigma_s_prime / self.sigma_t_prime
+
+    @property
+    def mfp_mm(self) -> np.ndarray:
+        """Transport mean free path 1 / sigma_t' [3], mm."""
+        return 1.0 / self.sigma_t_prime
+
+    def to_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "sigma_a": self.sigma_a.tolist(),
+            "sigma_s_prime": self.sigma_s_prime.tolist(),
+            "eta": self.eta,
+            "source": self.source,
+        }
+
+    @classmethod
+    def from_dict(cls, entry: dict) -> "Material":
+        """The inverse of :meth:`to_dict`; ``eta`` and ``source`` are optional."""
+        if not isinstance(entry, dict):
+            raise ValueError(f"{entry!r}: expected an object with name, sigma_a, sigma_s_prime, eta, source")
+        required = {"name", "sigma_a", "sigma_s_prime"}
+        missing = sorted(required - set(entry))
+        if missing:
+            raise ValueError(f"missing key(s) {missing}: expected name, sigma_a, sigma_s_prime (eta, source optional)")
+        unknown = sorted(set(entry) - required - {"eta", "source"})
+        if unknown:
+            raise ValueError(f"unknown key(s) {unknown}: expected name, sigma_a, sigma_s_prime, eta, source")
+        return cls(**entry)
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """The fit of one material to one spot measurement.
+
+    measured, fitted: R(r) on the same r grid (mm, mm^-2); fit_range_mm: [3, 2]
+    (r_min, r_max) of the radii used per channel; relative_residual: [3] RMS of
+    log R_meas - log R_fit over the fit range (about the typical relative
+    deviation); source_path: the measurement file.
+    """
+
+    material: Material
+    measured: RadialProfile
+    fitted: RadialProfile
+    fit_range_mm: np.ndarray
+    relative_residual: np.ndarray
+    source_path: Path
+
+    def to_dict(self) -> dict:
+        """A summary for a report (JSON-ready)."""
+        return {
+            "material": self.material.to_dict(),
+            "source_path": str(self.source_path),
+            "fit_range_mm": np.asarray(self.fit_range_mm).tolist(),
+            "relative_residual": np.asarray(self.relative_residual).tolist(),
+        }
+
+
+@dataclass(frozen=True)
+class _Footprint:
+    """Which points each annulus averages: model annulus means = weights @ R(r_nodes).
+
+    r_nodes: [n_nodes] mm, evenly spaced; weights: sparse [n_bins, n_nodes]
+    (linear interpolation of R between nodes, averaged over the supersampled
+    pixels of each annulus); r: [n_bins] the mean pixel-centre radius of each
+    annulus, as :func:`radial_average` reports it; counts: [n_bins] pixels.
+    """
+
+    r_nodes: np.ndarray
+    weights: scipy.sparse.csr_array
+    r: np.ndarray
+    counts: np.ndarray
+
+
+def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSAMPLE) -> _Footprint:
+    """The footprint of :func:`radial_average`'s annuli (same binning of pixel centres)."""
+    height, width = shape[:2]
+    ys, xs = np.mgrid[0:height, 0:width]
+    dx, dy = (xs - centre_px[0]).ravel(), (ys - centre_px[1]).ravel()
+    radius = np.hypot(dx, dy) * pitch_mm
+    which = np.digitize(radius, r_edges_mm) - 1
+    inside = (which >= 0) & (which < len(r_edges_mm) - 1)
+    dx, dy, which, radius = dx[inside], dy[inside], which[inside], radius[inside]
+    n_bins = len(r_edges_mm) - 1
+    counts = np.bincount(which, minlength=n_bins)
+    spacing = pitch_mm / _NODES_PER_PIXEL
+    n_nodes = int((radius.max() + pitch_mm) / spacing) + 2  # a subsample is < pitch / sqrt(2) from its centre
+    offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
+    weights = np.zeros(n_bins * n_nodes)
+    for chunk in np.array_split(np.arange(which.size), max(1, which.size // 65536)):
+        sub_r = np.hypot(dx[chunk, None, None] + offsets[None, :, None],
+                         dy[chunk, None, None] + offsets[None, None, :]).reshape(chunk.size, -1) * pitch_mm
+        lower = np.floor(sub_r / spacing).astype(int)
+        fraction = sub_r / spacing - lower
+        share = 1.0 / (counts[which[chunk]] * supersample**2)[:, None]
+        flat = which[chunk, None] * n_nodes + lower
+        weights += np.bincount(flat.ravel(), ((1.0 - fraction) * share).ravel(), weights.size)
+        weights += np.bincount(flat.ravel() + 1, (fraction * share).ravel(), weights.size)
+    keep = counts > 0
+    return _Footprint(
+        r_nodes=spacing * np.arange(n_nodes),
+        weights=scipy.sparse.csr_array(weights.reshape(n_bins, n_nodes)[keep]),
+        r=np.bincount(which, radius, n_bins)[keep] / counts[keep],
+        counts=counts[keep],
+    )
+
+
+def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: float) -> np.ndarray:
+    """Dipole annulus means [n_bins] of one channel with the given coefficients (mm^-1)."""
+    nodes = optics.dipole_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime),
+                                  footprint.r_nodes, eta)[:, 0]
+    return footprint.weights @ nodes
+
+
+def _log_misfit(footprint, log_measured, in_range, x, eta) -> float:
+    with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+        residual = log_measured[in_range] - np.log(_model(footprint, math.exp(x[0]), math.exp(x[1]), eta)[in_range])
+        value = float(np.sum(residual**2))
+    return value if math.isfinite(value) else 1e300
+
+
+def _log_bounds():
+    return np.log([SIGMA_A_BOUNDS[0], SIGMA_S_PRIME_BOUNDS[0]]), np.log([SIGMA_A_BOUNDS[1], SIGMA_S_PRIME_BOUNDS[1]])
+
+
+def _grid_start(footprint, log_measured, in_range, eta) -> np.ndarray:
+    """The best point [3, 2] of a coarse log grid over the bounds, per channel (the fit's start)."""
+    lower, upper = _log_bounds()
+    step = _GRID_STEP_DECADES * math.log(10.0)
+    axes = [np.linspace(lo, hi, int(round((hi - lo) / step)) + 1) for lo, hi in zip(lower, upper)]
+    best = np.full(CHANNELS, np.inf)
+    start = np.zeros((CHANNELS, 2))
+    for log_a in axes[0]:
+        for log_s in axes[1]:
+            with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
+                log_model = np.log(_model(footprint, math.exp(log_a), math.exp(log_s), eta))
+                cost = np.sum(np.where(in_range, (log_measured - log_model[:, None]) ** 2, 0.0), axis=0)
+            better = np.isfinite(cost) & (cost < best)
+            best[better] = cost[better]
+            start[better] = (log_a, log_s)
+    return start
+
+
+def _fit_channel(footprint, log_measured, in_range, start, eta) -> np.ndarray:
+    """Local optimum (log sigma_a, log sigma_s') of one channel's log misfit from ``start``."""
+    lower, upper = _log_bounds()
+    best = {"x": np.clip(start, lower, upper), "f": math.inf}
+
+    def objective(x, grad):
+        value = _log_misfit(footprint, log_measured, in_range, x, eta)
+        if value < best["f"]:
+            best["x"], best["f"] = np.array(x), value
+        return value
+
+    optimiser = nlopt.opt(nlopt.LN_BOBYQA, 2)
+    optimiser.set_lower_bounds(lower)
+    optimiser.set_upper_bounds(upper)
+    optimiser.set_min_objective(objective)
+    optimiser.set_initial_step(0.1)
+    optimiser.set_xtol_abs(1e-8)
+    optimiser.set_ftol_rel(1e-14)
+    optimiser.set_maxeval(4000)
+    try:
+        optimiser.optimize(best["x"])
+    except nlopt.RoundoffLimited:
+        pass  # the best point seen so far is as good as round-off allows
+    return best["x"]
+
+
+def _signal_limit_mm(measured: RadialProfile, second_moment: RadialProfile, counts, noise_floor) -> np.ndarray:
+    """Per channel [3], the outer radius (mm) of the annuli that stand above the noise.
+
+    The signal-to-noise ratio of an annulus is its mean over its standard
+    error (the scatter of its pixels over the square root of their number).
+    Near the spot that scatter is mostly the profile's slope across the
+    annulus, not noise, so the count starts at the annulus of highest ratio
+    (among those of at least ``_MIN_NOISE_PIXELS`` pixels) and the limit is
+    the last annulus before the first one outward from it below ``noise_floor``.
+    """
+    variance = np.maximum(second_moment.values - measured.values**2, 0.0)
+    standard_error = np.sqrt(variance / counts[:, None])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(standard_error > 0, measured.values / standard_error, np.inf)
+    ratio[counts < _MIN_NOISE_PIXELS] = np.nan
+    limit = np.empty(CHANNELS)
+    for c in range(CHANNELS):
+        best = int(np.nanargmax(np.where(np.isinf(ratio[:, c]), np.finfo(float).max, ratio[:, c])))
+        lost = np.flatnonzero(ratio[best:, c] < noise_floor)
+        limit[c] = measured.r[best + lost[0] - 1] if lost.size else measured.r[-1]
+    return limit
+
+
+def _warn_at_bounds(path, sigma_a, sigma_s_prime) -> None:
+    for values, field, bounds in ((sigma_a, "sigma_a", SIGMA_A_BOUNDS),
+                                  (sigma_s_prime, "sigma_s_prime", SIGMA_S_PRIME_BOUNDS)):
+        for c, value in enumerate(values):
+            if not bounds[0] * 1.001 < value < bounds[1] / 1.001:
+                LOG.warning("%s: channel %s: fitted %s = %.3g mm^-1 is at its bound %s: the measurement does not "
+                            "determine it", path, CHANNEL_NAMES[c], field, value, bounds)
+
+
+def _check_setting(key: str, value, minimum: float | None = None) -> None:
+    """A calibration setting must be a finite number, positive or at least ``minimum``."""
+    is_number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    if not is_number or not math.isfinite(value) or (value <= 0 if minimum is None else value < minimum):
+        expected = "a positive number" if minimum is None else f"a number >= {minimum:g}"
+        raise InputError(f"calibration settings: {key} = {value!r}: expected {expected}")
+
+
+def _annuli(measurement: SpotMeasurement):
+    """R = image / power (mm^-2 per unit power entering), the spot centre (px) and one-pixel annulus edges (mm)."""
+    reflectance = measurement.image / measurement.power
+    centre = measurement.spot_centre()
+    n_bins = int(math.floor(full_circle_radius_px(reflectance.shape, centre)))
+    return reflectance, centre, measurement.pitch_mm * np.arange(n_bins + 1)
+
+
+def measured_profile(measurement: SpotMeasurement) -> RadialProfile:
+    """The azimuthally averaged R(r) of a spot measurement, out to the largest full circle in the image."""
+    reflectance, centre, edges = _annuli(measurement)
+    return radial_average(reflectance, measurement.pitch_mm, centre, edges)
+
+
+def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: float | None = None,
+              noise_floor: float = 10.0) -> CalibrationResult:
+    """Fit sigma_a and sigma_s' per channel of the dipole to a spot measurement (module docstring).
+
+    r_min_mfp: the fit starts this many transport mean free paths from the
+    spot; r_max_mm: optional outer limit of the fit (mm); noise_floor: an
+    annulus is signal while its mean is above this many standard errors.
+    Raises :class:`InputError` naming the file when a channel's fit range has
+    fewer than ``MIN_FIT_SAMPLES`` annuli.
+    """
+    _check_setting("r_min_mfp", r_min_mfp, minimum=0.0)
+    if r_max_mm is not None:
+        _check_setting("r_max_mm", r_max_mm)
+    _check_setting("noise_floor", noise_floor)
+    pitch = measurement.pitch_mm
+    reflectance, centre, edges = _annuli(measurement)
+    measured = radial_average(reflectance, pitch, centre, edges)
+    second_moment = radial_average(reflectance**2, pitch, centre, edges)
+    footprint = _pixel_footprint(reflectance.shape, centre, pitch, edges)
+    if not np.allclose(footprint.r, measured.r):
+        raise RuntimeError("the footprint's annuli differ from radial_average's")
+
+    r_high = _signal_limit_mm(measured, second_moment, footprint.counts, noise_floor)
+    if r_max_mm is not None:
+        r_high = np.minimum(r_high, r_max_mm)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        log_measured = np.log(measured.values)
+    r_floor = MIN_FIT_RADIUS_PX * pitch
+    r_low = np.full(CHANNELS, r_floor)
+    x = None
+    for _ in range(_MAX_RANGE_ITERATIONS):
+        in_range = (measured.r[:, None] >= r_low) & (measured.r[:, None] <= r_high)
+        for c in range(CHANNELS):
+            if in_range[:, c].sum() < MIN_FIT_SAMPLES:
+                raise InputError(
+                    f"{measurement.path}: channel {CHANNEL_NAMES[c]}: only {int(in_range[:, c].sum())} radial "
+                    f"samples between {r_low[c]:.3g} mm and {r_high[c]:.3g} mm (from {r_min_mfp:g} mean free "
+                    f"paths to where the signal meets the noise): expected at least {MIN_FIT_SAMPLES}; use a "
+                    "finer pitch, a larger field of view or a longer exposure"
+                )
+        start = _grid_start(footprint, log_measured, in_range, measurement.eta) if x is None else x
+        x = np.array([_fit_channel(footprint, log_measured[:, c], in_range[:, c], start[c], measurement.eta)
+                      for c in range(CHANNELS)])
+        sigma_a, sigma_s_prime = np.exp(x[:, 0]), np.exp(x[:, 1])
+        new_low = np.maximum(r_min_mfp / (sigma_a + sigma_s_prime), r_floor)
+        new_range = (measured.r[:, None] >= new_low) & (measured.r[:, None] <= r_high)
+        r_low = new_low
+        if np.array_equal(new_range, in_range):
+            break
+
+    _warn_at_bounds(measurement.path, sigma_a, sigma_s_prime)
+    fitted = np.stack([_model(footprint, sigma_a[c], sigma_s_prime[c], measurement.eta) for c in range(CHANNELS)],
+                      axis=1)
+    residual = np.array([
+        math.sqrt(np.mean((log_measured[in_range[:, c], c] - np.log(fitted[in_range[:, c], c])) ** 2))
+        for c in range(CHANNELS)
+    ])
+    fit_range = np.array([[measured.r[in_range[:, c]].min(), measured.r[in_range[:, c]].max()]
+                          for c in range(CHANNELS)])
+    material = Material(name=measurement.name, sigma_a=sigma_a, sigma_s_prime=sigma_s_prime, eta=measurement.eta,
+                        source=f"measured {measurement.path}")
+    return CalibrationResult(material=material, measured=measured, fitted=RadialProfile(measured.r, fitted),
+                             fit_range_mm=fit_range, relative_residual=residual, source_path=measurement.path)
+
+
+_SETTINGS_KEYS = {"r_min_mfp": 1.0, "r_max_mm": None, "noise_floor": 10.0, "eta": 1.5}
+_MEASURED_KEYS = {"name", "measurement"}
+_GIVEN_KEYS = {"name", "sigma_a", "sigma_s_prime", "eta"}
+
+
+def materials_from_config(entries, calibration_settings) -> tuple[list[Material], list[CalibrationResult]]:
+    """The basis materials of a config, calibrated or as given, in the order of ``entries``.
+
+    entries: dicts ``{name, measurement: path}`` (calibrated from that spot
+    measurement, eta from the file) or ``{name, sigma_a: [3], sigma_s_prime: [3],
+    eta?}`` (taken as given, eta defaulting to the settings' eta); a key whose
+    value is None counts as absent (the config schema's default).
+    calibration_settings: ``r_min_mfp`` (1.0), ``r_max_mm`` (None),
+    ``noise_floor`` (10.0), ``eta`` (1.5). Returns the materials and the
+    calibration results of the measured ones.
+    """
+    settings = dict(_SETTINGS_KEYS)
+    for key, value in (calibration_settings or {}).items():
+        if key not in _SETTINGS_KEYS:
+            raise InputError(f"calibration settings: unknown key {key!r}: expected {', '.join(_SETTINGS_KEYS)}")
+        settings[key] = value
+    materials, results = [], []
+    for i, entry in enumerate(entries):
+        where = f"materials[{i}]"
+        if not isinstance(entry, dict) or not isinstance(entry.get("name"), str) or not entry["name"]:
+            raise InputError(f"{where} = {entry!r}: expected an object with a non-empty 'name'")
+        entry = {key: value for key, value in entry.items() if value is not None}  # null: not given
+        where = f"materials[{i}] ({entry['name']!r})"
+        keys = set(entry)
+        if "measurement" in keys:
+            unknown = sorted(keys - _MEASURED_KEYS)
+            if unknown:
+                raise InputError(f"{where}: unknown key(s) {unknown} beside 'measurement': expected name, measurement")
+            result = calibrate(read_spot_measurement(entry["measurement"]), settings["r_min_mfp"],
+                               settings["r_max_mm"], settings["noise_floor"])
+            result = replace(result, material=replace(result.material, name=entry["name"]))
+            if result.material.eta != settings["eta"]:
+                LOG.warning("%s: %s was measured with eta = %g, the other basis materials use %g", where,
+                            entry["measurement"], result.material.eta, settings["eta"])
+            results.append(result)
+            materials.append(result.material)
+            continue
+        unknown = sorted(keys - _GIVEN_KEYS)
+        missing = sorted({"sigma_a", "sigma_s_prime"} - keys)
+        if unknown or missing:
+            raise InputError(
+                f"{where}: " + (f"unknown key(s) {unknown}" if unknown else f"missing key(s) {missing}")
+                + ": expected name and measurement, or name, sigma_a, sigma_s_prime and optionally eta"
+            )
+        try:
+            materials.append(Material(entry["name"], entry["sigma_a"], entry["sigma_s_prime"],
+                                      entry.get("eta", settings["eta"]), "config"))
+        except ValueError as error:
+            raise InputError(f"{where}: {error}") from error
+    names = [material.name for material in materials]
+    duplicates = sorted({name for name in names if names.count(name) > 1})
+    if duplicates:
+        raise InputError(f"materials: duplicate name(s) {duplicates}: expected unique names")
+    return materials, results

@@ -1,0 +1,152 @@
+"""Images and plots for people to look at.
+
+Plots are drawn with matplotlib's Agg canvas directly (no pyplot, so no global
+backend or figure state) and written as PNG through :func:`sssfab.io.atomic_path`.
+One function per plot; the helpers below hold the shared styling.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.figure import Figure
+
+from .io import CHANNEL_NAMES, atomic_path
+
+CHANNEL_COLOURS = ("tab:red", "tab:green", "tab:blue")
+PANEL_SIZE_IN = (4.2, 3.2)
+DPI = 120
+
+
+def _figure(n_panels: int, columns: int = 3) -> tuple[Figure, list]:
+    """A figure with ``n_panels`` axes in a grid of at most ``columns`` columns."""
+    columns = max(1, min(columns, n_panels))
+    rows = math.ceil(n_panels / columns)
+    figure = Figure(figsize=(PANEL_SIZE_IN[0] * columns, PANEL_SIZE_IN[1] * rows), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(figure)
+    axes = figure.subplots(rows, columns, squeeze=False).ravel()
+    for unused in axes[n_panels:]:
+        unused.set_visible(False)
+    return figure, list(axes[:n_panels])
+
+
+def _message_figure(text: str) -> Figure:
+    """A small figure that says ``text`` (for plots with nothing to show)."""
+    figure = Figure(figsize=(4.0, 1.5), dpi=DPI)
+    FigureCanvasAgg(figure)
+    figure.text(0.5, 0.5, text, ha="center", va="center", wrap=True)
+    return figure
+
+
+def _save_png(figure: Figure, path) -> None:
+    with atomic_path(path) as temporary:
+        figure.savefig(temporary, format="png")
+
+
+def _style_profile_axes(axes, title: str) -> None:
+    axes.set_yscale("log")
+    axes.set_xlabel("r (mm)")
+    axes.set_ylabel("R(r) (mm$^{-2}$)")
+    axes.set_title(title, fontsize="medium")
+    axes.grid(True, which="major", alpha=0.3)
+
+
+def _lowest_value_in_fit_range(result) -> float:
+    """The smallest measured value inside any channel's fit range (the plot's floor, mm^-2)."""
+    r = result.measured.r
+    return min(
+        result.measured.values[(r >= low) & (r <= high), c].min()
+        for c, (low, high) in enumerate(result.fit_range_mm)
+    )
+
+
+def plot_calibration(results, path) -> None:
+    """Measured and fitted R(r) per channel of each calibrated material, one panel each.
+
+    ``results``: a list of :class:`sssfab.materials.CalibrationResult`. The
+    fitted curve is solid over its channel's fit range and dotted outside it;
+    the shading spans the fit ranges of all channels; the legend gives the
+    fitted coefficients. With no results the figure says there are no measured
+    materials.
+    """
+    if not results:
+        _save_png(_message_figure("No measured materials: all basis materials come from the config."), path)
+        return
+    figure, panels = _figure(len(results))
+    for axes, result in zip(panels, results):
+        material = result.material
+        measured, fitted = result.measured, result.fitted
+        axes.axvspan(result.fit_range_mm[:, 0].min(), result.fit_range_mm[:, 1].max(), color="0.5", alpha=0.12,
+                     linewidth=0)
+        for c, (name, colour) in enumerate(zip(CHANNEL_NAMES, CHANNEL_COLOURS)):
+            low, high = result.fit_range_mm[c]
+            inside = (fitted.r >= low) & (fitted.r <= high)
+            positive = measured.values[:, c] > 0
+            axes.plot(measured.r[positive], measured.values[positive, c], ".", color=colour, markersize=3, alpha=0.6)
+            axes.plot(fitted.r, fitted.values[:, c], ":", color=colour, linewidth=0.8)
+            axes.plot(fitted.r[inside], fitted.values[inside, c], "-", color=colour, linewidth=1.2,
+                      label=f"{name}: $\\sigma_s'$={material.sigma_s_prime[c]:.3g}, "
+                            f"$\\sigma_a$={material.sigma_a[c]:.3g} mm$^{{-1}}$")
+        _style_profile_axes(axes, f"{material.name} (from {result.source_path.name})")
+        axes.legend(fontsize="x-small", loc="upper right", title_fontsize="x-small",
+                    title="dots: measured; lines: dipole fit,\nsolid over the channel's fit range (shaded)")
+        axes.set_ylim(0.3 * _lowest_value_in_fit_range(result), 2.0 * measured.values.max())
+    _save_png(figure, path)
+
+
+def plot_profiles(target, predicted, path, title: str) -> None:
+    """Target and predicted R(r) per channel (log scale), with r R(r) on a linear scale beside it.
+
+    ``target``: a :class:`sssfab.targets.HomogeneousTarget`; ``predicted``: a
+    :class:`sssfab.bssrdf.RadialProfile` on the target's r grid.
+    """
+    figure, (log_axes, linear_axes) = _figure(2, columns=2)
+    profile = target.profile
+    shown = profile.r <= _profile_extent(profile)
+    for c, (name, colour) in enumerate(zip(CHANNEL_NAMES, CHANNEL_COLOURS)):
+        for axes, scale in ((log_axes, np.ones_like(profile.r)), (linear_axes, profile.r)):
+            axes.plot(profile.r[shown], (scale * profile.values[:, c])[shown], "-", color=colour, linewidth=1.4,
+                      label=f"{name} target")
+            axes.plot(predicted.r[shown], (scale * predicted.values[:, c])[shown], "--", color=colour,
+                      linewidth=1.0, label=f"{name} layered volume")
+    _style_profile_axes(log_axes, title)
+    linear_axes.set_xlabel("r (mm)")
+    linear_axes.set_ylabel("r R(r) (mm$^{-1}$)")
+    linear_axes.set_title("weighted by r (what Eq. 3 integrates)", fontsize="medium")
+    linear_axes.grid(True, alpha=0.3)
+    log_axes.legend(fontsize="x-small", ncols=2)
+    _save_png(figure, path)
+
+
+def _profile_extent(profile) -> float:
+    """Radius (mm) beyond which every channel is below 1e-6 of its peak: the interesting range."""
+    significant = np.any(profile.values > 1e-6 * profile.values.max(axis=0), axis=1)
+    return float(profile.r[significant].max())
+
+
+def plot_gamut_map(gamut_map, materials, path) -> None:
+    """Gamut over (sigma_s', sigma_a) per channel like the paper's Fig. 4.
+
+    Blue: grey homogeneous materials whose best layout has Eq. 5 error below
+    the threshold; grey hatching: materials scattering within 1 mm (90 percent
+    radius), not the method's main targets; red points: the basis materials.
+    """
+    figure, panels = _figure(3)
+    s, a = gamut_map.sigma_s_prime, gamut_map.sigma_a
+    for c, axes in enumerate(panels):
+        axes.pcolormesh(s, a, gamut_map.inside[c].T.astype(float), cmap="Blues", vmin=0.0, vmax=1.6, shading="nearest")
+        axes.contourf(s, a, (gamut_map.radius_mm < 1.0).T.astype(float), levels=[0.5, 1.5], colors="0.6", alpha=0.6)
+        axes.plot(gamut_map.basis_sigma_s_prime[:, c], gamut_map.basis_sigma_a[:, c], "o", color="tab:red")
+        for material in materials:
+            axes.annotate(material.name, (material.sigma_s_prime[c], material.sigma_a[c]), fontsize="x-small",
+                          xytext=(4, 4), textcoords="offset points")
+        axes.set_xscale("log")
+        axes.set_yscale("log")
+        axes.set_xlabel("$\\sigma_s'$ (mm$^{-1}$)")
+        axes.set_ylabel("$\\sigma_a$ (mm$^{-1}$)")
+        inside = int(gamut_map.inside[c].sum())
+        axes.set_title(f"{CHANNEL_NAMES[c]}: {inside} of {gamut_map.inside[c].size} inside "
+                       f"(Eq. 5 < {gamut_map.max_relative_error:g})", fontsize="medium")
+    _save_png(figure, path)

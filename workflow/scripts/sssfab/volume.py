@@ -1,0 +1,168 @@
+"""The machine's layout constraints and the layered volume that is fabricated.
+
+A :class:`LayeredVolume` holds, per surface column (y, x), the basis material
+of each layer and the continuous depths of the layer boundaries (mm, z
+downward from the top surface, layers top first). Absent layers (a column with
+fewer layers than the volume allows) have material -1 and zero thickness.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import io
+
+
+@dataclass(frozen=True)
+class Hardware:
+    """Layout constraints of a machine (paper Sec. 4 and 5): lengths in mm."""
+
+    name: str
+    kind: str
+    n_layers: int
+    min_layer_mm: float
+    voxel_mm: tuple[float, float, float]
+    volume_mm: tuple[float, float, float]
+
+    def __post_init__(self):
+        if self.kind not in ("mill", "printer"):
+            raise ValueError(f"hardware.kind must be 'mill' or 'printer', got {self.kind!r}")
+        if self.n_layers < 1:
+            raise ValueError(f"hardware.n_layers must be at least 1, got {self.n_layers}")
+        for field in ("voxel_mm", "volume_mm"):
+            values = getattr(self, field)
+            if len(values) != 3 or any(not (v > 0) for v in values):
+                raise ValueError(f"hardware.{field} must be three positive lengths (mm), got {values}")
+        if not self.min_layer_mm > 0:
+            raise ValueError(f"hardware.min_layer_mm must be positive, got {self.min_layer_mm}")
+        steps = self.volume_mm[2] / self.voxel_mm[2]
+        if abs(steps - round(steps)) > 1e-6:
+            raise ValueError(
+                f"hardware.volume_mm[2] = {self.volume_mm[2]} is not a whole number of z steps "
+                f"hardware.voxel_mm[2] = {self.voxel_mm[2]}"
+            )
+        if self.min_steps > self.total_steps:
+            raise ValueError(
+                f"hardware.min_layer_mm = {self.min_layer_mm} exceeds the volume thickness "
+                f"hardware.volume_mm[2] = {self.volume_mm[2]}"
+            )
+
+    @classmethod
+    def from_config(cls, section: dict) -> "Hardware":
+        return cls(
+            name=section["name"],
+            kind=section["kind"],
+            n_layers=int(section["n_layers"]),
+            min_layer_mm=float(section["min_layer_mm"]),
+            voxel_mm=tuple(float(v) for v in section["voxel_mm"]),
+            volume_mm=tuple(float(v) for v in section["volume_mm"]),
+        )
+
+    @property
+    def z_step_mm(self) -> float:
+        return self.voxel_mm[2]
+
+    @property
+    def total_steps(self) -> int:
+        """Volume thickness in z steps."""
+        return int(round(self.volume_mm[2] / self.voxel_mm[2]))
+
+    @property
+    def min_steps(self) -> int:
+        """Minimal layer thickness in z steps (rounded up to the machine's step)."""
+        return int(math.ceil(self.min_layer_mm / self.voxel_mm[2] - 1e-9))
+
+    @property
+    def columns(self) -> tuple[int, int]:
+        """Surface resolution (Ny, Nx)."""
+        return (int(round(self.volume_mm[1] / self.voxel_mm[1])), int(round(self.volume_mm[0] / self.voxel_mm[0])))
+
+
+Layout = tuple[tuple[int, int], ...]
+"""A column's layer layout: ((material index, thickness in z steps), ...) top first."""
+
+
+def check_layout(layout: Layout, hardware: Hardware, n_materials: int) -> None:
+    """Raise ValueError if a layout breaks the machine's constraints."""
+    if not 1 <= len(layout) <= hardware.n_layers:
+        raise ValueError(f"layout has {len(layout)} layers; the machine allows 1 to {hardware.n_layers}")
+    for (mat, steps), below in zip(layout, layout[1:] + ((None, None),)):
+        if not 0 <= mat < n_materials:
+            raise ValueError(f"layout material index {mat} out of range 0..{n_materials - 1}")
+        if steps < hardware.min_steps:
+            raise ValueError(f"layer of {steps * hardware.z_step_mm:.3f} mm is thinner than the minimum")
+        if mat == below[0]:
+            raise ValueError("adjacent layers of one material must be merged into one layer")
+    if sum(steps for _, steps in layout) != hardware.total_steps:
+        raise ValueError("layout thickness differs from the volume thickness")
+
+
+@dataclass(frozen=True)
+class LayeredVolume:
+    """Materials [Ny, Nx, N_l] (int, -1 where absent) and boundary depths [Ny, Nx, N_l + 1] in mm.
+
+    ``boundaries[..., 0]`` is 0 (the top surface) and ``boundaries[..., -1]`` the
+    volume thickness; layer l spans boundaries[..., l] to boundaries[..., l + 1].
+    """
+
+    material_names: tuple[str, ...]
+    materials: np.ndarray
+    boundaries: np.ndarray
+    voxel_mm: tuple[float, float, float]
+
+    def __post_init__(self):
+        ny, nx, n_l = self.materials.shape
+        if self.boundaries.shape != (ny, nx, n_l + 1):
+            raise ValueError(f"boundaries {self.boundaries.shape} must be [{ny}, {nx}, {n_l + 1}]")
+        if np.any(np.diff(self.boundaries, axis=-1) < -1e-12):
+            raise ValueError("layer boundaries must not decrease with depth")
+        if self.materials.max() >= len(self.material_names) or self.materials.min() < -1:
+            raise ValueError("material indices out of range")
+
+    @classmethod
+    def homogeneous(cls, layout: Layout, hardware: Hardware, material_names) -> "LayeredVolume":
+        """The same layout under every surface column."""
+        ny, nx = hardware.columns
+        n_l = hardware.n_layers
+        materials = np.full(n_l, -1, dtype=np.int16)
+        depths = np.full(n_l + 1, hardware.volume_mm[2])
+        depths[0] = 0.0
+        position = 0
+        for index, (mat, steps) in enumerate(layout):
+            materials[index] = mat
+            position += steps
+            depths[index + 1] = position * hardware.z_step_mm
+        return cls(
+            material_names=tuple(material_names),
+            materials=np.broadcast_to(materials, (ny, nx, n_l)).copy(),
+            boundaries=np.broadcast_to(depths, (ny, nx, n_l + 1)).copy(),
+            voxel_mm=tuple(hardware.voxel_mm),
+        )
+
+    @property
+    def thickness_mm(self) -> np.ndarray:
+        """Layer thicknesses [Ny, Nx, N_l] in mm."""
+        return np.diff(self.boundaries, axis=-1)
+
+    def save(self, path) -> None:
+        """Write the volume as NPZ (arrays plus a JSON header)."""
+        header = json.dumps({"material_names": list(self.material_names), "voxel_mm": list(self.voxel_mm)})
+        with io.atomic_path(path) as tmp:
+            np.savez_compressed(tmp, header=np.array(header), materials=self.materials, boundaries=self.boundaries)
+
+    @classmethod
+    def load(cls, path) -> "LayeredVolume":
+        try:
+            with np.load(path) as data:
+                header = json.loads(str(data["header"]))
+                materials, boundaries = data["materials"], data["boundaries"]
+        except (OSError, KeyError, ValueError) as error:
+            raise io.InputError(f"{path}: not a layered-volume file ({error})") from error
+        try:
+            return cls(tuple(header["material_names"]), materials, boundaries, tuple(header["voxel_mm"]))
+        except ValueError as error:
+            raise io.InputError(f"{path}: {error}") from error
