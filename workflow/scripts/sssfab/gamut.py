@@ -49,6 +49,8 @@ from .volume import Hardware, LayeredVolume, Layout, check_layout
 
 log = logging.getLogger(__name__)
 
+REFINE_CHUNK = 512  # targets refined together: bounds the candidate spectra held at once (~100 MB)
+
 
 @dataclass(frozen=True)
 class SpectralSpace:
@@ -197,21 +199,28 @@ class Gamut:
         self.counts: dict[str, int] = {}
 
     # ----------------------------------------------------------------- exact spectra
-    def layout_spectra(self, layouts: np.ndarray) -> np.ndarray:
-        """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads."""
+    def layout_spectra(self, layouts: np.ndarray, below: np.ndarray | None = None, depth: int | None = None):
+        """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads.
+
+        With ``below`` and ``depth``: the spectra of layers 0 .. depth-1 over a
+        base of reflectance ``below`` [n, n_k, 3] (layers from ``depth`` down ignored).
+        """
         layouts = np.asarray(layouts)
-        below = np.zeros(layouts.shape[:1] + self.space.k.shape + (3,))
-        for layer in range(layouts.shape[1] - 1, -1, -1):
+        depth = layouts.shape[1] if depth is None else depth
+        for layer in range(depth - 1, -1, -1):
             mat, steps = layouts[:, layer, 0], layouts[:, layer, 1]
             present = mat >= 0
+            if not present.any():
+                continue
             m, s = np.where(present, mat, 0), np.where(present, steps, 1)
             if layer == 0:
                 air = self.slabs.air
                 top = optics.SlabSpectra(air.r_down[m, s], air.t_down[m, s], air.r_up[m, s], air.t_up[m, s])
-                new = optics.add_layer(top, below, "directional")
+                new = top.r_down if below is None else optics.add_layer(top, below, "directional")
             else:
-                new = _buried_over(self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s], below)
-            below = np.where(present[:, None, None], new, below)
+                r, t = self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s]
+                new = r if below is None else _buried_over(r, t, below)
+            below = new if below is None or present.all() else np.where(present[:, None, None], new, below)
         return below
 
     def embed_layouts(self, layouts: np.ndarray) -> np.ndarray:
@@ -412,44 +421,67 @@ class Gamut:
         repeated = np.repeat(targets, n_starts, axis=0)
         errors = relative_errors(repeated, exact[starts.ravel()])
         if refine:
-            layouts, errors = self.refine(repeated, layouts, errors, dims)
+            for chunk in np.array_split(np.arange(len(repeated)), max(1, len(repeated) // REFINE_CHUNK)):
+                layouts[chunk], errors[chunk] = self.refine(repeated[chunk], layouts[chunk], errors[chunk], dims)
         errors = errors.reshape(len(targets), n_starts)
         pick = np.argmin(errors, axis=1)
         layouts = layouts.reshape(len(targets), n_starts, self.hardware.n_layers, 2)
         return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
 
-    def refine(self, targets, layouts, errors, dims=slice(None), max_rounds: int = 50):
-        """Move single layer boundaries by +-2^j steps while the exact Eq. 5 error drops (batched)."""
+    def _bases(self, layouts: np.ndarray) -> list:
+        """bases[l]: spectra [n, n_k, 3] of layers l .. N_l-1 of ``layouts`` (None where nothing is below)."""
+        bases = [None] * (layouts.shape[1] + 1)
+        for layer in range(layouts.shape[1] - 1, 0, -1):
+            bases[layer] = self._buried_stack(layouts[:, layer], bases[layer + 1])
+        return bases
+
+    def _buried_stack(self, layer: np.ndarray, below):
+        """Reflectance of one inner layer [n, 2] (material, steps) over ``below`` (None: black backing)."""
+        present = layer[:, 0] >= 0
+        m, s = np.where(present, layer[:, 0], 0), np.where(present, layer[:, 1], 1)
+        r, t = self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s]
+        if below is None:
+            return np.where(present[:, None, None], r, 0.0)
+        return np.where(present[:, None, None], _buried_over(r, t, below), below)
+
+    def refine(self, targets, layouts, errors, dims=slice(None)):
+        """Pattern search on layer boundaries with exact Eq. 5 errors, batched over targets.
+
+        Each round tries moving every inner boundary up and down by the
+        target's current step (z steps), keeps the best improvement, and halves
+        the step when nothing improves; it ends when the step falls below one z
+        step. Every candidate keeps the constraints (minimal thickness, total).
+        """
         hw = self.hardware
         layouts, errors = layouts.copy(), errors.copy()
-        active = np.ones(len(targets), dtype=bool)
-        shifts = [s for j in range(int(np.log2(max(hw.total_steps, 1))) + 1) for s in (2**j, -(2**j))]
-        for _ in range(max_rounds):
-            idx = np.flatnonzero(active)
+        step = np.full(len(targets), 2 ** int(np.log2(max(hw.total_steps // 8, 1))))
+        moves = [(boundary, sign) for boundary in range(hw.n_layers - 1) for sign in (1, -1)]
+        while True:
+            idx = np.flatnonzero(step >= 1)
             if idx.size == 0:
                 break
-            candidates = []
-            for boundary in range(hw.n_layers - 1):
-                for shift in shifts:
-                    moved = layouts[idx].copy()
-                    moved[:, boundary, 1] += shift
-                    moved[:, boundary + 1, 1] -= shift
-                    candidates.append(moved)
-            cand = np.stack(candidates, axis=1)  # [n_active, n_cand, N_l, 2]
-            present = cand[..., 0] >= 0
-            steps = cand[..., 1]
-            valid = np.all(np.where(present, (steps >= hw.min_steps) & (steps <= hw.total_steps), steps == 0), axis=-1)
-            flat_safe = cand.reshape(-1, hw.n_layers, 2).copy()
-            flat_safe[..., 1] = np.clip(flat_safe[..., 1], 1, hw.total_steps)
-            spectra = self.embed_layouts(flat_safe)[:, dims].reshape(cand.shape[:2] + (-1,))
-            err = relative_errors(targets[idx][:, None, :], spectra)
-            err = np.where(valid, err, np.inf)
+            cand = np.repeat(layouts[idx][:, None], len(moves), axis=1)  # [n_active, n_moves, N_l, 2]
+            for j, (boundary, sign) in enumerate(moves):
+                cand[:, j, boundary, 1] += sign * step[idx]
+                cand[:, j, boundary + 1, 1] -= sign * step[idx]
+            present, steps = cand[..., 0] >= 0, cand[..., 1]
+            valid = np.all(np.where(present, steps >= hw.min_steps, steps == 0), axis=-1)
+            safe = cand.reshape(-1, hw.n_layers, 2).copy()
+            safe[..., 1] = np.clip(safe[..., 1], 1, hw.total_steps)
+            spectra = np.empty(cand.shape[:2] + (targets.shape[1],))
+            bases = self._bases(layouts[idx])
+            for j, (boundary, _) in enumerate(moves):
+                depth = boundary + 2
+                layers = safe.reshape(cand.shape)[:, j]
+                spectra[:, j] = self.space.embed(self.layout_spectra(layers, bases[depth], depth))[:, dims]
+            err = np.where(valid, relative_errors(targets[idx][:, None, :], spectra), np.inf)
             pick = np.argmin(err, axis=1)
-            improved = err[np.arange(len(idx)), pick] < errors[idx] * (1.0 - 1e-12)
-            chosen = idx[improved]
-            layouts[chosen] = cand[np.flatnonzero(improved), pick[improved]]
-            errors[chosen] = err[np.flatnonzero(improved), pick[improved]]
-            active[idx[~improved]] = False
+            best = err[np.arange(idx.size), pick]
+            improved = best < errors[idx] * (1.0 - 1e-12)
+            rows = np.flatnonzero(improved)
+            layouts[idx[rows]] = cand[rows, pick[rows]]
+            errors[idx[rows]] = best[rows]
+            step[idx[~improved]] //= 2
             self.counts["refine_spectra"] = self.counts.get("refine_spectra", 0) + int(valid.sum())
         return layouts, errors
 
