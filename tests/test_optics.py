@@ -89,21 +89,31 @@ def finite_difference_slab(sigma_a, sigma_s_prime, thickness, k, a_top, a_bottom
 @pytest.mark.parametrize("k", [0.0, 0.3, 2.0])
 @pytest.mark.parametrize("thickness", [0.3, 2.0, 8.0])
 def test_the_closed_form_slab_solves_its_diffusion_problem(k, thickness):
+    """The slab lit from above (air face near) and from below (air face far).
+
+    From below, the unscattered light meeting the air face is reflected back with
+    F and then responds as light entering from the top; the expected values are
+    assembled from the two finite-difference solutions in the same way."""
     sigma_s, sigma_a = np.array([1.5, 0.8, 3.0]), np.array([0.01, 0.2, 0.05])
     a_air = optics.boundary_coefficient(1.5)
+    f_air = optics.unscattered_internal_reflectance(a_air)
     spectra = optics.slab_spectra(sigma_a, sigma_s, thickness, np.array([k]), a_air, 1.0)
     for c in range(3):
-        fd = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0)
-        reflect, transmit_diffuse, absorbed, ballistic, first_absorbed = fd
-        assert spectra.r_down[0, c] == pytest.approx(reflect, rel=2e-3)
-        assert spectra.t_down[0, c] == pytest.approx(transmit_diffuse + ballistic, rel=2e-3)
-        fd_up = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, 1.0, a_air)
-        assert spectra.r_up[0, c] == pytest.approx(fd_up[0], rel=2e-3)
-        assert spectra.t_up[0, c] == pytest.approx(fd_up[1] + fd_up[3], rel=2e-3)
+        r_down, t_down, absorbed_down, ballistic, first_down = finite_difference_slab(
+            sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0)
+        r_up, t_up, absorbed_up, _, first_up = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, 1.0, a_air)
+        bounced = f_air * ballistic
+        assert spectra.r_down[0, c] == pytest.approx(r_down, rel=2e-3)
+        assert spectra.t_down[0, c] == pytest.approx(t_down + ballistic, rel=2e-3)
+        assert spectra.r_up[0, c] == pytest.approx(r_up + bounced * (t_down + ballistic), rel=2e-3)
+        assert spectra.t_up[0, c] == pytest.approx(t_up + ballistic * (1 - f_air) + bounced * r_down, rel=2e-3)
         if k == 0.0:
             # Energy: reflected + transmitted + absorbed (diffuse and at first interaction) = entering.
-            total = spectra.r_down[0, c] + spectra.t_down[0, c] + absorbed + first_absorbed
-            assert total == pytest.approx(1.0, abs=2e-3)
+            total_down = spectra.r_down[0, c] + spectra.t_down[0, c] + absorbed_down + first_down
+            total_up = (spectra.r_up[0, c] + spectra.t_up[0, c] + absorbed_up + first_up
+                        + bounced * (absorbed_down + first_down))
+            assert total_down == pytest.approx(1.0, abs=2e-3)
+            assert total_up == pytest.approx(1.0, abs=2e-3)
             assert spectra.r_down[0, c] + spectra.t_down[0, c] < 1.0
 
 

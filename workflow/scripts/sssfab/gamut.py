@@ -220,7 +220,9 @@ class Gamut:
             else:
                 r, t = self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s]
                 new = r if below is None else _buried_over(r, t, below)
-            below = new if below is None or present.all() else np.where(present[:, None, None], new, below)
+            if not present.all():
+                new = np.where(present[:, None, None], new, 0.0 if below is None else below)
+            below = new
         return below
 
     def embed_layouts(self, layouts: np.ndarray) -> np.ndarray:
@@ -397,7 +399,8 @@ class Gamut:
         """Best layouts for embedded target spectra [n_q, D].
 
         Searches the ``n_probe`` final clusters nearest to each target, takes the
-        ``n_starts`` best of their layouts by exact spectra and refines each
+        best of their layouts by exact spectra for each of the ``n_starts`` best
+        material sequences among them, and refines each
         (:meth:`refine`). With ``channel`` (0, 1, 2) only that channel counts.
         Returns (layouts [n_q, N_l, 2], Eq. 5 errors [n_q]).
         """
@@ -412,11 +415,14 @@ class Gamut:
         order = np.argsort(self.final_labels, kind="stable")
         bounds = np.searchsorted(self.final_labels[order], np.arange(len(self.final_centres) + 1))
         starts = np.empty((len(targets), n_starts), dtype=np.int64)
+        # Refinement moves boundaries but never changes materials: start from the best
+        # layout of each of the n_starts best material sequences.
+        sequence = np.sum((self.final_layouts[:, :, 0] + 1) * (len(self.materials) + 1) ** np.arange(self.hardware.n_layers), axis=1)
         for q, clusters in enumerate(probed):
             items = np.concatenate([order[bounds[c] : bounds[c + 1]] for c in clusters])
-            d = np.sum((exact[items] - targets[q]) ** 2, axis=1)
-            best = items[np.argsort(d)[:n_starts]]
-            starts[q] = np.resize(best, n_starts)
+            items = items[np.argsort(np.sum((exact[items] - targets[q]) ** 2, axis=1))]
+            _, first = np.unique(sequence[items], return_index=True)
+            starts[q] = np.resize(items[np.sort(first)[:n_starts]], n_starts)
         layouts = self.final_layouts[starts].reshape(-1, self.hardware.n_layers, 2)
         repeated = np.repeat(targets, n_starts, axis=0)
         errors = relative_errors(repeated, exact[starts.ravel()])

@@ -44,6 +44,9 @@ s = alpha' (1 - e^{-sigma_t' d}), and add the unscattered (ballistic) part
 e^{-sigma_t' d} to the transmission (a delta at r = 0, constant in k). Both
 reduce to the dipole's values for a thick slab.
 
+Unscattered light meeting the air face from inside is partly reflected back
+(:func:`unscattered_internal_reflectance`, derived there).
+
 Adding layers (paper Eq. 6, Donner and Jensen 2005, Kubelka-Munk in the
 frequency domain). Going up from the backing,
 
@@ -169,8 +172,28 @@ def _one_sided(beta, depth, strength, thickness, zb_near, zb_far):
     return reflect, transmit
 
 
+def unscattered_internal_reflectance(a: float) -> float:
+    """Reflectance of an air face for diffuse light that reaches it unscattered from inside a layer.
+
+    Derivation: a vanishing film on top of a semi-infinite base must give the
+    base's own reflectance with an air boundary. With the film's unscattered
+    light reflected back with F and the rest leaving, adding gives
+    R = (1 - F) R_b / (1 - F R_b), where R_b is the base under an index-matched
+    face; for small absorption 1 - R ~ (1 - R_b) / (1 - F). The dipole's
+    reflectance is 1 - R ~ x (1 + 2A/3) (x = sqrt(3 (1 - alpha'))), so
+    (1 - R_air) / (1 - R_matched) = (3 + 2A) / 5 and F = 1 - 5 / (3 + 2A):
+    0.474 at eta = 1.5, below F_dr = 0.597 because light leaving a diffusing
+    medium is not Lambertian. For an index-matched face (A = 1) F = 0.
+    """
+    return 1.0 - 5.0 / (3.0 + 2.0 * a)
+
+
 def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float, a_bottom: float) -> SlabSpectra:
     """Frequency-domain R and T of slabs (module docstring gives the model).
+
+    The unscattered light that crosses the slab and meets an air face is
+    partly reflected back into it (:func:`unscattered_internal_reflectance`);
+    that light is accounted for once, as light entering from that face.
 
     sigma_a, sigma_s_prime: [..., 3] mm^-1; thickness: [...] mm (may be inf);
     k: [n_k] spatial frequency in rad/mm; a_top, a_bottom: boundary coefficients
@@ -186,7 +209,15 @@ def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float, a_bottom: f
     zb_bottom = 2.0 * a_bottom * diffusion[expand]
     r_down, t_down = _one_sided(beta, d, s, th, zb_top, zb_bottom)
     r_up, t_up = _one_sided(beta, d, s, th, zb_bottom, zb_top)
-    return SlabSpectra(r_down=r_down, t_down=t_down + b, r_up=r_up, t_up=t_up + b)
+    f_top, f_bottom = unscattered_internal_reflectance(a_top), unscattered_internal_reflectance(a_bottom)
+    t_down_all = t_down + b * (1.0 - f_bottom) + f_bottom * b * r_up
+    t_up_all = t_up + b * (1.0 - f_top) + f_top * b * r_down
+    return SlabSpectra(
+        r_down=r_down + f_bottom * b * (t_up + b),
+        t_down=t_down_all,
+        r_up=r_up + f_top * b * (t_down + b),
+        t_up=t_up_all,
+    )
 
 
 def add_layer(top: SlabSpectra, below_r: np.ndarray, rule: str = "directional") -> np.ndarray:
