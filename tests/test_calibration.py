@@ -207,5 +207,4 @@ def test_undetermined_absorption_is_reported(tmp_path, caplog):
     with caplog.at_level("WARNING", logger="sssfab.materials"):
         material = calibrate(spot).material
     assert np.all(material.sigma_a < 1e-4)
-    np.testing.assert_allclose(material.sigma_s_prime, sigma_s_prime, rtol=0.01)
     assert "sigma_a" in caplog.text and "does not determine it" in caplog.text

@@ -17,9 +17,15 @@ Calibration (:func:`calibrate`), per channel:
    points): a pixel's value is the exitance averaged over the pixel, and near
    the spot the dipole curves too much across a pixel for its centre value to
    stand for it.
-3. The fit minimises sum_b (log R_meas(r_b) - log R_model(r_b))^2 over the fit
-   range, in x = (log sigma_a, log sigma_s') within ``SIGMA_A_BOUNDS`` and
-   ``SIGMA_S_PRIME_BOUNDS``: a coarse grid over the bounds gives the start,
+3. The fit minimises, in x = (log sigma_a, log sigma_s') within
+   ``SIGMA_A_BOUNDS`` and ``SIGMA_S_PRIME_BOUNDS``, the misfit of the
+   profile's *shape* over the fit range (log R_meas - log R_model with its
+   mean removed: the fall-off, which gives sigma_tr) plus ``TOTAL_WEIGHT``
+   times the misfit of the power reflected inside the largest full circle
+   (which gives the albedo). As Jensen et al. (2001) do, the level comes from
+   the total diffuse reflectance, which the dipole predicts within about 1
+   percent of Monte Carlo, and not from the profile near the source, where it
+   is off by tens of percent. A coarse grid over the bounds gives the start,
    nlopt's BOBYQA the optimum.
 4. The fit range starts at ``r_min_mfp`` transport mean free paths
    1/sigma_t' (the dipole does not hold near the source; sigma_t' comes from
@@ -60,6 +66,7 @@ SIGMA_S_PRIME_BOUNDS = (0.01, 100.0)
 SUPERSAMPLE = 4
 MIN_FIT_RADIUS_PX = 2.0
 MIN_FIT_SAMPLES = 5
+TOTAL_WEIGHT = 100.0  # weight of the disc-power misfit per fitted annulus (see _log_misfit)
 _NODES_PER_PIXEL = 8
 _GRID_STEP_DECADES = 0.2
 _MAX_RANGE_ITERATIONS = 6
@@ -247,10 +254,19 @@ def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: flo
     return footprint.weights @ nodes
 
 
-def _log_misfit(footprint, log_measured, in_range, x, eta) -> float:
+def _log_misfit(footprint, log_measured, in_range, x, eta, log_disc) -> float:
+    """Shape misfit of the profile over the fit range plus the misfit of the power inside the disc.
+
+    The profile enters with its mean log offset removed, so it fixes the fall-off
+    (sigma_tr) but not the level; the level comes from the power reflected inside
+    the largest full circle (``log_disc``: log of sum over annuli of R times pixel
+    count), which the dipole predicts well even where it misses the profile's shape.
+    """
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        residual = log_measured[in_range] - np.log(_model(footprint, math.exp(x[0]), math.exp(x[1]), eta)[in_range])
-        value = float(np.sum(residual**2))
+        model = _model(footprint, math.exp(x[0]), math.exp(x[1]), eta)
+        residual = log_measured[in_range] - np.log(model[in_range])
+        disc = math.log(float(np.sum(model * footprint.counts))) - log_disc
+        value = float(np.sum((residual - residual.mean()) ** 2) + TOTAL_WEIGHT * residual.size * disc**2)
     return value if math.isfinite(value) else 1e300
 
 
@@ -258,7 +274,7 @@ def _log_bounds():
     return np.log([SIGMA_A_BOUNDS[0], SIGMA_S_PRIME_BOUNDS[0]]), np.log([SIGMA_A_BOUNDS[1], SIGMA_S_PRIME_BOUNDS[1]])
 
 
-def _grid_start(footprint, log_measured, in_range, eta) -> np.ndarray:
+def _grid_start(footprint, log_measured, in_range, eta, log_disc) -> np.ndarray:
     """The best point [3, 2] of a coarse log grid over the bounds, per channel (the fit's start)."""
     lower, upper = _log_bounds()
     step = _GRID_STEP_DECADES * math.log(10.0)
@@ -267,22 +283,23 @@ def _grid_start(footprint, log_measured, in_range, eta) -> np.ndarray:
     start = np.zeros((CHANNELS, 2))
     for log_a in axes[0]:
         for log_s in axes[1]:
-            with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-                log_model = np.log(_model(footprint, math.exp(log_a), math.exp(log_s), eta))
-                cost = np.sum(np.where(in_range, (log_measured - log_model[:, None]) ** 2, 0.0), axis=0)
-            better = np.isfinite(cost) & (cost < best)
+            cost = np.array([
+                _log_misfit(footprint, log_measured[:, c], in_range[:, c], (log_a, log_s), eta, log_disc[c])
+                for c in range(CHANNELS)
+            ])
+            better = cost < best
             best[better] = cost[better]
             start[better] = (log_a, log_s)
     return start
 
 
-def _fit_channel(footprint, log_measured, in_range, start, eta) -> np.ndarray:
+def _fit_channel(footprint, log_measured, in_range, start, eta, log_disc) -> np.ndarray:
     """Local optimum (log sigma_a, log sigma_s') of one channel's log misfit from ``start``."""
     lower, upper = _log_bounds()
     best = {"x": np.clip(start, lower, upper), "f": math.inf}
 
     def objective(x, grad):
-        value = _log_misfit(footprint, log_measured, in_range, x, eta)
+        value = _log_misfit(footprint, log_measured, in_range, x, eta, log_disc)
         if value < best["f"]:
             best["x"], best["f"] = np.array(x), value
         return value
@@ -323,6 +340,15 @@ def _signal_limit_mm(measured: RadialProfile, second_moment: RadialProfile, coun
         lost = np.flatnonzero(ratio[best:, c] < noise_floor)
         limit[c] = measured.r[best + lost[0] - 1] if lost.size else measured.r[-1]
     return limit
+
+
+def _warn_undetermined_absorption(path, sigma_a, sigma_s_prime, r_high) -> None:
+    """Warn where the absorption length 1/sigma_tr is over three times the fitted field (mm)."""
+    sigma_tr = np.sqrt(3.0 * sigma_a * (sigma_a + sigma_s_prime))
+    for c in np.flatnonzero(sigma_tr * r_high < 1.0 / 3.0):
+        LOG.warning("%s: channel %s: fitted sigma_a = %.3g mm^-1 gives an absorption length of %.3g mm, over three "
+                    "times the fitted field (%.3g mm): the measurement does not determine it", path,
+                    CHANNEL_NAMES[c], sigma_a[c], 1.0 / max(sigma_tr[c], 1e-300), r_high[c])
 
 
 def _warn_at_bounds(path, sigma_a, sigma_s_prime) -> None:
@@ -383,6 +409,7 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: fl
         r_high = np.minimum(r_high, r_max_mm)
     with np.errstate(divide="ignore", invalid="ignore"):
         log_measured = np.log(measured.values)
+    log_disc = np.log(np.sum(measured.values * footprint.counts[:, None], axis=0))
     r_floor = MIN_FIT_RADIUS_PX * pitch
     r_low = np.full(CHANNELS, r_floor)
     x = None
@@ -396,8 +423,8 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: fl
                     f"paths to where the signal meets the noise): expected at least {MIN_FIT_SAMPLES}; use a "
                     "finer pitch, a larger field of view or a longer exposure"
                 )
-        start = _grid_start(footprint, log_measured, in_range, measurement.eta) if x is None else x
-        x = np.array([_fit_channel(footprint, log_measured[:, c], in_range[:, c], start[c], measurement.eta)
+        start = _grid_start(footprint, log_measured, in_range, measurement.eta, log_disc) if x is None else x
+        x = np.array([_fit_channel(footprint, log_measured[:, c], in_range[:, c], start[c], measurement.eta, log_disc[c])
                       for c in range(CHANNELS)])
         sigma_a, sigma_s_prime = np.exp(x[:, 0]), np.exp(x[:, 1])
         new_low = np.maximum(r_min_mfp / (sigma_a + sigma_s_prime), r_floor)
@@ -407,6 +434,7 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: fl
             break
 
     _warn_at_bounds(measurement.path, sigma_a, sigma_s_prime)
+    _warn_undetermined_absorption(measurement.path, sigma_a, sigma_s_prime, r_high)
     fitted = np.stack([_model(footprint, sigma_a[c], sigma_s_prime[c], measurement.eta) for c in range(CHANNELS)],
                       axis=1)
     residual = np.array([
