@@ -36,7 +36,7 @@ gamut:
   map:
     sigma_s_prime: [0.1, 10.0]
     sigma_a: [0.001, 1.0]
-    n: 16
+    n: 24
     log_spacing: true
     max_relative_error: 1.0e-4
 

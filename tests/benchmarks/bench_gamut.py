@@ -22,7 +22,7 @@ from sssfab.volume import Hardware
 MILL = [
     Material("white", [0.010, 0.012, 0.015], [3.0, 3.1, 3.2]),
     Material("translucent", [0.004, 0.006, 0.008], [0.9, 1.0, 1.1]),
-    Material("red", [0.015, 0.20, 0.30], [1.8, 1.2, 1.0]),
+    Material("red", [0.015, 0.05, 0.07], [1.8, 1.5, 1.4]),
 ]
 PRINTER = [
     Material("resin", [0.010, 0.014, 0.020], [1.2, 1.3, 1.4]),

@@ -204,7 +204,7 @@ properties:
             description: Number of samples per axis.
             type: integer
             minimum: 2
-            default: 16
+            default: 24
           log_spacing:
             description: Space the samples logarithmically (else linearly).
             type: boolean

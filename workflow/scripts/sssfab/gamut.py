@@ -548,7 +548,7 @@ class HomogeneousResult:
         names = self.volume.material_names
         return {
             "target": self.target.name,
-            "layout": [{"material": names[m], "thickness_mm": steps * self.volume.voxel_mm[2]} for m, steps in self.layout],
+            "layout": [{"material": names[m], "thickness_mm": round(steps * self.volume.voxel_mm[2], 9)} for m, steps in self.layout],
             "relative_error": self.relative_error,
             "spectral_relative_error": self.spectral_relative_error,
         }

@@ -129,15 +129,21 @@ def _profile_extent(profile) -> float:
 def plot_gamut_map(gamut_map, materials, path) -> None:
     """Gamut over (sigma_s', sigma_a) per channel like the paper's Fig. 4.
 
-    Blue: grey homogeneous materials whose best layout has Eq. 5 error below
-    the threshold; grey hatching: materials scattering within 1 mm (90 percent
-    radius), not the method's main targets; red points: the basis materials.
+    Colour: log10 of the Eq. 5 error of the best layout for each grey
+    homogeneous material; white outline: the gamut (error below the
+    threshold); grey: materials scattering within 1 mm (90 percent radius),
+    not the method's main targets; red points: the basis materials.
     """
     figure, panels = _figure(3)
     s, a = gamut_map.sigma_s_prime, gamut_map.sigma_a
+    log_error = np.log10(np.maximum(gamut_map.errors, 1e-12))
+    threshold = np.log10(gamut_map.max_relative_error)
     for c, axes in enumerate(panels):
-        axes.pcolormesh(s, a, gamut_map.inside[c].T.astype(float), cmap="Blues", vmin=0.0, vmax=1.6, shading="nearest")
-        axes.contourf(s, a, (gamut_map.radius_mm < 1.0).T.astype(float), levels=[0.5, 1.5], colors="0.6", alpha=0.6)
+        mesh = axes.pcolormesh(s, a, log_error[c].T, cmap="Blues_r", vmin=threshold - 1, vmax=threshold + 4,
+                               shading="nearest")
+        if gamut_map.inside[c].any():
+            axes.contour(s, a, gamut_map.inside[c].T.astype(float), levels=[0.5], colors="white", linewidths=1.5)
+        axes.contourf(s, a, (gamut_map.radius_mm < 1.0).T.astype(float), levels=[0.5, 1.5], colors="0.6", alpha=0.8)
         axes.plot(gamut_map.basis_sigma_s_prime[:, c], gamut_map.basis_sigma_a[:, c], "o", color="tab:red")
         for material in materials:
             axes.annotate(material.name, (material.sigma_s_prime[c], material.sigma_a[c]), fontsize="x-small",
@@ -149,4 +155,5 @@ def plot_gamut_map(gamut_map, materials, path) -> None:
         inside = int(gamut_map.inside[c].sum())
         axes.set_title(f"{CHANNEL_NAMES[c]}: {inside} of {gamut_map.inside[c].size} inside "
                        f"(Eq. 5 < {gamut_map.max_relative_error:g})", fontsize="medium")
+        figure.colorbar(mesh, ax=axes, label="log$_{10}$ Eq. 5 error of the best layout")
     _save_png(figure, path)
