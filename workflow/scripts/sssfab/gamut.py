@@ -179,6 +179,9 @@ class _Level:
     group_cluster: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     lo: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # level 1 only
     hi: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # level 1 only
+    # While the final set is realised: thickness sets [G, N+1] of the groups, and each cluster's groups.
+    group_sets: np.ndarray | None = None
+    cluster_groups: list | None = None
 
 
 class Gamut:
@@ -323,14 +326,13 @@ class Gamut:
         np.logical_or.at(cluster_sets, group_cluster[clustered], group_sets[clustered])
         cluster_top = np.zeros(offset, dtype=np.int64)
         cluster_top[group_cluster[clustered]] = top_material[clustered]
-        level = _Level(
-            top_material=cluster_top, sets=cluster_sets, buried=cluster_buried,
-            group_top=top, group_base=base_index, group_cluster=group_cluster,
-        )
-        level.group_sets = group_sets
         order = np.argsort(group_cluster, kind="stable")
         bounds = np.searchsorted(group_cluster[order], np.arange(offset + 1))
-        level.cluster_groups = [order[bounds[c] : bounds[c + 1]] for c in range(offset)]
+        level = _Level(
+            top_material=cluster_top, sets=cluster_sets, buried=cluster_buried,
+            group_top=top, group_base=base_index, group_cluster=group_cluster, group_sets=group_sets,
+            cluster_groups=[order[bounds[c] : bounds[c + 1]] for c in range(offset)],
+        )
         return level, group_sets[:, n]
 
     # ----------------------------------------------------------------- witnesses and final set
@@ -392,7 +394,7 @@ class Gamut:
         self.final_centres = centres / np.bincount(self.final_labels)[:, None]
         log.info("final set: %d layouts in %d clusters", len(array), n_clusters)
         for level in self.levels[1:]:
-            del level.group_sets, level.cluster_groups  # only needed while realising witnesses
+            level.group_sets = level.cluster_groups = None  # only needed while realising witnesses
 
     # ----------------------------------------------------------------- queries
     def query(self, targets: np.ndarray, n_probe: int = 4, n_starts: int = 3, refine: bool = True, channel=None):

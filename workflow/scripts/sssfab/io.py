@@ -411,7 +411,7 @@ def write_materials(path, materials: "list[Material]") -> None:
 def read_materials(path) -> "list[Material]":
     """Read and validate a materials file written by :func:`write_materials`."""
     # materials imports this module's readers; importing it here keeps that direction at import time.
-    from .materials import Material
+    from .materials import Material, check_unique_names
 
     path = Path(path)
     data = read_json(path)
@@ -423,8 +423,5 @@ def read_materials(path) -> "list[Material]":
             materials.append(Material.from_dict(entry))
         except ValueError as error:
             raise InputError(f"{path}: materials[{i}]: {error}") from error
-    names = [material.name for material in materials]
-    duplicates = sorted({name for name in names if names.count(name) > 1})
-    if duplicates:
-        raise InputError(f"{path}: materials: duplicate name(s) {duplicates}: expected unique names")
+    check_unique_names(materials, f"{path}: materials")
     return materials

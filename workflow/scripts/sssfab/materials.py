@@ -503,8 +503,13 @@ def materials_from_config(entries, calibration_settings) -> tuple[list[Material]
                                       entry.get("eta", settings["eta"]), "config"))
         except ValueError as error:
             raise InputError(f"{where}: {error}") from error
+    check_unique_names(materials, "materials")
+    return materials, results
+
+
+def check_unique_names(materials, where: str) -> None:
+    """Raise InputError (naming ``where``) if two materials share a name."""
     names = [material.name for material in materials]
     duplicates = sorted({name for name in names if names.count(name) > 1})
     if duplicates:
-        raise InputError(f"materials: duplicate name(s) {duplicates}: expected unique names")
-    return materials, results
+        raise InputError(f"{where}: duplicate name(s) {duplicates}: expected unique names")
