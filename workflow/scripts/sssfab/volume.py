@@ -166,3 +166,50 @@ class LayeredVolume:
             return cls(tuple(header["material_names"]), materials, boundaries, tuple(header["voxel_mm"]))
         except ValueError as error:
             raise io.InputError(f"{path}: {error}") from error
+
+
+def voxelise(volume: LayeredVolume, materials, nz: int):
+    """kappa = 1 / (3 sigma_t') and sigma_a [nz, Ny, Nx, 3] on nz equal cells over the volume's thickness.
+
+    A cell that a boundary crosses blends the materials of the two layers by the
+    fraction of the cell each holds (paper Eq. 12), so kappa and sigma_a are
+    piecewise linear, and the error differentiable, in the boundary depths.
+    ``materials``: the :class:`sssfab.materials.Material` of each index of
+    ``volume.materials``. Returns (kappa, sigma_a, hz in mm).
+    """
+    thickness = float(volume.boundaries[..., -1].max())
+    hz = thickness / nz
+    kappa_of = np.array([1.0 / (3.0 * m.sigma_t_prime) for m in materials])
+    sigma_of = np.array([m.sigma_a for m in materials])
+    top = np.arange(nz)[:, None, None, None] * hz
+    upper, lower = volume.boundaries[None, ..., :-1], volume.boundaries[None, ..., 1:]
+    fraction = np.clip(np.minimum(top + hz, lower) - np.maximum(top, upper), 0.0, hz) / hz  # [nz, Ny, Nx, N_l]
+    present = volume.materials >= 0
+    index = np.where(present, volume.materials, 0)
+    kappa = np.einsum("zyxl,yxlc->zyxc", fraction * present, kappa_of[index])
+    sigma_a = np.einsum("zyxl,yxlc->zyxc", fraction * present, sigma_of[index])
+    return kappa, sigma_a, hz
+
+
+def boundary_gradient(volume: LayeredVolume, materials, hz: float, d_kappa: np.ndarray, d_sigma_a: np.ndarray):
+    """dE/d(depth of each inner boundary) [Ny, Nx, N_l + 1] from dE/dkappa and dE/dsigma_a per cell.
+
+    Moving the boundary between layers l-1 and l down by dh changes only the cell
+    that holds it, by dkappa = (kappa_{l-1} - kappa_l) dh / hz (and likewise
+    sigma_a): the derivative of the blend of :func:`voxelise` (Eq. 11 and 12).
+    The outer faces and boundaries next to an absent layer get 0.
+    """
+    kappa_of = np.array([1.0 / (3.0 * m.sigma_t_prime) for m in materials])
+    sigma_of = np.array([m.sigma_a for m in materials])
+    nz = d_kappa.shape[0]
+    gradient = np.zeros(volume.boundaries.shape)
+    ny, nx, n_layers = volume.materials.shape
+    y, x = np.mgrid[0:ny, 0:nx]
+    for l in range(1, n_layers):
+        above, below = volume.materials[..., l - 1], volume.materials[..., l]
+        inner = (above >= 0) & (below >= 0)
+        cell = np.clip((volume.boundaries[..., l] / hz).astype(int), 0, nz - 1)
+        a, b = np.where(above >= 0, above, 0), np.where(below >= 0, below, 0)
+        change = np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b]) + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1)
+        gradient[..., l] = np.where(inner, change / hz, 0.0)
+    return gradient
