@@ -46,7 +46,8 @@ How each image is made.
    numpy's default_rng seeded from (S, material index) draws the noise; the Monte Carlo seed is
    S * 100 + material index. The same command gives the same files.
 
-File format (what :func:`sssfab.io.read_spot_measurement` reads):
+File format (written by :func:`sssfab.io.write_spot_measurement`, read by
+:func:`sssfab.io.read_spot_measurement`):
 
 * single-part scanline OpenEXR, ZIP compression, 128 x 128 pixels, three FLOAT (32-bit)
   channels named ``R``, ``G``, ``B``; row 0 is the top of the image, pixel (row i, column j)
@@ -64,14 +65,12 @@ File format (what :func:`sssfab.io.read_spot_measurement` reads):
 from __future__ import annotations
 
 import argparse
-import os
 import time
 from pathlib import Path
 
 import numpy as np
-import OpenEXR
 
-from sssfab import validate
+from sssfab import io, validate
 
 ETA = 1.5
 SIZE_PX = 128
@@ -106,16 +105,6 @@ def camera(exitance: np.ndarray, pitch_mm: float, rng: np.random.Generator) -> n
     return np.clip(merged, 0.0, None) / pitch_mm**2
 
 
-def write_exr(path: Path, image: np.ndarray, attributes: dict) -> None:
-    """Float32 R, G, B scanline EXR with ZIP compression and extra header attributes."""
-    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **attributes}
-    channels = {name: np.ascontiguousarray(image[..., c], dtype=np.float32) for c, name in enumerate("RGB")}
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp.exr")
-    with OpenEXR.File(header, channels) as exr:
-        exr.write(str(temporary))
-    temporary.replace(path)
-
-
 def make(name: str, index: int, n_photons: int, seed: int, output: Path) -> Path:
     sigma_s, sigma_a, pitch_mm, _ = MATERIALS[name]
     start = time.perf_counter()
@@ -124,9 +113,7 @@ def make(name: str, index: int, n_photons: int, seed: int, output: Path) -> Path
     rng = np.random.default_rng([seed, index])
     image = camera(exitance * POWER, pitch_mm, rng)
     path = output / f"{name}.exr"
-    attributes = {"pitch_mm": float(pitch_mm), "power_r": float(POWER[0]), "power_g": float(POWER[1]),
-                  "power_b": float(POWER[2]), "eta": float(ETA), "material": name}
-    write_exr(path, image, attributes)
+    io.write_spot_measurement(path, image, pitch_mm=pitch_mm, power=POWER, eta=ETA, name=name)
     sigma_tr = np.sqrt(3.0 * np.array(sigma_a) * (np.array(sigma_a) + np.array(sigma_s)))
     print(f"{name}: {n_photons} photons/channel, {time.perf_counter() - start:.0f} s, pitch {pitch_mm} mm, "
           f"half-width {SIZE_PX / 2 * pitch_mm:.1f} mm vs 3/sigma_tr {np.array2string(3 / sigma_tr, precision=1)} mm, "

@@ -27,9 +27,9 @@ Construction, bottom to top (Sec. 4.1):
   (a witness) whose exact spectrum is stored.
 
 Query (:meth:`Gamut.query`): the nearest final clusters by their
-representatives, the best concrete layout among their members by exact
-spectra, then a local refinement that moves single layer boundaries and keeps
-every improvement (exact evaluations, all constraints kept).
+representatives; among their members, by exact spectra, the best layout of
+each of the few best material sequences; then a pattern search that moves
+single layer boundaries while the exact error drops (all constraints kept).
 """
 
 from __future__ import annotations
@@ -202,15 +202,17 @@ class Gamut:
         self.counts: dict[str, int] = {}
 
     # ----------------------------------------------------------------- exact spectra
-    def layout_spectra(self, layouts: np.ndarray, below: np.ndarray | None = None, depth: int | None = None):
+    def layout_spectra(self, layouts: np.ndarray, below: np.ndarray | None = None, depth: int | None = None,
+                       first: int = 0):
         """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads.
 
-        With ``below`` and ``depth``: the spectra of layers 0 .. depth-1 over a
-        base of reflectance ``below`` [n, n_k, 3] (layers from ``depth`` down ignored).
+        With ``below``, ``depth`` and ``first``: the spectra of layers first .. depth-1
+        over a base of reflectance ``below`` [n, n_k, 3] (None: the black backing);
+        layer 0 faces the air, the others are inner layers.
         """
         layouts = np.asarray(layouts)
         depth = layouts.shape[1] if depth is None else depth
-        for layer in range(depth - 1, -1, -1):
+        for layer in range(depth - 1, first - 1, -1):
             mat, steps = layouts[:, layer, 0], layouts[:, layer, 1]
             present = mat >= 0
             if not present.any():
@@ -440,17 +442,8 @@ class Gamut:
         """bases[l]: spectra [n, n_k, 3] of layers l .. N_l-1 of ``layouts`` (None where nothing is below)."""
         bases = [None] * (layouts.shape[1] + 1)
         for layer in range(layouts.shape[1] - 1, 0, -1):
-            bases[layer] = self._buried_stack(layouts[:, layer], bases[layer + 1])
+            bases[layer] = self.layout_spectra(layouts, bases[layer + 1], depth=layer + 1, first=layer)
         return bases
-
-    def _buried_stack(self, layer: np.ndarray, below):
-        """Reflectance of one inner layer [n, 2] (material, steps) over ``below`` (None: black backing)."""
-        present = layer[:, 0] >= 0
-        m, s = np.where(present, layer[:, 0], 0), np.where(present, layer[:, 1], 1)
-        r, t = self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s]
-        if below is None:
-            return np.where(present[:, None, None], r, 0.0)
-        return np.where(present[:, None, None], _buried_over(r, t, below), below)
 
     def refine(self, targets, layouts, errors, dims=slice(None)):
         """Pattern search on layer boundaries with exact Eq. 5 errors, batched over targets.

@@ -262,8 +262,12 @@ def _log_misfit(footprint, log_measured, in_range, x, eta, log_disc) -> float:
     the largest full circle (``log_disc``: log of sum over annuli of R times pixel
     count), which the dipole predicts well even where it misses the profile's shape.
     """
+    return _misfit(_model(footprint, math.exp(x[0]), math.exp(x[1]), eta), footprint, log_measured, in_range, log_disc)
+
+
+def _misfit(model, footprint, log_measured, in_range, log_disc) -> float:
+    """:func:`_log_misfit` of the model's annulus means ``model`` [n_bins] (one channel)."""
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
-        model = _model(footprint, math.exp(x[0]), math.exp(x[1]), eta)
         residual = log_measured[in_range] - np.log(model[in_range])
         disc = math.log(float(np.sum(model * footprint.counts))) - log_disc
         value = float(np.sum((residual - residual.mean()) ** 2) + TOTAL_WEIGHT * residual.size * disc**2)
@@ -283,10 +287,9 @@ def _grid_start(footprint, log_measured, in_range, eta, log_disc) -> np.ndarray:
     start = np.zeros((CHANNELS, 2))
     for log_a in axes[0]:
         for log_s in axes[1]:
-            cost = np.array([
-                _log_misfit(footprint, log_measured[:, c], in_range[:, c], (log_a, log_s), eta, log_disc[c])
-                for c in range(CHANNELS)
-            ])
+            model = _model(footprint, math.exp(log_a), math.exp(log_s), eta)  # the same for every channel
+            cost = np.array([_misfit(model, footprint, log_measured[:, c], in_range[:, c], log_disc[c])
+                             for c in range(CHANNELS)])
             better = cost < best
             best[better] = cost[better]
             start[better] = (log_a, log_s)

@@ -182,7 +182,7 @@ def unscattered_internal_reflectance(a: float) -> float:
     face; for small absorption 1 - R ~ (1 - R_b) / (1 - F). The dipole's
     reflectance is 1 - R ~ x (1 + 2A/3) (x = sqrt(3 (1 - alpha'))), so
     (1 - R_air) / (1 - R_matched) = (3 + 2A) / 5 and F = 1 - 5 / (3 + 2A):
-    0.474 at eta = 1.5, below F_dr = 0.597 because light leaving a diffusing
+    0.542 at eta = 1.5 (A = 3.96), below F_dr = 0.597 because light leaving a diffusing
     medium is not Lambertian. For an index-matched face (A = 1) F = 0.
     """
     return 1.0 - 5.0 / (3.0 + 2.0 * a)

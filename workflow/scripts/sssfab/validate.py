@@ -84,6 +84,8 @@ from typing import Callable
 
 import numpy as np
 
+from .io import atomic_path
+
 CHANNELS = 3
 #: At most this many photons go into one MCX run; more are split into runs of this size.
 MAX_PHOTONS_PER_RUN = 1_000_000
@@ -144,9 +146,8 @@ def _pocl_library() -> str:
 def _write_if_changed(path: Path, text: str) -> None:
     if path.is_file() and path.read_text() == text:
         return
-    temporary = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    temporary.write_text(text)
-    os.replace(temporary, path)
+    with atomic_path(path) as temporary:
+        temporary.write_text(text)
 
 
 def _opencl_vendor_folder() -> Path:
