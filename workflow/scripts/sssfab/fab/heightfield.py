@@ -166,6 +166,26 @@ class Piece:
         """Thickness of the piece (mm) at the nodes, in the stack frame."""
         return Heightfield(np.abs(self.surface.nodes - self.flat_depth_mm), self.surface.pitch_mm)
 
+    def mesh(self) -> tuple[np.ndarray, np.ndarray]:
+        """Closed triangle mesh of the piece in the machine frame: vertices [n, 3] (mm), faces [m, 3].
+
+        The shaped side is :meth:`Heightfield.triangles` of the machining
+        heights, the flat side the same triangulation at Z = 0 (reversed), and
+        the four side walls join the border nodes of both; faces point outward.
+        """
+        top_vertices, top_faces = self.machining_heights().triangles()
+        n = len(top_vertices)
+        bottom_vertices = top_vertices.copy()
+        bottom_vertices[:, 2] = 0.0
+        ny, nx = self.surface.cells
+        index = np.arange((ny + 1) * (nx + 1)).reshape(ny + 1, nx + 1)
+        # The border nodes counter-clockwise seen from +Z: the outside lies to the right of each edge.
+        ring = np.concatenate([index[0, :-1], index[:-1, -1], index[-1, :0:-1], index[:0:-1, 0]])
+        a, b = ring, np.roll(ring, -1)
+        walls = np.concatenate([np.column_stack([a, a + n, b]), np.column_stack([b, a + n, b + n])])
+        faces = np.concatenate([top_faces, top_faces[:, ::-1] + n, walls])
+        return np.vstack([top_vertices, bottom_vertices]), faces
+
     def volume_mm3(self) -> float:
         """Exact volume of the piece (mm^3)."""
         ex, ey = self.extent_mm
