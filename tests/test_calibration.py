@@ -1,10 +1,14 @@
-"""Calibration of basis materials from spot measurements, against synthetic dipole measurements."""
+"""Calibration of basis materials from spot measurements: synthetic images of the fit's own model
+(the machinery recovers what it models), and the shipped Monte Carlo samples (the physics)."""
 
 import numpy as np
 import pytest
 
-from sssfab import io, optics, render
-from sssfab.materials import CalibrationResult, Material, calibrate, materials_from_config
+import importlib.util
+from pathlib import Path
+
+from sssfab import io, render
+from sssfab.materials import CalibrationResult, Material, calibrate, materials_from_config, spot_profile
 
 # Jensen et al. (2001), measured coefficients (mm^-1, R G B) and the eta used with them
 # (/work/shared/reference/jensen2001.csv); pitch (mm) chosen so that a 96 x 96 image spans
@@ -22,7 +26,7 @@ QUANTUM = 1e-6
 
 def synthetic_spot(sigma_a, sigma_s_prime, eta, pitch_mm, size=SIZE, offset_px=(0.3, -0.2), quantum=None, seed=7,
                    supersample=8):
-    """A spot image [size, size, 3]: each pixel the dipole exitance averaged over its area, times POWER.
+    """A spot image [size, size, 3]: each pixel the model's exitance averaged over its area, times POWER.
 
     The spot sits ``offset_px`` (x, y) from the image centre; with ``quantum``, each pixel is a Poisson
     count of quanta of ``quantum`` x POWER.
@@ -33,7 +37,7 @@ def synthetic_spot(sigma_a, sigma_s_prime, eta, pitch_mm, size=SIZE, offset_px=(
     sub_x = xs[..., None, None] + offsets[:, None] - centre[0]
     sub_y = ys[..., None, None] + offsets[None, :] - centre[1]
     radius = np.hypot(sub_x, sub_y).ravel() * pitch_mm
-    exitance = optics.dipole_profile(sigma_a, sigma_s_prime, radius, eta)
+    exitance = spot_profile(sigma_a, sigma_s_prime, radius, eta)
     image = exitance.reshape(size, size, supersample**2, 3).mean(axis=2) * POWER
     if quantum is not None:
         quanta = quantum * POWER
@@ -67,6 +71,29 @@ def test_recovers_jensen_materials_from_noisy_measurement(tmp_path, name):
     assert np.all(result.relative_residual < 0.05)
 
 
+SAMPLES = Path(__file__).resolve().parents[1] / "config" / "samples"
+
+
+def sample_truth():
+    """Ground truth of the shipped samples: the MATERIALS table of the script that made them."""
+    spec = importlib.util.spec_from_file_location("make_measurements", SAMPLES / "make_measurements.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.MATERIALS
+
+
+@pytest.mark.parametrize("name", ["white", "translucent", "red", "resin", "support"])
+def test_recovers_monte_carlo_samples(name):
+    """The shipped measurements are Monte Carlo transport plus camera noise: sigma_s' within 5 %,
+    sigma_a within 10 % of the values they were made from."""
+    sigma_s_prime, sigma_a, _, _ = sample_truth()[name]
+    result = calibrate(io.read_spot_measurement(SAMPLES / "measurements" / f"{name}.exr"))
+    scattering_error, absorption_error = relative_errors(result.material, {"sigma_s_prime": sigma_s_prime,
+                                                                           "sigma_a": sigma_a})
+    assert np.all(scattering_error < 0.05), (name, result.material.sigma_s_prime, scattering_error)
+    assert np.all(absorption_error < 0.10), (name, result.material.sigma_a, absorption_error)
+
+
 @pytest.mark.parametrize("name", sorted(JENSEN_2001))
 def test_noiseless_measurement_fits_within_one_percent(tmp_path, name):
     spot, truth = measure(tmp_path, name, quantum=None)
@@ -87,7 +114,7 @@ def test_result_profiles_and_fit_range(tmp_path):
     assert np.all(result.fit_range_mm[:, 1] <= 6.0) and np.all(result.fit_range_mm[:, 1] > 5.7)
     # The measured profile is the image over the power, azimuthally averaged: near the dipole there.
     inside = (result.measured.r > 1.0) & (result.measured.r < 6.0)
-    expected = optics.dipole_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
+    expected = spot_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
     np.testing.assert_allclose(result.measured.values[inside], expected, rtol=0.03)
 
 

@@ -4,7 +4,8 @@ A basis material is homogeneous: reduced scattering sigma_s' and absorption
 sigma_a per channel (mm^-1) and a refractive index eta. The paper measures
 them as Jensen et al. (2001) do: a laser spot at normal incidence on a thick
 block, the radial profile of the light leaving the surface around it, and a
-fit of the dipole (:func:`sssfab.optics.dipole_profile`) to that profile.
+fit of the dipole (:func:`sssfab.optics.dipole_profile`) to that profile,
+with the dipole's total made exact (:func:`spot_profile`).
 
 Calibration (:func:`calibrate`), per channel:
 
@@ -12,21 +13,24 @@ Calibration (:func:`calibrate`), per channel:
    (:func:`sssfab.io.spot_centre`); the image divided by the power entering
    is R(r) in mm^-2, averaged over one-pixel-wide annuli out to the largest
    circle inside the image (:func:`sssfab.bssrdf.radial_average`).
-2. The model of each annulus is the dipole averaged over the same pixels,
-   each pixel integrated over its area (``SUPERSAMPLE`` x ``SUPERSAMPLE``
-   points): a pixel's value is the exitance averaged over the pixel, and near
-   the spot the dipole curves too much across a pixel for its centre value to
-   stand for it.
+2. The model of each annulus is :func:`spot_profile` averaged over the same
+   pixels, each pixel integrated over its area (``SUPERSAMPLE`` x
+   ``SUPERSAMPLE`` points): a pixel's value is the exitance averaged over the
+   pixel, and near the spot the profile curves too much across a pixel for
+   its centre value to stand for it.
 3. The fit minimises, in x = (log sigma_a, log sigma_s') within
    ``SIGMA_A_BOUNDS`` and ``SIGMA_S_PRIME_BOUNDS``, the misfit of the
    profile's *shape* over the fit range (log R_meas - log R_model with its
    mean removed: the fall-off, which gives sigma_tr) plus ``TOTAL_WEIGHT``
    times the misfit of the power reflected inside the largest full circle
    (which gives the albedo). As Jensen et al. (2001) do, the level comes from
-   the total diffuse reflectance, which the dipole predicts within about 1
-   percent of Monte Carlo, and not from the profile near the source, where it
-   is off by tens of percent. A coarse grid over the bounds gives the start,
-   nlopt's BOBYQA the optimum.
+   the total diffuse reflectance and not from the profile near the source,
+   where the dipole is off by tens of percent. The dipole's own total is
+   about one percent below radiative transfer at the albedos of scattering
+   substrates (0.99 and above), which biased sigma_s' by +4 to +7 percent;
+   :func:`spot_profile` therefore scales the dipole to the exact total of
+   :func:`sssfab.transport.semi_infinite_total`. A coarse grid over the
+   bounds gives the start, nlopt's BOBYQA the optimum.
 4. The fit range starts at ``r_min_mfp`` transport mean free paths
    1/sigma_t' (the dipole does not hold near the source; sigma_t' comes from
    the fit, so fit and range are iterated until the range is stable), and at
@@ -54,7 +58,7 @@ import nlopt
 import numpy as np
 import scipy.sparse
 
-from . import optics
+from . import optics, transport
 from .bssrdf import RadialProfile, radial_average
 from .io import CHANNEL_NAMES, InputError, SpotMeasurement, full_circle_radius_px, read_spot_measurement
 
@@ -247,10 +251,24 @@ def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSA
     )
 
 
+def spot_profile(sigma_a, sigma_s_prime, r, eta: float = 1.5) -> np.ndarray:
+    """R(r) [n_r, 3] (mm^-2 per unit power entering) of a thick block under a normal spot: the fit's model.
+
+    The dipole (Jensen et al. 2001) times R_transport / R_dipole, the ratio of
+    the semi-infinite total of radiative transfer
+    (:func:`sssfab.transport.semi_infinite_total`, isotropic scattering) to the
+    dipole's own total (:func:`sssfab.optics.dipole_total_reflectance`): the
+    dipole's shape with the exact total. sigma_a, sigma_s_prime: [3] mm^-1; r: [n_r] mm.
+    """
+    sigma_a, sigma_s_prime = np.asarray(sigma_a, float), np.asarray(sigma_s_prime, float)
+    albedo = sigma_s_prime / (sigma_a + sigma_s_prime)
+    level = transport.semi_infinite_total(albedo, eta) / optics.dipole_total_reflectance(sigma_a, sigma_s_prime, eta)
+    return optics.dipole_profile(sigma_a, sigma_s_prime, r, eta) * level
+
+
 def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: float) -> np.ndarray:
-    """Dipole annulus means [n_bins] of one channel with the given coefficients (mm^-1)."""
-    nodes = optics.dipole_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime),
-                                  footprint.r_nodes, eta)[:, 0]
+    """Annulus means [n_bins] of :func:`spot_profile` of one channel with the given coefficients (mm^-1)."""
+    nodes = spot_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime), footprint.r_nodes, eta)[:, 0]
     return footprint.weights @ nodes
 
 
@@ -260,7 +278,7 @@ def _log_misfit(footprint, log_measured, in_range, x, eta, log_disc) -> float:
     The profile enters with its mean log offset removed, so it fixes the fall-off
     (sigma_tr) but not the level; the level comes from the power reflected inside
     the largest full circle (``log_disc``: log of sum over annuli of R times pixel
-    count), which the dipole predicts well even where it misses the profile's shape.
+    count), which the model predicts well even where it misses the profile's shape.
     """
     return _misfit(_model(footprint, math.exp(x[0]), math.exp(x[1]), eta), footprint, log_measured, in_range, log_disc)
 
@@ -387,7 +405,7 @@ def measured_profile(measurement: SpotMeasurement) -> RadialProfile:
 
 def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: float | None = None,
               noise_floor: float = 10.0) -> CalibrationResult:
-    """Fit sigma_a and sigma_s' per channel of the dipole to a spot measurement (module docstring).
+    """Fit sigma_a and sigma_s' per channel of :func:`spot_profile` to a spot measurement (module docstring).
 
     r_min_mfp: the fit starts this many transport mean free paths from the
     spot; r_max_mm: optional outer limit of the fit (mm); noise_floor: an

@@ -91,7 +91,7 @@ def plot_calibration(results, path) -> None:
                             f"$\\sigma_a$={material.sigma_a[c]:.3g} mm$^{{-1}}$")
         _style_profile_axes(axes, f"{material.name} (from {result.source_path.name})")
         axes.legend(fontsize="x-small", loc="upper right", title_fontsize="x-small",
-                    title="dots: measured; lines: dipole fit,\nsolid over the channel's fit range (shaded)")
+                    title="dots: measured; lines: fitted model,\nsolid over the channel's fit range (shaded)")
         axes.set_ylim(0.3 * _lowest_value_in_fit_range(result), 2.0 * measured.values.max())
     _save_png(figure, path)
 

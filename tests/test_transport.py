@@ -1,0 +1,105 @@
+"""Adding-doubling radiative transfer: against Chandrasekhar's H-function, conservation, exact
+splitting, quadrature convergence and the Monte Carlo stacks of tests/data."""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sssfab import transport
+
+DATA = Path(__file__).parent / "data" / "mc_layered_stacks.npz"
+
+
+def one_layer(sigma_a, sigma_s_prime, thickness):
+    return (np.array([[sigma_a] * 3]), np.array([[sigma_s_prime] * 3]), np.array([thickness]))
+
+
+def chandrasekhar_h_at_one(albedo, n=400):
+    """H(1) of isotropic scattering by iterating H(mu) = 1 / (1 - albedo/2 mu int_0^1 H(mu')/(mu + mu') dmu')."""
+    x, w = np.polynomial.legendre.leggauss(n)
+    mu, w = (x + 1) / 2, w / 2
+    h = np.ones(n)
+    for _ in range(5000):
+        new = 1.0 / (1.0 - albedo / 2 * mu * (w * h / (mu[:, None] + mu[None, :])).sum(axis=1))
+        if np.abs(new - h).max() < 1e-14:
+            break
+        h = new
+    return 1.0 / (1.0 - albedo / 2 * (w * h / (1.0 + mu)).sum())
+
+
+@pytest.mark.parametrize("albedo", [0.5, 0.9, 0.99, 0.999])
+def test_index_matched_half_space_equals_h_function(albedo):
+    """eta = 1, normal incidence: R = 1 - H(1) sqrt(1 - albedo) (Chandrasekhar 1960)."""
+    total = transport.total_reflectance(*one_layer(1.0 - albedo, albedo, np.inf), eta=1.0)
+    expected = 1.0 - chandrasekhar_h_at_one(albedo) * np.sqrt(1.0 - albedo)
+    np.testing.assert_allclose(total, expected, rtol=1e-6)
+
+
+@pytest.mark.parametrize("eta", [1.0, 1.5])
+def test_conservative_half_space_returns_everything(eta):
+    total = transport.total_reflectance(*one_layer(0.0, 2.0, np.inf), eta=eta)
+    # 1e4 optical depths stand for the half-space; a conservative layer that deep lets 1e-4 (eta 1)
+    # to 5e-4 (eta 1.5, light trapped by the face) through
+    assert np.all(total > 1.0 - 1e-3) and np.all(total <= 1.0 + 1e-12), total
+
+
+def test_absorption_lowers_reflectance_and_thickness_raises_it():
+    thin = transport.total_reflectance(*one_layer(0.01, 1.0, 1.0))
+    thick = transport.total_reflectance(*one_layer(0.01, 1.0, 10.0))
+    absorbing = transport.total_reflectance(*one_layer(0.1, 1.0, 10.0))
+    assert np.all(thin < thick) and np.all(absorbing < thick) and np.all(thick < 1.0)
+
+
+def test_splitting_a_slab_changes_nothing():
+    """Unlike diffusion adding, transport adding is exact: two layers of one material are one layer."""
+    whole = transport.total_reflectance(*one_layer(0.02, 1.5, 3.0))
+    sigma_a, sigma_s_prime = np.full((2, 3), 0.02), np.full((2, 3), 1.5)
+    split = transport.total_reflectance(sigma_a, sigma_s_prime, np.array([1.1, 1.9]))
+    # the first-order start layer (optical depth near 1e-9) leaves O(tau * 1e-9) in each layer
+    np.testing.assert_allclose(split, whole, rtol=1e-6)
+
+
+def test_quadrature_converges():
+    stack = one_layer(0.01, 2.0, np.inf)
+    coarse = transport.total_reflectance(*stack)
+    mu, w = transport.quadrature(1.5, 32)
+    original = transport.quadrature
+    try:
+        transport.quadrature = lambda eta: original(eta, 32)
+        fine = transport.total_reflectance(*stack)
+    finally:
+        transport.quadrature = original
+    assert len(mu) == 65 and w[-1] == 0.0 and abs(w.sum() - 1.0) < 1e-12
+    np.testing.assert_allclose(coarse, fine, rtol=1e-4)
+
+
+def test_agrees_with_monte_carlo_stacks():
+    """Each stack's total within three Monte Carlo standard errors (0.1 to 0.2 percent)."""
+    data = np.load(DATA, allow_pickle=True)
+    for name in map(str, data["stacks"]):
+        total = transport.total_reflectance(data[f"{name}.sigma_a"], data[f"{name}.sigma_s_prime"],
+                                            data[f"{name}.thickness"], float(data[f"{name}.eta"]))
+        mc, error = data[f"{name}.R_total"], data[f"{name}.R_total_stderr"]
+        assert np.all(np.abs(total - mc) < 3 * error + 1e-4 * mc), (name, total / mc - 1, error / mc)
+
+
+def test_semi_infinite_table_matches_direct_solution():
+    albedo = np.array([0.0, 0.3, 0.9, 0.99, 0.995, 0.9995, 1.0])
+    direct = [transport.total_reflectance(*one_layer(1.0 - a, a, np.inf))[0] if a < 1 else 1.0 for a in albedo]
+    np.testing.assert_allclose(transport.semi_infinite_total(albedo), direct, rtol=3e-5, atol=1e-12)
+    with pytest.raises(ValueError, match="albedo"):
+        transport.semi_infinite_total(1.2)
+
+
+@pytest.mark.parametrize(
+    "sigma_a, sigma_s_prime, thickness, words",
+    [
+        (np.ones((2, 3)), np.ones((2, 2)), np.ones(2), "must be"),
+        (-np.ones((1, 3)), np.ones((1, 3)), np.ones(1), "non-negative"),
+        (np.ones((1, 3)), np.ones((1, 3)), np.zeros(1), "positive"),
+    ],
+)
+def test_bad_input(sigma_a, sigma_s_prime, thickness, words):
+    with pytest.raises(ValueError, match=words):
+        transport.total_reflectance(sigma_a, sigma_s_prime, thickness)
