@@ -139,3 +139,14 @@ def test_the_total_reflectance_converges_with_the_depth_step():
         totals.append(response.reshape(-1, 3).sum(axis=0) * grid.pixel_area)
     first, second = np.abs(totals[1] - totals[0]), np.abs(totals[2] - totals[1])
     assert np.all(second < 0.5 * first)
+
+
+def test_implementations_share_one_interface():
+    from sssfab import diffusion_cl
+
+    assert diffusion.implementation("reference") is diffusion
+    assert diffusion.implementation("opencl") is diffusion_cl
+    for name in ("responses", "objective_and_gradient"):
+        assert callable(getattr(diffusion_cl, name))
+    with pytest.raises(ValueError, match="reference"):
+        diffusion.implementation("cuda")

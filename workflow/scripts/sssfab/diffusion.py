@@ -320,3 +320,21 @@ def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tu
         absorbed = float(np.sum(op.sigma_a.ravel() * phi)) * grid.cell_volume
         balance[c] = float(np.sum(out[:, c])) * grid.pixel_area + absorbed + lost
     return out.reshape(ny, nx, CHANNELS), balance
+
+
+IMPLEMENTATIONS = ("reference", "opencl")
+
+
+def implementation(name: str):
+    """The module whose ``responses`` and ``objective_and_gradient`` serve: ``name`` is "reference"
+    (this float64 NumPy/SciPy module) or "opencl" (:mod:`sssfab.diffusion_cl`, same interface,
+    its device chosen by argument or ``SSSFAB_OPENCL_DEVICE``)."""
+    if name == "reference":
+        from . import diffusion
+
+        return diffusion
+    if name == "opencl":
+        from . import diffusion_cl
+
+        return diffusion_cl
+    raise ValueError(f"diffusion implementation must be one of {IMPLEMENTATIONS}, got {name!r}")

@@ -1,0 +1,190 @@
+"""The OpenCL diffusion solver against the float64 reference: operator, solves, responses, gradient, devices."""
+
+import numpy as np
+import pyopencl as cl
+import pytest
+import scipy.sparse
+import scipy.sparse.linalg
+
+from sssfab import diffusion, diffusion_cl
+
+
+def _has_platform() -> bool:
+    try:
+        return bool(cl.get_platforms())
+    except cl.Error:
+        return False
+
+
+pytestmark = pytest.mark.skipif(not _has_platform(),
+                                reason="no OpenCL platform (pocl-binary-distribution or a GPU driver)")
+
+BOUNDARIES = [diffusion.Boundaries(), diffusion.Boundaries(1.4, bottom="air", sides="air")]
+
+
+@pytest.fixture(autouse=True)
+def default_device(monkeypatch):
+    monkeypatch.delenv(diffusion_cl.DEVICE_VARIABLE, raising=False)
+    monkeypatch.delenv("PYOPENCL_CTX", raising=False)
+
+
+@pytest.fixture
+def double():
+    if not diffusion_cl.supports_double(diffusion_cl.opencl_device()):
+        pytest.skip("the default OpenCL device lacks cl_khr_fp64")
+    return "double"
+
+
+def heterogeneous(seed, shape=(6, 7, 8), spacing=(0.15, 0.9, 1.1)):
+    rng = np.random.default_rng(seed)
+    grid = diffusion.Grid(shape, spacing)
+    kappa = rng.uniform(0.1, 0.4, shape + (3,))
+    sigma_a = rng.uniform(0.005, 0.05, shape + (3,))
+    return rng, grid, kappa, sigma_a
+
+
+def noisy_target(rng, kappa, sigma_a, grid, window):
+    reference = diffusion.responses(kappa, sigma_a, grid, window)
+    return reference * (1 + 0.1 * rng.standard_normal(reference.shape))
+
+
+def max_relative(value, reference):
+    """Largest |value - reference| / |reference| over the entries where the reference is non-zero."""
+    nonzero = reference != 0
+    return float(np.max(np.abs(value[nonzero] - reference[nonzero]) / np.abs(reference[nonzero])))
+
+
+@pytest.mark.parametrize("boundaries", BOUNDARIES)
+def test_operator_apply_equals_the_reference_matrix(double, boundaries):
+    rng, grid, kappa, sigma_a = heterogeneous(0)
+    channels = np.array([0, 1, 2, 2, 0])
+    vectors = rng.standard_normal((len(channels),) + grid.shape)
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, boundaries, precision=double)
+    applied = solver.apply(vectors, channels)
+    for b, c in enumerate(channels):
+        matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, boundaries).matrix
+        exact = matrix @ vectors[b].ravel()
+        scale = abs(matrix) @ np.abs(vectors[b].ravel())  # the rounding error bound's scale
+        assert np.all(np.abs(applied[b].ravel() - exact) <= 1e-12 * scale)
+
+
+def test_batched_cg_takes_the_iterations_of_scipy_cg_with_the_column_preconditioner(double):
+    rng, grid, kappa, sigma_a = heterogeneous(1, shape=(10, 9, 9), spacing=(0.1, 1.0, 1.0))
+    channels = np.array([0, 1, 2, 1])
+    rhs = rng.standard_normal((len(channels),) + grid.shape)
+    rhs[3] = 0.0
+    solution, iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double).solve(rhs, channels)
+    plane = grid.shape[1] * grid.shape[2]
+    for b, c in enumerate(channels[:3]):
+        matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries()).matrix.tocoo()
+        same_column = matrix.row % plane == matrix.col % plane
+        columns = scipy.sparse.csc_matrix(
+            (matrix.data[same_column], (matrix.row[same_column], matrix.col[same_column])), shape=matrix.shape)
+        preconditioner = scipy.sparse.linalg.LinearOperator(matrix.shape, scipy.sparse.linalg.splu(columns).solve)
+        steps = []
+        scipy.sparse.linalg.cg(matrix.tocsr(), rhs[b].ravel(), rtol=diffusion.CG_TOLERANCE, atol=0.0, M=preconditioner,
+                               callback=steps.append)
+        assert abs(int(iterations[b]) - len(steps)) <= 1
+        exact = scipy.sparse.linalg.spsolve(matrix.tocsc(), rhs[b].ravel())
+        assert np.max(np.abs(solution[b].ravel() - exact)) < 1e-8 * np.max(np.abs(exact))
+    assert iterations[3] == 0 and np.all(solution[3] == 0)
+
+
+@pytest.mark.parametrize("boundaries", BOUNDARIES)
+def test_responses_agree_with_the_reference(double, boundaries):
+    _, grid, kappa, sigma_a = heterogeneous(2)
+    reference = diffusion.responses(kappa, sigma_a, grid, 2, boundaries)
+    local = diffusion_cl.responses(kappa, sigma_a, grid, 2, boundaries, precision=double)
+    assert np.all(local[reference == 0] == 0)  # the window entries outside the grid
+    assert max_relative(local, reference) < 1e-4  # measured: 6e-9
+
+
+def test_responses_are_reciprocal(double):
+    _, grid, kappa, sigma_a = heterogeneous(3)
+    window = 2
+    local = diffusion_cl.responses(kappa, sigma_a, grid, window, precision=double)
+    _, ny, nx = grid.shape
+    forth, back = [], []
+    for y in range(ny):
+        for x in range(nx):
+            for dy in range(-window, window + 1):
+                for dx in range(-window, window + 1):
+                    if 0 <= y + dy < ny and 0 <= x + dx < nx:
+                        forth.append(local[y, x, dy + window, dx + window])
+                        back.append(local[y + dy, x + dx, window - dy, window - dx])
+    assert max_relative(np.array(back), np.array(forth)) < 1e-6
+
+
+def test_objective_and_gradient_agree_with_the_reference(double):
+    rng, grid, kappa, sigma_a = heterogeneous(4)
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision=double)
+    reference_total, reference_kappa, reference_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
+    assert total == pytest.approx(reference_total, rel=1e-4)
+    np.testing.assert_allclose(d_kappa, reference_kappa, rtol=1e-4)  # measured: 1.5e-7 per entry
+    np.testing.assert_allclose(d_sigma, reference_sigma, rtol=1e-4)
+
+
+def test_lights_split_over_many_batches_give_the_same_results(double, monkeypatch):
+    rng, grid, kappa, sigma_a = heterogeneous(5, shape=(4, 5, 6))
+    target = noisy_target(rng, kappa, sigma_a, grid, 1)
+    whole = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    assert whole._lights_per_batch(5, 30) == 30
+    one_batch = whole.responses(1), whole.objective_and_gradient(target)
+    monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one light (of each channel) per batch
+    split = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    assert split._lights_per_batch(5, 30) == 1
+    np.testing.assert_allclose(split.responses(1), one_batch[0], rtol=1e-12)
+    total, d_kappa, d_sigma = split.objective_and_gradient(target)
+    assert total == pytest.approx(one_batch[1][0], rel=1e-12)
+    np.testing.assert_allclose(d_kappa, one_batch[1][1], rtol=1e-9)
+    np.testing.assert_allclose(d_sigma, one_batch[1][2], rtol=1e-9)
+
+
+def test_single_precision_agrees_to_about_1e_3():
+    rng, grid, kappa, sigma_a = heterogeneous(6)
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    reference = diffusion.responses(kappa, sigma_a, grid, 2)
+    local = diffusion_cl.responses(kappa, sigma_a, grid, 2, precision="single")
+    assert max_relative(local, reference) < 2e-3  # measured: 9e-4
+    total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision="single")
+    reference_total, reference_kappa, reference_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
+    assert total == pytest.approx(reference_total, rel=1e-4)  # measured: 1.5e-6
+    for value, exact in ((d_kappa, reference_kappa), (d_sigma, reference_sigma)):
+        assert np.max(np.abs(value - exact)) < 1e-3 * np.max(np.abs(exact))  # measured: 1.1e-5
+
+
+def test_precision_must_be_double_or_single():
+    _, grid, kappa, sigma_a = heterogeneous(7, shape=(2, 2, 2))
+    with pytest.raises(ValueError, match="precision"):
+        diffusion_cl.responses(kappa, sigma_a, grid, 1, precision="half")
+
+
+def test_the_device_is_chosen_by_the_environment(monkeypatch):
+    platforms = cl.get_platforms()
+    last = len(platforms) - 1
+    wanted = platforms[last].get_devices()[-1]
+    monkeypatch.setenv(diffusion_cl.DEVICE_VARIABLE, f"{last}:{len(platforms[last].get_devices()) - 1}")
+    assert diffusion_cl.opencl_device() == wanted
+    assert diffusion_cl.compute_for().device == wanted
+    monkeypatch.delenv(diffusion_cl.DEVICE_VARIABLE)
+    monkeypatch.setenv("PYOPENCL_CTX", f"{last}:{len(platforms[last].get_devices()) - 1}")
+    assert diffusion_cl.opencl_device() == wanted
+    monkeypatch.setenv(diffusion_cl.DEVICE_VARIABLE, "0:0")  # the project's variable comes first
+    assert diffusion_cl.opencl_device() == platforms[0].get_devices()[0]
+
+
+@pytest.mark.parametrize("value", ["9:0", "0:99", "gpu", "0"])
+def test_a_bad_device_variable_is_named_in_the_error(monkeypatch, value):
+    monkeypatch.setenv(diffusion_cl.DEVICE_VARIABLE, value)
+    with pytest.raises(ValueError, match=f"{diffusion_cl.DEVICE_VARIABLE}='{value}'.*platform:device"):
+        diffusion_cl.opencl_device()
+
+
+def test_stencil_throughput_reports_consistent_rates():
+    shape, n_batch = (4, 5, 6), 2
+    result = diffusion_cl.stencil_throughput(shape, n_batch, repeats=3)
+    itemsize = 8 if result["precision"] == "double" else 4
+    assert result["bytes_per_apply"] == itemsize * 120 * (2 * n_batch + 4 * n_batch)
+    assert result["gb_per_s"] == pytest.approx(result["bytes_per_apply"] / result["seconds_per_apply"] / 1e9)
+    assert result["vector_applies_per_s"] == pytest.approx(n_batch * result["applies_per_s"])

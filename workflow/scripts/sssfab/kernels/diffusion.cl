@@ -1,0 +1,419 @@
+/* Kernels of sssfab.diffusion_cl: the finite-volume diffusion operator of
+ * sssfab.diffusion (its module docstring gives the discretisation, the Robin
+ * boundaries of Eq. 8, the responses of Eq. 10 and the adjoint gradient),
+ * applied matrix-free to batches of vectors, and the pieces of a batched
+ * column-preconditioned conjugate gradient solver.
+ *
+ * Layouts (all contiguous, x fastest): a batch of vectors is [n_batch][nz][ny][nx];
+ * per-channel coefficients are [3][nz][ny][nx]; top-face fields [3][ny][nx]
+ * (coefficients) or [n_batch][ny][nx] (per right-hand side). Right-hand side b
+ * belongs to channel[b]; only those with active[b] != 0 are updated.
+ * Lengths in mm, kappa in mm, sigma_a in mm^-1. Built with DOUBLE_PRECISION 0 or 1.
+ */
+#if DOUBLE_PRECISION
+#pragma OPENCL EXTENSION cl_khr_fp64 : enable
+typedef double real;
+#else
+typedef float real;
+#endif
+
+/* Face conductance (A / h) 2 k k' / (k + k'), lo the cell of lower index (fixes the rounding). */
+static real face_conductance(real ratio, real lo, real hi)
+{
+    return ratio * 2 * lo * hi / (lo + hi);
+}
+
+/* d/dk of face_conductance(ratio, k, other) (either order). */
+static real face_derivative(real ratio, real k, real other)
+{
+    real sum = k + other;
+    return ratio * 2 * other * other / (sum * sum);
+}
+
+/* Boundary conductance A 2 k / (h + 4 c k) and its derivative in k. */
+static real boundary_conductance(real k, real area, real length, real c)
+{
+    return area * 2 * k / (length + 4 * c * k);
+}
+
+static real boundary_derivative(real k, real area, real length, real c)
+{
+    real denominator = length + 4 * c * k;
+    return area * 2 * length / (denominator * denominator);
+}
+
+/* Per channel and cell: the diagonal of M, the conductances to the next cell along z, y, x
+ * (0 at the last cell), and on the top cells g = 2k / (hz + 4 c_top k) per unit area and dg/dk. */
+__kernel void coefficients(__global const real *kappa, __global const real *sigma_a,
+                           __global real *diagonal, __global real *cz, __global real *cy, __global real *cx,
+                           __global real *g_top, __global real *dg_top,
+                           int nz, int ny, int nx, real hz, real hy, real hx,
+                           real c_top, real c_bottom, real c_sides)
+{
+    const long n = (long)nz * ny * nx;
+    const long i = get_global_id(0);
+    if (i >= 3 * n) return;
+    const int c = (int)(i / n);
+    const long v = i - c * n;
+    const int z = (int)(v / ((long)ny * nx));
+    const int y = (int)((v / nx) % ny);
+    const int x = (int)(v % nx);
+    const long plane = (long)ny * nx;
+    const real k = kappa[i];
+    const real rz = hy * hx / hz, ry = hz * hx / hy, rx = hz * hy / hx;
+
+    const real up_z = z < nz - 1 ? face_conductance(rz, k, kappa[i + plane]) : 0;
+    const real down_z = z > 0 ? face_conductance(rz, kappa[i - plane], k) : 0;
+    const real up_y = y < ny - 1 ? face_conductance(ry, k, kappa[i + nx]) : 0;
+    const real down_y = y > 0 ? face_conductance(ry, kappa[i - nx], k) : 0;
+    const real up_x = x < nx - 1 ? face_conductance(rx, k, kappa[i + 1]) : 0;
+    const real down_x = x > 0 ? face_conductance(rx, kappa[i - 1], k) : 0;
+    cz[i] = up_z;
+    cy[i] = up_y;
+    cx[i] = up_x;
+
+    real d = sigma_a[i] * (hz * hy * hx);
+    d += up_z;
+    d += down_z;
+    d += up_y;
+    d += down_y;
+    d += up_x;
+    d += down_x;
+    if (z == 0) d += boundary_conductance(k, hy * hx, hz, c_top);
+    if (z == nz - 1) d += boundary_conductance(k, hy * hx, hz, c_bottom);
+    if (y == 0) d += boundary_conductance(k, hz * hx, hy, c_sides);
+    if (y == ny - 1) d += boundary_conductance(k, hz * hx, hy, c_sides);
+    if (x == 0) d += boundary_conductance(k, hz * hy, hx, c_sides);
+    if (x == nx - 1) d += boundary_conductance(k, hz * hy, hx, c_sides);
+    diagonal[i] = d;
+    if (z == 0) {
+        const long top = (long)c * plane + (long)y * nx + x;
+        g_top[top] = boundary_conductance(k, 1, hz, c_top);
+        dg_top[top] = boundary_derivative(k, 1, hz, c_top);
+    }
+}
+
+/* Thomas factorisation of each z column's tridiagonal block: factor[z] (multiplier of row z-1)
+ * and pivot[z]. One work item per (channel, column). */
+__kernel void column_factors(__global const real *diagonal, __global const real *cz,
+                             __global real *factor, __global real *pivot, int nz, int ny, int nx)
+{
+    const long plane = (long)ny * nx;
+    const long i = get_global_id(0);
+    if (i >= 3 * plane) return;
+    const long base = (i / plane) * nz * plane + i % plane;
+    real previous = diagonal[base];
+    pivot[base] = previous;
+    factor[base] = 0;
+    for (int z = 1; z < nz; ++z) {
+        const long at = base + z * plane;
+        const real lower = -cz[at - plane];
+        const real f = lower / previous;
+        previous = diagonal[at] - f * lower;
+        factor[at] = f;
+        pivot[at] = previous;
+    }
+}
+
+/* out = M x for every active right-hand side: the 7-point stencil. */
+__kernel void apply_operator(__global const real *x, __global real *out,
+                             __global const int *channel, __global const int *active,
+                             __global const real *diagonal, __global const real *cz,
+                             __global const real *cy, __global const real *cx,
+                             int nz, int ny, int nx, int n_batch)
+{
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long i = get_global_id(0);
+    if (i >= n_batch * n) return;
+    const int b = (int)(i / n);
+    if (!active[b]) return;
+    const long v = i - b * n;
+    const long co = channel[b] * n + v;
+    const int z = (int)(v / plane);
+    const int y = (int)((v / nx) % ny);
+    const int xi = (int)(v % nx);
+    real s = diagonal[co] * x[i];
+    if (z > 0) s -= cz[co - plane] * x[i - plane];
+    if (z < nz - 1) s -= cz[co] * x[i + plane];
+    if (y > 0) s -= cy[co - nx] * x[i - nx];
+    if (y < ny - 1) s -= cy[co] * x[i + nx];
+    if (xi > 0) s -= cx[co - 1] * x[i - 1];
+    if (xi < nx - 1) s -= cx[co] * x[i + 1];
+    out[i] = s;
+}
+
+/* out = P^-1 r, P the z-column blocks of M (block Jacobi, as sssfab.diffusion): one work item per
+ * (right-hand side, column), forward elimination then back substitution. */
+__kernel void column_solve(__global const real *r, __global real *out,
+                           __global const int *channel, __global const int *active,
+                           __global const real *factor, __global const real *pivot, __global const real *cz,
+                           int nz, int ny, int nx, int n_batch)
+{
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long i = get_global_id(0);
+    if (i >= n_batch * plane) return;
+    const int b = (int)(i / plane);
+    if (!active[b]) return;
+    const long column = i - b * plane;
+    const long base = b * n + column;
+    const long co = channel[b] * n + column;
+    real forward = r[base];
+    out[base] = forward;
+    for (int z = 1; z < nz; ++z) {
+        forward = r[base + z * plane] - factor[co + z * plane] * forward;
+        out[base + z * plane] = forward;
+    }
+    const long last = (long)(nz - 1) * plane;
+    real value = out[base + last] / pivot[co + last];
+    out[base + last] = value;
+    for (int z = nz - 2; z >= 0; --z) {
+        value = (out[base + z * plane] + cz[co + z * plane] * value) / pivot[co + z * plane];
+        out[base + z * plane] = value;
+    }
+}
+
+/* Work-group tree sum of scratch[0 .. local size), the size a power of two; the sum ends in scratch[0]. */
+static void group_sum(__local real *scratch)
+{
+    const int lid = get_local_id(0);
+    for (int width = get_local_size(0) / 2; width > 0; width /= 2) {
+        barrier(CLK_LOCAL_MEM_FENCE);
+        if (lid < width) scratch[lid] += scratch[lid + width];
+    }
+    barrier(CLK_LOCAL_MEM_FENCE);
+}
+
+/* Partial sums of a . b per right-hand side: global size (groups * local, n_batch), partial[b][group]. */
+__kernel void dot_partials(__global const real *a, __global const real *b_vec, long n,
+                           __global const int *active, __global real *partial, __local real *scratch)
+{
+    const int b = get_global_id(1);
+    if (!active[b]) return;
+    const long off = b * n;
+    real s = 0;
+    for (long v = get_global_id(0); v < n; v += get_global_size(0)) s += a[off + v] * b_vec[off + v];
+    scratch[get_local_id(0)] = s;
+    group_sum(scratch);
+    if (get_local_id(0) == 0) partial[b * get_num_groups(0) + get_group_id(0)] = scratch[0];
+}
+
+/* Partial sums of r . z and r . r per right-hand side (as dot_partials). */
+__kernel void residual_partials(__global const real *r, __global const real *z_vec, long n,
+                                __global const int *active, __global real *partial_rz, __global real *partial_rr,
+                                __local real *scratch_rz, __local real *scratch_rr)
+{
+    const int b = get_global_id(1);
+    if (!active[b]) return;
+    const long off = b * n;
+    real rz = 0, rr = 0;
+    for (long v = get_global_id(0); v < n; v += get_global_size(0)) {
+        const real value = r[off + v];
+        rz += value * z_vec[off + v];
+        rr += value * value;
+    }
+    const int lid = get_local_id(0);
+    scratch_rz[lid] = rz;
+    scratch_rr[lid] = rr;
+    group_sum(scratch_rz);
+    group_sum(scratch_rr);
+    if (lid == 0) {
+        const long at = b * get_num_groups(0) + get_group_id(0);
+        partial_rz[at] = scratch_rz[0];
+        partial_rr[at] = scratch_rr[0];
+    }
+}
+
+static real sum_partials(__global const real *partial, int b, int groups)
+{
+    real s = 0;
+    for (int g = 0; g < groups; ++g) s += partial[b * groups + g];
+    return s;
+}
+
+/* Start of the iterations (x = 0, r = b, z = P^-1 r): rho = r . z and the stopping threshold
+ * tolerance^2 |b|^2; a zero right-hand side has the solution 0 and is inactive from the start. */
+__kernel void cg_start(__global const real *partial_rz, __global const real *partial_rr, int groups,
+                       real tolerance_squared, __global real *rho, __global real *threshold,
+                       __global int *active, int n_batch)
+{
+    const int b = get_global_id(0);
+    if (b >= n_batch) return;
+    const real rr = sum_partials(partial_rr, b, groups);
+    rho[b] = sum_partials(partial_rz, b, groups);
+    threshold[b] = tolerance_squared * rr;
+    active[b] = rr > 0;
+}
+
+/* alpha = rho / (p . M p). */
+__kernel void cg_alpha(__global const real *partial_pq, int groups, __global const real *rho,
+                       __global real *alpha, __global const int *active, int n_batch)
+{
+    const int b = get_global_id(0);
+    if (b >= n_batch || !active[b]) return;
+    alpha[b] = rho[b] / sum_partials(partial_pq, b, groups);
+}
+
+/* x += alpha p, r -= alpha q. */
+__kernel void cg_update(__global real *x, __global real *r, __global const real *p, __global const real *q,
+                        __global const real *alpha, __global const int *active, long n, int n_batch)
+{
+    const long i = get_global_id(0);
+    if (i >= n_batch * n) return;
+    const int b = (int)(i / n);
+    if (!active[b]) return;
+    x[i] += alpha[b] * p[i];
+    r[i] -= alpha[b] * q[i];
+}
+
+/* After an update: count it, stop where |r|^2 < threshold, else beta = rho_new / rho. */
+__kernel void cg_beta(__global const real *partial_rz, __global const real *partial_rr, int groups,
+                      __global real *rho, __global real *beta, __global const real *threshold,
+                      __global int *active, __global int *iterations, int n_batch)
+{
+    const int b = get_global_id(0);
+    if (b >= n_batch || !active[b]) return;
+    iterations[b] += 1;
+    if (sum_partials(partial_rr, b, groups) < threshold[b]) {
+        active[b] = 0;
+        return;
+    }
+    const real rho_new = sum_partials(partial_rz, b, groups);
+    beta[b] = rho_new / rho[b];
+    rho[b] = rho_new;
+}
+
+/* p = beta p + z. */
+__kernel void cg_direction(__global real *p, __global const real *z_vec, __global const real *beta,
+                           __global const int *active, long n, int n_batch)
+{
+    const long i = get_global_id(0);
+    if (i >= n_batch * n) return;
+    const int b = (int)(i / n);
+    if (!active[b]) return;
+    p[i] = beta[b] * p[i] + z_vec[i];
+}
+
+/* Right-hand side of a unit-power light on top pixel light[b]: 4 g / (1 - F_dr) on its top cell
+ * (the buffer is zero elsewhere). One work item per right-hand side. */
+__kernel void light_sources(__global real *rhs, __global const int *channel, __global const int *light,
+                            __global const real *g_top, long n, int pixels, real f_dr, int n_batch)
+{
+    const int b = get_global_id(0);
+    if (b >= n_batch) return;
+    rhs[b * n + light[b]] = 4 * g_top[channel[b] * pixels + light[b]] / (1 - f_dr);
+}
+
+/* R'_d (mm^-2) at top pixel o of the light of right-hand side b: g phi, plus at the lit pixel
+ * 1 / A - 4 g / ((1 - F_dr) A) (sssfab.diffusion, "Responses"). */
+static real emergent(__global const real *phi, __global const real *g_top, int b, int c, int o, int lit,
+                     long n, int pixels, real area, real f_dr)
+{
+    real value = g_top[c * pixels + o] * phi[b * n + o];
+    if (o == lit) value += 1 / area - 4 * g_top[c * pixels + lit] / ((1 - f_dr) * area);
+    return value;
+}
+
+/* The top pixel of window entry k = (dy + W) (2W + 1) + (dx + W) around pixel lit, or -1 outside. */
+static int window_pixel(int lit, int k, int window, int ny, int nx)
+{
+    const int side = 2 * window + 1;
+    const int y = lit / nx + k / side - window;
+    const int x = lit % nx + k % side - window;
+    return (y >= 0 && y < ny && x >= 0 && x < nx) ? y * nx + x : -1;
+}
+
+/* out[light][k][channel] = R'_d over the window (0 outside the grid). Global size ((2W+1)^2, n_batch). */
+__kernel void gather_responses(__global const real *phi, __global real *out,
+                               __global const int *channel, __global const int *light, __global const real *g_top,
+                               long n, int ny, int nx, int window, real area, real f_dr)
+{
+    const int k = get_global_id(0), b = get_global_id(1);
+    const int entries = (2 * window + 1) * (2 * window + 1);
+    if (k >= entries) return;
+    const int c = channel[b], lit = light[b];
+    const int o = window_pixel(lit, k, window, ny, nx);
+    out[((long)lit * entries + k) * 3 + c] = o < 0 ? 0 : emergent(phi, g_top, b, c, o, lit, n, ny * nx, area, f_dr);
+}
+
+/* Over each light's window: squares[b][k] = (R' - R)^2, d_response[b][o] = dE/dR' = 2 A^2 (R' - R),
+ * and the adjoint right-hand side g d_response on the top cells (both buffers zero elsewhere). */
+__kernel void window_residuals(__global const real *phi, __global const real *target,
+                               __global const int *channel, __global const int *light, __global const real *g_top,
+                               __global real *squares, __global real *d_response, __global real *adjoint_rhs,
+                               long n, int ny, int nx, int window, real area, real f_dr)
+{
+    const int k = get_global_id(0), b = get_global_id(1);
+    const int entries = (2 * window + 1) * (2 * window + 1);
+    if (k >= entries) return;
+    const int c = channel[b], lit = light[b], pixels = ny * nx;
+    const int o = window_pixel(lit, k, window, ny, nx);
+    if (o < 0) {
+        squares[b * entries + k] = 0;
+        return;
+    }
+    const real residual = emergent(phi, g_top, b, c, o, lit, n, pixels, area, f_dr)
+                          - target[((long)lit * entries + k) * 3 + c];
+    squares[b * entries + k] = residual * residual;
+    const real d = 2 * (area * area) * residual;
+    d_response[(long)b * pixels + o] = d;
+    adjoint_rhs[b * n + o] = g_top[c * pixels + o] * d;
+}
+
+/* grad_kappa, grad_sigma [3][nz][ny][nx] += the contributions of the batch's lights, with
+ * phi and psi the forward and adjoint fields (sssfab.diffusion, "Objective and gradient"):
+ * dE/dsigma_a = -V sum psi phi; dE/dkappa = -sum over faces dC/dkappa (psi - psi')(phi - phi')
+ * - sum over bottom and side faces dG/dkappa psi phi, plus on the top cells the terms of g in
+ * M, in the light's source and in R'. One work item per (channel, cell). */
+__kernel void accumulate_gradient(__global const real *phi, __global const real *psi,
+                                  __global const int *channel, __global const int *light,
+                                  __global const real *d_response, __global const real *kappa,
+                                  __global real *grad_kappa, __global real *grad_sigma, int n_batch,
+                                  int nz, int ny, int nx, real hz, real hy, real hx,
+                                  real c_top, real c_bottom, real c_sides, real f_dr)
+{
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long i = get_global_id(0);
+    if (i >= 3 * n) return;
+    const int c = (int)(i / n);
+    const long v = i - c * n;
+    const int z = (int)(v / plane);
+    const int y = (int)((v / nx) % ny);
+    const int x = (int)(v % nx);
+    const int pixel = (int)(v % plane);
+    const real k = kappa[i];
+    const real rz = hy * hx / hz, ry = hz * hx / hy, rx = hz * hy / hx;
+    const real area = hy * hx;
+    const long step[6] = {-plane, plane, -nx, nx, -1, 1};
+    const bool inside[6] = {z > 0, z < nz - 1, y > 0, y < ny - 1, x > 0, x < nx - 1};
+    const real ratio[6] = {rz, rz, ry, ry, rx, rx};
+    real d_face[6];
+    for (int f = 0; f < 6; ++f) d_face[f] = inside[f] ? face_derivative(ratio[f], k, kappa[i + step[f]]) : 0;
+    real d_boundary = 0;
+    if (z == nz - 1) d_boundary += boundary_derivative(k, area, hz, c_bottom);
+    if (y == 0) d_boundary += boundary_derivative(k, hz * hx, hy, c_sides);
+    if (y == ny - 1) d_boundary += boundary_derivative(k, hz * hx, hy, c_sides);
+    if (x == 0) d_boundary += boundary_derivative(k, hz * hy, hx, c_sides);
+    if (x == nx - 1) d_boundary += boundary_derivative(k, hz * hy, hx, c_sides);
+    const real dg = z == 0 ? boundary_derivative(k, 1, hz, c_top) : 0;
+
+    real gk = 0, psi_phi = 0;
+    for (int b = 0; b < n_batch; ++b) {
+        if (channel[b] != c) continue;
+        const long at = b * n + v;
+        const real ph = phi[at], ps = psi[at];
+        psi_phi += ps * ph;
+        for (int f = 0; f < 6; ++f)
+            if (inside[f]) gk -= d_face[f] * (ps - psi[at + step[f]]) * (ph - phi[at + step[f]]);
+        gk -= d_boundary * ps * ph;
+        if (z == 0) {
+            const real dr = d_response[(long)b * plane + pixel];
+            gk += dg * dr * ph - dg * area * ps * ph;
+            if (light[b] == pixel) gk += dg * 4 / (1 - f_dr) * ps - dg * 4 / ((1 - f_dr) * area) * dr;
+        }
+    }
+    grad_kappa[i] += gk;
+    grad_sigma[i] -= (hz * hy * hx) * psi_phi;
+}
