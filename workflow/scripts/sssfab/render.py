@@ -157,3 +157,29 @@ def plot_gamut_map(gamut_map, materials, path) -> None:
                        f"(Eq. 5 < {gamut_map.max_relative_error:g})", fontsize="medium")
         figure.colorbar(mesh, ax=axes, label="log$_{10}$ Eq. 5 error of the best layout")
     _save_png(figure, path)
+
+
+def plot_split(volume, volume_as_made, pieces, path) -> None:
+    """Maps of how far each inner boundary moved to be cuttable (mm), and of each piece's thickness (mm).
+
+    ``volume`` and ``volume_as_made``: :class:`sssfab.volume.LayeredVolume`
+    before and after; ``pieces``: :class:`sssfab.fab.heightfield.Piece` list.
+    """
+    n_boundaries = volume.boundaries.shape[-1] - 2
+    figure, axes = _figure(n_boundaries + len(pieces), columns=3)
+    extent = (0.0, volume.materials.shape[1] * volume.voxel_mm[0], volume.materials.shape[0] * volume.voxel_mm[1], 0.0)
+    for boundary, ax in zip(range(1, n_boundaries + 1), axes):
+        shift = volume_as_made.boundaries[..., boundary] - volume.boundaries[..., boundary]
+        limit = max(float(np.abs(shift).max()), 1e-6)
+        image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=extent)
+        figure.colorbar(image, ax=ax, label="shift (mm, + deeper)")
+        ax.set_title(f"boundary {boundary}: max |shift| {float(np.abs(shift).max()):.3f} mm")
+    for piece, ax in zip(pieces, axes[n_boundaries:]):
+        ex, ey = piece.extent_mm
+        image = ax.imshow(piece.thickness().nodes, cmap="viridis", extent=(0.0, ex, ey, 0.0))
+        figure.colorbar(image, ax=ax, label="thickness (mm)")
+        ax.set_title(f"{piece.name} ({piece.material}), flat {piece.flat}")
+    for ax in axes:
+        ax.set_xlabel("x (mm)")
+        ax.set_ylabel("y (mm)")
+    _save_png(figure, path)

@@ -1,0 +1,321 @@
+"""The job archive: manifest schema, checksums, setup sheet, and re-assembly of the block from the archive."""
+
+import base64
+import copy
+import hashlib
+import io
+import json
+import re
+import shutil
+import subprocess
+import zipfile
+
+import jsonschema
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from sssfab.fab import package
+from sssfab.fab.colours import material_colours
+from sssfab.fab.heightfield import Heightfield, Piece
+from sssfab.fab.tools import tool_table
+from sssfab.io import InputError
+from sssfab.materials import Material
+from sssfab.volume import Hardware, LayeredVolume
+
+PITCH = (1.0, 0.9)
+NODES = (8, 10)  # rows (y) x columns (x): a 10 x 8 node grid, 9 x 7 columns
+THICKNESS = 3.0
+SPLIT_DEPTH = 1.5  # layer 1 is cut at this plane into an upper and a lower piece
+MATERIALS = ("marble", "jade", "wax")
+HASH = "0123456789ab"
+VERSIONS = {"sssfab": "0.1.0", "trimesh": trimesh.__version__}
+BOTTOM_FIRST = ["layer2", "layer1-lower", "layer1-upper", "layer0"]
+
+
+def boundary(mean, amplitude, phase) -> Heightfield:
+    j, i = np.mgrid[0 : NODES[0], 0 : NODES[1]]
+    return Heightfield(mean + amplitude * np.sin(0.7 * i + phase) * np.cos(0.5 * j + phase), PITCH)
+
+
+def make_job():
+    """The 3-layer stack's pieces, its volume and its hardware."""
+    upper, lower = boundary(1.0, 0.3, 0.2), boundary(2.0, 0.3, 1.1)  # depths of boundaries 0|1 and 1|2 (mm)
+    pieces = [
+        Piece("layer0", 0, "marble", "top", 0.0, upper),
+        Piece("layer1-upper", 1, "jade", "bottom", SPLIT_DEPTH, upper),
+        Piece("layer1-lower", 1, "jade", "top", SPLIT_DEPTH, lower),
+        Piece("layer2", 2, "wax", "bottom", THICKNESS, lower),
+    ]
+    ny, nx = upper.cells
+    boundaries = np.stack([np.zeros((ny, nx)), upper.cell_means(), lower.cell_means(),
+                           np.full((ny, nx), THICKNESS)], axis=-1)
+    materials = np.broadcast_to(np.arange(3, dtype=np.int16), (ny, nx, 3)).copy()
+    volume = LayeredVolume(MATERIALS, materials, boundaries, (PITCH[0], PITCH[1], 0.1))
+    hardware = Hardware("test-mill", "mill", 3, 0.1, (PITCH[0], PITCH[1], 0.1),
+                        (nx * PITCH[0], ny * PITCH[1], THICKNESS))
+    return pieces, volume, hardware
+
+
+def write_job_files(directory, pieces, volume):
+    """STL (ASCII, exact coordinates), dummy STEP and G-code per piece and the volume: archive name -> path."""
+    files, roles = {}, piece_roles(pieces)
+    for piece in pieces:
+        vertices, faces = piece.mesh()
+        mesh = trimesh.Trimesh(vertices, faces, process=False)
+        for role, text in (("stl", mesh.export(file_type="stl_ascii")),
+                           ("step", f"ISO-10303-21; dummy solid of {piece.name}\n"),
+                           ("gcode", f"(program of {piece.name})\nG21 G90\nT1 M6\nG0 Z5\nM30\n")):
+            name = roles[piece.name][role]
+            (directory / name).parent.mkdir(exist_ok=True)
+            (directory / name).write_text(text)
+            files[name] = directory / name
+    volume.save(directory / "volume.npz")
+    files["volume.npz"] = directory / "volume.npz"
+    return files
+
+
+def piece_roles(pieces):
+    return {p.name: {"gcode": f"gcode/{p.name}.nc", "step": f"step/{p.name}.step", "stl": f"stl/{p.name}.stl"}
+            for p in pieces}
+
+
+def mill_manifest(pieces, hardware, stock_z=4.0):
+    tools = tool_table([{"number": 1, "kind": "flat", "diameter_mm": 6.0, "flute_length_mm": 20.0},
+                        {"number": 4, "kind": "ball", "diameter_mm": 1.0, "flute_length_mm": 8.0}])
+    return package.build_manifest(
+        "mill", hardware, pieces,
+        stock_sizes={p.name: (hardware.volume_mm[0] + 1.0, hardware.volume_mm[1] + 1.0, stock_z) for p in pieces},
+        tools={p.name: [tools[1], tools[4]] for p in pieces},
+        materials=MATERIALS,
+        files={"volume": "volume.npz", "pieces": piece_roles(pieces)},
+        config_hash=HASH, versions=VERSIONS, extra={"envelope_mm": (660, 460, 610)},
+    )
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    directory = tmp_path_factory.mktemp("job")
+    pieces, volume, hardware = make_job()
+    files = write_job_files(directory, pieces, volume)
+    manifest = mill_manifest(pieces, hardware)
+    sheet = directory / "setup.html"
+    package.write_setup_sheet(sheet, manifest, pieces, material_colours(MATERIALS))
+    archive = directory / "job.zip"
+    package.write_package(archive, manifest, files, sheet)
+    return {"dir": directory, "pieces": pieces, "volume": volume, "hardware": hardware, "files": files,
+            "manifest": manifest, "sheet": sheet, "archive": archive}
+
+
+def repackage(job, manifest, name):
+    path = job["dir"] / name
+    package.write_package(path, manifest, job["files"], job["sheet"])
+    return path
+
+
+def rewrite_zip(source, target, change):
+    """Copy an archive member by member; ``change(name, data)`` returns the new bytes or None to drop it."""
+    with zipfile.ZipFile(source) as old, zipfile.ZipFile(target, "w") as new:
+        for name in old.namelist():
+            data = change(name, old.read(name))
+            if data is not None:
+                new.writestr(name, data)
+
+
+def test_manifest_follows_the_schema_and_the_pieces(job):
+    manifest, pieces = job["manifest"], job["pieces"]
+    jsonschema.validate(json.loads(json.dumps(manifest)), package.manifest_schema())
+    assert manifest["assembly_order"] == BOTTOM_FIRST
+    assert manifest["block"]["size_mm"] == [9.0, 7 * 0.9, THICKNESS]
+    for entry, piece in zip(manifest["pieces"], pieces):
+        assert entry["name"] == piece.name and entry["material"] == piece.material
+        np.testing.assert_array_equal(np.array(entry["to_stack"]), piece.to_stack())
+        assert entry["tools"] == [1, 4]
+        assert entry["max_height_mm"] == pytest.approx(piece.thickness().nodes.max(), abs=1e-12)
+    assert [t["number"] for t in manifest["tools"]] == [1, 4]
+
+
+@pytest.mark.parametrize("path, named", [
+    (("config_hash",), r"\$: 'config_hash' is a required property"),
+    (("versions", "sssfab"), r"\$\.versions: 'sssfab' is a required property"),
+    (("pieces", 1, "to_stack"), r"\$\.pieces\[1\]: 'to_stack' is a required property"),
+    (("machine", "name"), r"\$\.machine: 'name' is a required property"),
+])
+def test_missing_required_field_is_named(job, path, named):
+    manifest = copy.deepcopy(job["manifest"])
+    holder = manifest
+    for key in path[:-1]:
+        holder = holder[key]
+    del holder[path[-1]]
+    with pytest.raises(ValueError, match=named):
+        package.validate_manifest(manifest)
+
+
+def test_inconsistent_manifest_is_rejected(job):
+    unknown_tool = copy.deepcopy(job["manifest"])
+    unknown_tool["pieces"][2]["tools"] = [1, 9]
+    with pytest.raises(ValueError, match=r"\$\.pieces\[2\]\.tools: tool 9 is not in \$\.tools"):
+        package.validate_manifest(unknown_tool)
+    mirrored = copy.deepcopy(job["manifest"])
+    mirrored["pieces"][0]["to_stack"][1][1] = 1.0  # a mirror in z only: not a rigid motion
+    with pytest.raises(ValueError, match=r"\$\.pieces\[0\]\.to_stack: .* is not a rotation"):
+        package.validate_manifest(mirrored)
+    bad_row = copy.deepcopy(job["manifest"])
+    bad_row["pieces"][0]["to_stack"][3] = [0, 0, 1, 1]
+    with pytest.raises(ValueError, match=r"\$\.pieces\[0\]\.to_stack\[3\]: .* was expected"):
+        package.validate_manifest(bad_row)
+
+
+def test_stock_lower_than_the_piece_is_rejected(job):
+    thickest = max(p.machining_heights().nodes.max() for p in job["pieces"])
+    with pytest.raises(ValueError, match=r"stock_sizes\['layer\d.*'\]"):
+        mill_manifest(job["pieces"], job["hardware"], stock_z=0.5 * thickest)
+
+
+def test_package_checksums_verify_with_sha256sum(job, tmp_path):
+    assert package.verify_package(job["archive"]) == job["manifest"]
+    with zipfile.ZipFile(job["archive"]) as archive:
+        names = set(archive.namelist())
+        archive.extractall(tmp_path)
+    assert names == {"manifest.json", "setup.html", "SHA256SUMS", *job["files"]}
+    listed = (tmp_path / "SHA256SUMS").read_text().splitlines()
+    assert {line.split("  ", 1)[1] for line in listed} == names - {"SHA256SUMS"}
+    for line in listed:
+        digest, name = line.split("  ", 1)
+        assert hashlib.sha256((tmp_path / name).read_bytes()).hexdigest() == digest
+    if shutil.which("sha256sum"):
+        subprocess.run(["sha256sum", "--quiet", "-c", "SHA256SUMS"], cwd=tmp_path, check=True)
+
+
+def test_package_holds_exactly_the_named_files(job):
+    files = dict(job["files"])
+    del files["stl/layer2.stl"]
+    with pytest.raises(ValueError, match=r"named but not given \['stl/layer2\.stl'\]"):
+        package.write_package(job["dir"] / "short.zip", job["manifest"], files, job["sheet"])
+    assert not (job["dir"] / "short.zip").exists()
+
+
+def test_installed_versions():
+    assert package.installed_versions(["numpy", "trimesh"]) == {"numpy": np.__version__, "trimesh": trimesh.__version__}
+    with pytest.raises(ValueError, match="'no-such-package' is not installed"):
+        package.installed_versions(["no-such-package"])
+
+
+def test_package_is_reproducible(job):
+    again = repackage(job, job["manifest"], "again.zip")
+    assert again.read_bytes() == job["archive"].read_bytes()
+
+
+def test_tampered_member_is_named(job, tmp_path):
+    tampered = tmp_path / "tampered.zip"
+    rewrite_zip(job["archive"], tampered,
+                lambda name, data: data.replace(b"G0 Z5", b"G0 Z0") if name == "gcode/layer1-lower.nc" else data)
+    with pytest.raises(InputError, match=r"member gcode/layer1-lower\.nc: sha256 .* differs"):
+        package.verify_package(tampered)
+    unlisted = tmp_path / "unlisted.zip"
+    rewrite_zip(job["archive"], unlisted, lambda name, data: data)
+    with zipfile.ZipFile(unlisted, "a") as archive:
+        archive.writestr("notes.txt", "stray")
+    with pytest.raises(InputError, match=r"member notes\.txt: no checksum"):
+        package.verify_package(unlisted)
+    invalid = tmp_path / "invalid.zip"
+    manifest = copy.deepcopy(job["manifest"])
+    del manifest["config_hash"]
+    text = json.dumps(manifest).encode()
+    rewrite_zip(job["archive"], invalid, lambda name, data: text if name == "manifest.json" else re.sub(
+        rb"[0-9a-f]{64}(?=  manifest.json)", hashlib.sha256(text).hexdigest().encode(), data)
+        if name == "SHA256SUMS" else data)
+    with pytest.raises(InputError, match=r"member manifest\.json: manifest: \$: 'config_hash' is a required"):
+        package.verify_package(invalid)
+    dropped = tmp_path / "dropped.zip"
+    rewrite_zip(job["archive"], dropped, lambda name, data: None if name == "stl/layer0.stl" else data)
+    with pytest.raises(InputError, match=r"member stl/layer0\.stl: missing"):
+        package.verify_package(dropped)
+
+
+def test_reassembly_gives_the_block_back_exactly(job):
+    report = package.reassemble(job["archive"])
+    assert report.ok, report.failures
+    block = 9.0 * 7 * 0.9 * THICKNESS
+    assert abs(report.pieces_volume_mm3 - block) <= 1e-9 * block
+    assert abs(report.union_volume_mm3 - block) <= 1e-9 * block
+    assert report.uncovered_volume_mm3 <= 1e-9 * block
+    assert abs(report.overlap_mm3) <= 1e-9 * block and report.overlapping_pairs_mm3 == {}
+    np.testing.assert_allclose(report.union_bounds, [0, 0, -THICKNESS, 9.0, 6.3, 0], atol=1e-12)
+    for check, piece in zip(report.pieces, job["pieces"]):
+        assert check.volume_mm3 == pytest.approx(piece.volume_mm3(), rel=1e-12)
+        assert check.material_at_sample == piece.material
+        x, y, z = check.sample_point
+        depth = piece.surface.at(x, y)
+        assert min(depth, piece.flat_depth_mm) < -z < max(depth, piece.flat_depth_mm)  # inside the piece
+    assert json.loads(json.dumps(report.to_dict()))["ok"] is True
+
+
+def test_a_piece_left_unflipped_fails_reassembly(job):
+    manifest = copy.deepcopy(job["manifest"])
+    entry = next(p for p in manifest["pieces"] if p["name"] == "layer1-lower")
+    assert entry["flat"] == "top"
+    offset = np.eye(4)
+    offset[2, 3] = -(entry["flat_depth_mm"] + entry["max_height_mm"])  # inside the block's depth, not turned over
+    entry["to_stack"] = offset.tolist()
+    report = package.reassemble(repackage(job, manifest, "unflipped.zip"))
+    assert not report.ok
+    assert report.overlap_mm3 > 0.01
+    assert any(re.search(r"pieces .*layer1-lower.* overlap", failure) for failure in report.failures)
+    assert all("layer1-lower" in pair for pair in report.overlapping_pairs_mm3)
+    assert any("uncovered" in failure for failure in report.failures)
+
+
+def test_a_piece_of_the_wrong_material_fails_reassembly(job):
+    manifest = copy.deepcopy(job["manifest"])
+    manifest["pieces"][0]["material"] = "wax"
+    report = package.reassemble(repackage(job, manifest, "wrong-material.zip"))
+    assert report.failures == [f"piece layer0: the volume holds 'marble' at {report.pieces[0].sample_point}, "
+                               "the piece is 'wax'"]
+
+
+def embedded_images(text):
+    return [Image.open(io.BytesIO(base64.b64decode(data)))
+            for data in re.findall(r'<img [^>]*src="data:image/png;base64,([A-Za-z0-9+/=]+)"', text)]
+
+
+def test_setup_sheet_shows_each_piece_and_the_stack(job):
+    text = job["sheet"].read_text()
+    images = embedded_images(text)
+    assert len(images) == len(job["pieces"]) + 1 == text.count("<img ")
+    assert all(image.format == "PNG" and min(image.size) > 50 for image in images)
+    assert "UV-sensitive glass glue" in text
+    for step, name in enumerate(BOTTOM_FIRST, start=1):
+        assert f"<h2>Piece {step}: {name}</h2>" in text and f"gcode/{name}.nc" in text
+    assert "turned over about the x axis" in text and "as milled" in text
+
+
+def test_printer_job_has_no_pieces_and_a_cap_note(job, tmp_path):
+    _, volume, _ = make_job()
+    hardware = Hardware("test-printer", "printer", 3, 0.1, (PITCH[0], PITCH[1], 0.1), (9.0, 6.3, THICKNESS))
+    files = {"volume": "volume.npz", "model_3mf": "job.3mf", "meshes": {"marble": "marble.stl", "jade": "jade.stl"},
+             "slices": [f"slices/{k:03d}.png" for k in range(30)]}
+    cap = {"material": "marble", "thickness_mm": 0.3}
+    marble = Material("marble", np.array([0.0021, 0.0041, 0.0071]), np.array([2.19, 2.62, 3.00]))  # Jensen 2001
+    manifest = package.build_manifest("printer", hardware, [], {}, {}, [marble, "jade", "wax"], files, HASH,
+                                      VERSIONS, extra={"cap": cap})
+    jsonschema.validate(manifest, package.manifest_schema())
+    assert manifest["printer"]["cap"] == cap and "pieces" not in manifest
+    assert manifest["materials"][0] == {"name": "marble", "sigma_a": [0.0021, 0.0041, 0.0071],
+                                        "sigma_s_prime": [2.19, 2.62, 3.0], "eta": 1.5}
+    sheet = tmp_path / "setup.html"
+    package.write_setup_sheet(sheet, manifest, [], material_colours(MATERIALS), volume=volume)
+    text = sheet.read_text()
+    assert len(embedded_images(text)) == 1
+    assert "The top 0.3 mm of marble is a cap added for printing only" in text
+    assert "sigma_s' = 2.19, 2.62, 3 mm^-1" in text
+    with pytest.raises(ValueError, match="a printer job has no pieces to re-assemble"):
+        package.write_package(tmp_path / "printer.zip", manifest, {name: sheet for name in package.manifest_files(
+            manifest)}, sheet)
+        package.reassemble(tmp_path / "printer.zip")
+    with_pieces = dict(manifest, pieces=job["manifest"]["pieces"])
+    with pytest.raises(ValueError, match=r"\$\.pieces: a printer job has no pieces"):
+        package.validate_manifest(with_pieces)
+    with pytest.raises(ValueError, match=r"\$\.printer: material 'wood' is not in \$\.materials"):
+        package.validate_manifest(dict(manifest, printer=dict(manifest["printer"], cap={**cap, "material": "wood"})))

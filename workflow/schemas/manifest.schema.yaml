@@ -1,0 +1,215 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+title: sssfab job manifest
+description: >
+  The manifest.json of a job archive (sssfab.fab.package): what the machine
+  makes, from which stock, with which tools and programs, and how the parts go
+  together. Units: lengths in mm. Frames: a piece's files are in its machine
+  frame (x, y on the table, Z up, the flat side on the table at Z = 0); the
+  stack frame is x, y from the block's corner and Z = -depth below the viewed
+  top face, so the block spans [0, X] x [0, Y] x [-T, 0]. File names are
+  relative to the archive's root.
+type: object
+additionalProperties: false
+required: [format, kind, units, machine, block, materials, volume, config_hash, versions]
+
+$defs:
+  name:
+    type: string
+    pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+  file:
+    description: A relative path inside the archive (no leading /, no .. part).
+    type: string
+    pattern: "^(?!.*(^|/)\\.\\.?(/|$))[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*$"
+  positive:
+    type: number
+    exclusiveMinimum: 0
+  xyz:
+    description: Extent along x, y, z (mm).
+    type: array
+    items: {$ref: "#/$defs/positive"}
+    minItems: 3
+    maxItems: 3
+  rgb:
+    description: One coefficient per channel R G B (mm^-1).
+    type: array
+    items: {type: number, minimum: 0}
+    minItems: 3
+    maxItems: 3
+  row:
+    type: array
+    items: {type: number}
+    minItems: 4
+    maxItems: 4
+  transform:
+    description: >
+      4 x 4 rigid transform, row-major (a list of 4 rows): machine frame ->
+      stack frame, applied to column vectors (x, y, Z, 1).
+    type: array
+    prefixItems:
+      - {$ref: "#/$defs/row"}
+      - {$ref: "#/$defs/row"}
+      - {$ref: "#/$defs/row"}
+      - {const: [0, 0, 0, 1]}
+    minItems: 4
+    maxItems: 4
+
+properties:
+  format:
+    description: Manifest format and version.
+    const: sssfab-job/1
+  kind:
+    description: The machine that runs the job.
+    enum: [mill, printer]
+  units:
+    const: mm
+  machine:
+    type: object
+    additionalProperties: false
+    required: [name, kind, voxel_mm, n_layers, min_layer_mm]
+    properties:
+      name: {$ref: "#/$defs/name"}
+      kind: {enum: [mill, printer]}
+      envelope_mm:
+        description: Working range of the machine along X, Y, Z (mm).
+        $ref: "#/$defs/xyz"
+      voxel_mm: {$ref: "#/$defs/xyz"}
+      n_layers: {type: integer, minimum: 1}
+      min_layer_mm: {$ref: "#/$defs/positive"}
+  block:
+    description: The assembled block, [0, X] x [0, Y] x [0, T] in the stack frame (depth down).
+    type: object
+    additionalProperties: false
+    required: [size_mm, volume_mm3]
+    properties:
+      size_mm: {$ref: "#/$defs/xyz"}
+      volume_mm3: {$ref: "#/$defs/positive"}
+  materials:
+    description: The basis materials of the volume, by name; optics where known.
+    type: array
+    minItems: 1
+    items:
+      type: object
+      additionalProperties: false
+      required: [name]
+      properties:
+        name: {$ref: "#/$defs/name"}
+        sigma_a: {$ref: "#/$defs/rgb"}
+        sigma_s_prime: {$ref: "#/$defs/rgb"}
+        eta: {type: number, minimum: 1}
+  volume:
+    description: The layered volume the job makes (sssfab.volume.LayeredVolume NPZ).
+    $ref: "#/$defs/file"
+  film:
+    description: The colour transmission texture printed on the top film.
+    $ref: "#/$defs/file"
+  tools:
+    description: The tools of the job's programs (the tool changer's table).
+    type: array
+    items:
+      type: object
+      additionalProperties: false
+      required: [number, kind, diameter_mm, flute_length_mm]
+      properties:
+        number: {type: integer, minimum: 0}
+        kind: {enum: [flat, ball]}
+        diameter_mm: {$ref: "#/$defs/positive"}
+        flute_length_mm: {$ref: "#/$defs/positive"}
+  pieces:
+    description: The milled pieces.
+    type: array
+    items:
+      type: object
+      additionalProperties: false
+      required: [name, layer, material, flat, flat_depth_mm, stock_mm, max_height_mm, volume_mm3, tools,
+                 files, to_stack]
+      properties:
+        name: {$ref: "#/$defs/name"}
+        layer: {type: integer, minimum: 0}
+        material: {$ref: "#/$defs/name"}
+        flat:
+          description: "The side that is flat: bottom (milled as it lies) or top (turned over about x)."
+          enum: [top, bottom]
+        flat_depth_mm: {type: number, minimum: 0}
+        stock_mm:
+          description: Size of the stock block (x, y, z mm).
+          $ref: "#/$defs/xyz"
+        max_height_mm:
+          description: Highest point of the shaped side above the table (mm).
+          type: number
+          minimum: 0
+        volume_mm3: {$ref: "#/$defs/positive"}
+        tools:
+          description: Numbers of the tools the piece's program uses, in order of use.
+          type: array
+          items: {type: integer, minimum: 0}
+          minItems: 1
+        files:
+          type: object
+          additionalProperties: false
+          required: [gcode, step, stl]
+          properties:
+            gcode: {$ref: "#/$defs/file"}
+            step: {$ref: "#/$defs/file"}
+            stl: {$ref: "#/$defs/file"}
+        to_stack: {$ref: "#/$defs/transform"}
+  assembly_order:
+    description: Piece names in the order they are glued, bottom piece first.
+    type: array
+    items: {$ref: "#/$defs/name"}
+  printer:
+    description: The printer's files; the printer makes the whole block in one job.
+    type: object
+    additionalProperties: false
+    required: [model_3mf, meshes, slices]
+    properties:
+      model_3mf: {$ref: "#/$defs/file"}
+      meshes:
+        description: One mesh per material (stack frame).
+        type: array
+        minItems: 1
+        items:
+          type: object
+          additionalProperties: false
+          required: [material, file]
+          properties:
+            material: {$ref: "#/$defs/name"}
+            file: {$ref: "#/$defs/file"}
+      slices:
+        description: Voxel slice images, top slice first.
+        type: array
+        minItems: 1
+        items: {$ref: "#/$defs/file"}
+      cap:
+        description: A layer printed on top of the block for printing only, removed after printing.
+        type: object
+        additionalProperties: false
+        required: [material, thickness_mm]
+        properties:
+          material: {$ref: "#/$defs/name"}
+          thickness_mm: {$ref: "#/$defs/positive"}
+  config_hash:
+    description: The key of the job's stage (hash of the settings it depends on).
+    type: string
+    pattern: "^[0-9a-f]{8,64}$"
+  versions:
+    description: Versions of sssfab and the packages that made the files.
+    type: object
+    required: [sssfab]
+    additionalProperties: {type: string, minLength: 1}
+
+# A key that a kind of job must not have is `not: {}` with a description, which the
+# validator reports as the error (a plain `false` schema loses the key's path).
+allOf:
+  - if: {properties: {kind: {const: mill}}}
+    then:
+      required: [tools, pieces, assembly_order]
+      properties:
+        pieces: {minItems: 1}
+        printer: {not: {}, description: a mill job has no printer section}
+  - if: {properties: {kind: {const: printer}}}
+    then:
+      required: [printer]
+      properties:
+        pieces: {not: {}, description: "a printer job has no pieces: the printer makes the whole block"}
+        tools: {not: {}, description: a printer job has no milling tools}
+        assembly_order: {not: {}, description: a printer job has no assembly order}
