@@ -20,6 +20,10 @@ include: "workflow/rules/common.smk"
 include: "workflow/rules/calibrate.smk"
 include: "workflow/rules/gamut.smk"
 include: "workflow/rules/homogeneous.smk"
+include: "workflow/rules/split.smk"
+include: "workflow/rules/cad.smk"
+include: "workflow/rules/film.smk"
+include: "workflow/rules/package.smk"
 include: "workflow/rules/runs.smk"
 
 

@@ -20,3 +20,8 @@ dependencies:
       - matplotlib==3.11.2
       - pyyaml==6.0.4
       - jsonschema==4.26.0
+      - cadquery==2.8.0
+      - cadquery-ocp==7.9.3.1.1
+      - trimesh==5.2.4
+      - manifold3d==3.5.5
+      - pillow==13.0.0

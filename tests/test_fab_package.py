@@ -73,6 +73,8 @@ def write_job_files(directory, pieces, volume):
             files[name] = directory / name
     volume.save(directory / "volume.npz")
     files["volume.npz"] = directory / "volume.npz"
+    (directory / "assembly.step").write_text("ISO-10303-21; dummy assembly\n")
+    files["assembly.step"] = directory / "assembly.step"
     return files
 
 
@@ -89,7 +91,7 @@ def mill_manifest(pieces, hardware, stock_z=4.0):
         stock_sizes={p.name: (hardware.volume_mm[0] + 1.0, hardware.volume_mm[1] + 1.0, stock_z) for p in pieces},
         tools={p.name: [tools[1], tools[4]] for p in pieces},
         materials=MATERIALS,
-        files={"volume": "volume.npz", "pieces": piece_roles(pieces)},
+        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step"},
         config_hash=HASH, versions=VERSIONS, extra={"envelope_mm": (660, 460, 610)},
     )
 

@@ -24,7 +24,8 @@ from sssfab.volume import LayeredVolume
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = "tests/configs/tiny.yaml"
-STAGES = ("calibrate", "gamut", "homogeneous")
+STAGES = ("calibrate", "gamut", "homogeneous", "cad", "package")  # the tiny config is a printer
+MILL_STAGES = STAGES + ("split",)
 JOB = re.compile(r"^(?:local)?rule (\w+):\n((?:    .*\n?)*)", re.MULTILINE)
 KEY = re.compile(r"^    wildcards: key=(\w+)$", re.MULTILINE)
 NOTHING_TO_DO = "Nothing to be done"
@@ -99,7 +100,7 @@ def test_a_run_writes_its_index_pointing_at_the_keyed_outputs(made):
     index = run_index(made, "tiny")
     for stage, entry in index["stages"].items():
         assert entry["dir"] == f"results/{stage}/{entry['key']}"
-        assert all((made / path).is_file() for path in entry["outputs"].values())
+        assert all((made / path).exists() for path in entry["outputs"].values())  # files, and cad's folder
         link = made / "results" / "runs" / "tiny" / stage
         assert link.resolve() == (made / entry["dir"]).resolve()
     assert index["config"]["hardware"]["n_layers"] == 2
@@ -123,15 +124,15 @@ def test_a_made_config_plans_nothing(made):
     assert NOTHING_TO_DO in snakemake(made, TINY)
 
 
-def test_changing_a_mapping_setting_reruns_only_the_mapping(made):
+def test_changing_a_mapping_setting_reruns_the_mapping_and_what_follows_only(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"mapping": {"n_probe": 8}})))
-    assert set(jobs) == {"homogeneous", "all"}
+    assert set(jobs) == {"homogeneous", "cad", "package", "all"}
     assert jobs["homogeneous"].isdisjoint({keys_of(made, "tiny")["homogeneous"]})
 
 
 def test_changing_the_layer_count_reruns_the_gamut_and_what_follows_but_not_calibrate(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "three-layers", {"hardware": {"n_layers": 3}})))
-    assert set(jobs) == {"gamut", "homogeneous", "all"}
+    assert set(jobs) == {"gamut", "homogeneous", "cad", "package", "all"}
     assert jobs["gamut"].isdisjoint({keys_of(made, "tiny")["gamut"]})
 
 
@@ -177,17 +178,19 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     jobs = planned(snakemake(made, TINY, sweep))
     # two-marble is the tiny config already made: only the other variants' new stages run,
     # and the two three-layer variants share one gamut
-    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {"gamut": 1, "homogeneous": 3}
+    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
+        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3}
     assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
 
 
 @pytest.mark.parametrize(
     "configfiles, counts",
     [
-        (["config/config.yaml"], dict.fromkeys(STAGES, 1)),
-        (["config/mill.yaml"], dict.fromkeys(STAGES, 1)),
+        (["config/config.yaml"], dict.fromkeys(MILL_STAGES, 1)),
+        (["config/mill.yaml"], dict.fromkeys(MILL_STAGES, 1)),
         (["config/printer.yaml"], dict.fromkeys(STAGES, 1)),
-        (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"], {"calibrate": 1, "gamut": 2, "homogeneous": 4}),
+        (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"],
+         {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4}),
     ],
 )
 def test_the_shipped_configs_plan_their_stages(tmp_path, configfiles, counts):

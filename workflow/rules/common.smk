@@ -80,6 +80,7 @@ def check_variant(name, cfg):
         + list(hardware_problems(cfg["hardware"], cfg["materials"]))
         + list(map_problems(cfg["gamut"]["map"]))
         + list(target_problems(cfg["target"]))
+        + list(fabrication_problems(cfg["fabrication"], cfg["hardware"], cfg["materials"]))
     )
     if problems:
         listing = "\n".join(f"  - {problem}" for problem in problems)
@@ -181,6 +182,31 @@ def target_problems(target):
         yield "target.eta: required with sigma_a and sigma_s_prime (the paper's materials have 1.5)"
 
 
+def fabrication_problems(fabrication, hardware, materials):
+    mill, printer, film = fabrication["mill"], fabrication["printer"], fabrication["film"]
+    numbers = [tool["number"] for tool in mill["tools"]]
+    for number in sorted({n for n in numbers if numbers.count(n) > 1}):
+        yield f"fabrication.mill.tools: tool number {number} appears twice"
+    for key in ("roughing_tool", "finishing_tool"):
+        if mill[key] not in numbers:
+            yield f"fabrication.mill.{key}: tool {mill[key]} is not in fabrication.mill.tools (numbers {numbers})"
+    for index, number in enumerate(mill["rest_tools"]):
+        if number not in numbers:
+            yield f"fabrication.mill.rest_tools[{index}]: tool {number} is not in fabrication.mill.tools"
+    kinds = {tool["number"]: tool["kind"] for tool in mill["tools"]}
+    if kinds.get(mill["roughing_tool"]) == "ball":
+        yield f"fabrication.mill.roughing_tool: tool {mill['roughing_tool']} is a ball end mill; roughing needs a flat one"
+    if hardware["kind"] == "printer":
+        names = [material["name"] for material in materials]
+        if len(names) != 2:
+            yield f"materials: the printer builds with a resin and a support, two materials; {len(names)} are given"
+        elif printer["resin"] is not None and printer["resin"] not in names:
+            yield f"fabrication.printer.resin: '{printer['resin']}' is not one of the materials {names}"
+    if film["texture"] is not None:
+        yield from missing_file("fabrication.film.texture", film["texture"])
+        yield from missing_file("fabrication.film.ink_calibration", film["ink_calibration"])
+
+
 def missing_file(key, path):
     if not os.path.isfile(path):
         yield f"{key}: file '{path}' does not exist (relative paths are relative to {os.getcwd()})"
@@ -217,6 +243,10 @@ def normalised_paths(cfg):
     for key in ("measurement", "preset_table"):
         if cfg["target"][key] is not None:
             cfg["target"][key] = os.path.normpath(cfg["target"][key])
+    film = cfg["fabrication"]["film"]
+    for key in ("texture", "ink_calibration"):
+        if film[key] is not None:
+            film[key] = os.path.normpath(film[key])
     return cfg
 
 
@@ -271,6 +301,7 @@ def stage_records(cfg):
             "upstream": ["gamut"],
         },
     }
+    records.update(fabrication_records(cfg))
     keyed = {}
     for stage, spec in records.items():
         record = {
@@ -280,6 +311,50 @@ def stage_records(cfg):
         }
         keyed[stage] = (stage_key(stage, record), record)
     return keyed
+
+
+SPLIT_SETTINGS = (
+    "envelope_mm",
+    "min_piece_mm",
+    "max_boundary_shift_mm",
+    "boundary_tolerance_mm",
+    "stock_allowance_mm",
+    "tools",
+    "finishing_tool",
+)
+
+
+def fabrication_records(cfg):
+    """The records of the fabrication stages: the mill splits its layers into pieces before
+    ``cad``; the printer's ``cad`` reads the volume itself. ``film`` runs where a texture is given."""
+    fabrication, hardware = cfg["fabrication"], cfg["hardware"]
+    records = {}
+    if hardware["kind"] == "mill":
+        mill = fabrication["mill"]
+        records["split"] = {
+            "params": {"hardware": hardware, "mill": {key: mill[key] for key in SPLIT_SETTINGS}},
+            "files": [],
+            "upstream": ["homogeneous"],
+        }
+        records["cad"] = {"params": {"hardware": hardware, "machine": mill}, "files": [], "upstream": ["split"]}
+    else:
+        records["cad"] = {
+            "params": {"hardware": hardware, "machine": fabrication["printer"]},
+            "files": [],
+            "upstream": ["homogeneous"],
+        }
+    film = fabrication["film"]
+    upstream = ["calibrate", "homogeneous"] + list(records)
+    if "texture" in film:
+        records["film"] = {
+            "params": {"film": film, "hardware": hardware},
+            "files": [film["texture"], film["ink_calibration"]],
+            "upstream": [],
+        }
+        upstream.append("film")
+    machine = fabrication["mill"] if hardware["kind"] == "mill" else fabrication["printer"]
+    records["package"] = {"params": {"hardware": hardware, "machine": machine}, "files": [], "upstream": upstream}
+    return records
 
 
 def register_runs(variants):
@@ -340,5 +415,5 @@ def run_outputs(wildcards):
     )
 
 
-STAGES = {stage: {} for stage in ("calibrate", "gamut", "homogeneous")}
+STAGES = {stage: {} for stage in ("calibrate", "gamut", "homogeneous", "split", "cad", "film", "package")}
 RUNS = register_runs(resolve_variants(config))

@@ -25,6 +25,15 @@ $defs:
     items: {type: number, exclusiveMinimum: 0}
     minItems: 3
     maxItems: 3
+  cutting_data:
+    description: Cutting data of one material.
+    type: object
+    additionalProperties: false
+    required: [spindle_rpm, feed_mm_min, plunge_mm_min]
+    properties:
+      spindle_rpm: {type: number, exclusiveMinimum: 0}
+      feed_mm_min: {type: number, exclusiveMinimum: 0}
+      plunge_mm_min: {type: number, exclusiveMinimum: 0}
   positive_range:
     description: "[min, max] (mm^-1); min < max."
     type: array
@@ -271,6 +280,188 @@ properties:
         type: integer
         minimum: 1
         default: 3
+
+  fabrication:
+    description: >
+      Making the volume (paper Sec. 5): the mill's pieces and programs, the
+      printer's job, the colour film.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      mill:
+        description: The milling machine, its tools and how its programs cut.
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          envelope_mm:
+            description: Travel of the machine along x, y, z (the paper's Atrump M218, 660 x 460 x 610 mm).
+            $ref: "#/$defs/positive_xyz"
+            default: [660.0, 460.0, 610.0]
+          min_piece_mm:
+            description: Thinnest a milled piece may be anywhere (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0
+          max_boundary_shift_mm:
+            description: >
+              Most that making a layer boundary cuttable by the finishing tool
+              from both sides may move a column's boundary depth (mm); more stops
+              the split with the boundary and column named.
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0
+          boundary_tolerance_mm:
+            description: >
+              Largest interference allowed between the two pieces that meet at a
+              boundary, each milled with the finishing tool from its own side (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.02
+          stock_allowance_mm:
+            description: Raw stock left above a piece's highest point, faced off by the program (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0
+          tools:
+            description: >
+              The tool changer's end mills (the paper's machine holds 16, from 6
+              mm to 0.5 mm): number, kind (flat or ball), diameter and flute length (mm).
+            type: array
+            minItems: 1
+            items:
+              type: object
+              additionalProperties: false
+              required: [number, kind, diameter_mm, flute_length_mm]
+              properties:
+                number: {type: integer, minimum: 1}
+                kind: {enum: [flat, ball]}
+                diameter_mm: {type: number, exclusiveMinimum: 0}
+                flute_length_mm: {type: number, exclusiveMinimum: 0}
+            default:
+              - {number: 1, kind: flat, diameter_mm: 6.0, flute_length_mm: 30.0}
+              - {number: 2, kind: flat, diameter_mm: 3.0, flute_length_mm: 15.0}
+              - {number: 3, kind: ball, diameter_mm: 2.0, flute_length_mm: 10.0}
+              - {number: 4, kind: ball, diameter_mm: 1.0, flute_length_mm: 5.0}
+              - {number: 5, kind: ball, diameter_mm: 0.5, flute_length_mm: 3.0}
+          roughing_tool:
+            description: Number of the flat end mill that roughs in levels.
+            type: integer
+            default: 1
+          rest_tools:
+            description: Tools (largest first) that clear what the roughing tool left where the finisher would cut too much.
+            type: array
+            items: {type: integer}
+            default: [2]
+          finishing_tool:
+            description: Number of the tool of the finishing rasters; layer boundaries are made cuttable by it.
+            type: integer
+            default: 3
+          stepdown_mm:
+            description: Depth of cut per roughing level (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 1.0
+          roughing_stepover:
+            description: Roughing stepover as a fraction of the tool diameter.
+            type: number
+            exclusiveMinimum: 0
+            maximum: 1
+            default: 0.4
+          finish_allowance_mm:
+            description: Material roughing and rest machining leave for the finisher (mm).
+            type: number
+            minimum: 0
+            default: 0.2
+          finishing_stepover_mm:
+            description: Distance between finishing raster lines (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.2
+          safe_height_mm:
+            description: Height above the stock top of every rapid move (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 5.0
+          work_offset:
+            description: Work coordinate system of the programs; its origin is the stock's corner x = y = 0 on the table.
+            enum: [G54, G55, G56, G57, G58, G59]
+            default: G54
+          verify_pitch_mm:
+            description: >
+              Grid pitch of the material-removal simulation that checks each
+              program for overcut, rapids through stock and pass depths (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.2
+          cutting:
+            description: Spindle speed and feeds; per material (by name) where given, else the default.
+            type: object
+            additionalProperties: false
+            default: {}
+            properties:
+              default:
+                $ref: "#/$defs/cutting_data"
+                default: {spindle_rpm: 12000, feed_mm_min: 1200, plunge_mm_min: 300}
+              materials:
+                type: object
+                default: {}
+                additionalProperties: {$ref: "#/$defs/cutting_data"}
+      printer:
+        description: The multi-material printer's job (resin and support).
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          resin:
+            description: >
+              Name of the basis material the printer builds with; the other is
+              its support. Null: the first of materials.
+            type: [string, "null"]
+            default: null
+          slice_mm:
+            description: Thickness of one slice image (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.1
+          pixel_mm:
+            description: Pixel pitch of the slice images (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.1
+          cap_mm:
+            description: Thickness of the resin cap printed over a support top layer and removed after printing (mm).
+            type: number
+            exclusiveMinimum: 0
+            default: 0.3
+      film:
+        description: The colour film printed on a transparent sheet from the texture (paper Sec. 5).
+        type: object
+        additionalProperties: false
+        default: {}
+        properties:
+          dpi:
+            description: Resolution of the film printer (dots per inch).
+            type: number
+            exclusiveMinimum: 0
+            default: 600
+          texture:
+            description: >
+              Transmission of the film's inks per surface column, relative to
+              the bare film (EXR, RGB in (0, 1], one pixel per column of the
+              volume). Null: no film (the paper's homogeneous results carry no
+              texture).
+            type: [string, "null"]
+            minLength: 1
+            default: null
+          ink_calibration:
+            description: >
+              Measured ink transmission: a CSV of printed patches, their ink
+              coverages and their transmission under back light.
+            type: string
+            minLength: 1
+            default: config/samples/film/ink_calibration.csv
 
   sweep:
     description: >

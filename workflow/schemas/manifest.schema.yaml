@@ -152,6 +152,9 @@ properties:
             step: {$ref: "#/$defs/file"}
             stl: {$ref: "#/$defs/file"}
         to_stack: {$ref: "#/$defs/transform"}
+  assembly_step:
+    description: STEP of the whole stack, each piece placed by its to_stack and coloured by its material.
+    $ref: "#/$defs/file"
   assembly_order:
     description: Piece names in the order they are glued, bottom piece first.
     type: array
@@ -202,7 +205,7 @@ properties:
 allOf:
   - if: {properties: {kind: {const: mill}}}
     then:
-      required: [tools, pieces, assembly_order]
+      required: [tools, pieces, assembly_order, assembly_step]
       properties:
         pieces: {minItems: 1}
         printer: {not: {}, description: a mill job has no printer section}
@@ -213,3 +216,4 @@ allOf:
         pieces: {not: {}, description: "a printer job has no pieces: the printer makes the whole block"}
         tools: {not: {}, description: a printer job has no milling tools}
         assembly_order: {not: {}, description: a printer job has no assembly order}
+        assembly_step: {not: {}, description: a printer job has no assembly of pieces}

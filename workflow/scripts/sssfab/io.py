@@ -143,6 +143,22 @@ def read_exr(path) -> tuple[np.ndarray, dict]:
     return image, dict(exr.header())
 
 
+def read_texture(path, columns: tuple[int, int]) -> np.ndarray:
+    """A film texture [Ny, Nx, 3] from an RGB EXR: the transmission of each surface column, in (0, 1].
+
+    ``columns``: the volume's (Ny, Nx), which the image must match.
+    """
+    image, _ = read_exr(path)
+    if image.shape[:2] != tuple(columns):
+        raise InputError(f"{path}: texture of {image.shape[0]} x {image.shape[1]} pixels: expected the volume's "
+                         f"{columns[0]} x {columns[1]} columns (one pixel per column)")
+    bad = ~((image > 0) & (image <= 1))
+    if np.any(bad):
+        raise InputError(f"{path}: {int(bad.sum())} transmission values outside (0, 1], the first at "
+                         f"{_first_index(bad)}")
+    return image
+
+
 def _exr_attribute(key: str, value):
     if isinstance(value, (bool, np.bool_)):
         return int(value)

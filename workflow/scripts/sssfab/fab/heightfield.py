@@ -123,6 +123,20 @@ class Heightfield:
         return Heightfield(self.nodes[::-1].copy(), self.pitch_mm)
 
 
+def _box(x: float, y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
+    """The box [0, x] x [0, y] x [0, z] as a closed mesh with outward faces."""
+    vertices = np.array([[i * x, j * y, k * z] for k in (0, 1) for j in (0, 1) for i in (0, 1)], dtype=float)
+    faces = np.array([
+        [0, 2, 1], [1, 2, 3],  # bottom (Z = 0), facing down
+        [4, 5, 6], [5, 7, 6],  # top
+        [0, 1, 4], [1, 5, 4],  # y = 0
+        [2, 6, 3], [3, 6, 7],  # y = y
+        [0, 4, 2], [2, 4, 6],  # x = 0
+        [1, 3, 5], [3, 7, 5],  # x = x
+    ])
+    return vertices, faces
+
+
 @dataclass(frozen=True)
 class Piece:
     """One millable piece: a flat side and a shaped side (see the module docstring)."""
@@ -172,8 +186,12 @@ class Piece:
         The shaped side is :meth:`Heightfield.triangles` of the machining
         heights, the flat side the same triangulation at Z = 0 (reversed), and
         the four side walls join the border nodes of both; faces point outward.
+        A piece whose shaped side is flat too (a slab) is its box: 8 vertices, 12 faces.
         """
-        top_vertices, top_faces = self.machining_heights().triangles()
+        heights = self.machining_heights()
+        if np.all(heights.nodes == heights.nodes[0, 0]):
+            return _box(*heights.extent_mm, float(heights.nodes[0, 0]))
+        top_vertices, top_faces = heights.triangles()
         n = len(top_vertices)
         bottom_vertices = top_vertices.copy()
         bottom_vertices[:, 2] = 0.0

@@ -165,6 +165,8 @@ def manifest_files(manifest: dict) -> list[str]:
     files = [manifest["volume"]] + ([manifest["film"]] if "film" in manifest else [])
     for piece in manifest.get("pieces", []):
         files += [piece["files"][role] for role in ("gcode", "step", "stl")]
+    if "assembly_step" in manifest:
+        files.append(manifest["assembly_step"])
     printer = manifest.get("printer")
     if printer:
         files += [printer["model_3mf"]] + [mesh["file"] for mesh in printer["meshes"]] + list(printer["slices"])
@@ -225,7 +227,8 @@ def build_manifest(kind, hardware: Hardware, pieces, stock_sizes, tools, materia
     program uses, in order; materials: :class:`sssfab.materials.Material`
     objects or names; files: the job's file names in the archive by role:
     "volume" (the LayeredVolume NPZ), optionally "film"; for the mill
-    "pieces": piece name -> {"gcode", "step", "stl"}; for the printer
+    "pieces": piece name -> {"gcode", "step", "stl"} and "assembly" (the
+    stack's STEP); for the printer
     "model_3mf", "meshes" (material name -> mesh file) and "slices" (top slice
     first); config_hash: the stage's key; versions: package -> version
     ("sssfab" among them); extra: optionally "envelope_mm" (the machine's
@@ -265,6 +268,7 @@ def build_manifest(kind, hardware: Hardware, pieces, stock_sizes, tools, materia
         manifest["pieces"] = [_piece_entry(p, hardware, stock_sizes[p.name], tools[p.name], files["pieces"][p.name])
                               for p in pieces]
         manifest["assembly_order"] = assembly_order(pieces)
+        manifest["assembly_step"] = files["assembly"]
     else:
         if list(pieces):
             raise ValueError("a printer job has no pieces: the printer makes the whole block")

@@ -1,0 +1,80 @@
+"""The fabrication stages in the workflow: a tiny milling job run end to end, with a film, and its reruns."""
+
+import json
+
+import numpy as np
+import pytest
+
+from sssfab import io
+from sssfab.fab import gcode, package
+from test_workflow_dag import SnakemakeFailed, copy_workflow, keys_of, overrides, planned, snakemake
+
+TINY_MILL = "tests/configs/tiny_mill.yaml"
+
+
+def with_film(workdir):
+    """An override that gives the job a film: a texture of one pixel per column (6 x 8)."""
+    texture = np.linspace(0.3, 1.0, 6 * 8 * 3).reshape(6, 8, 3)
+    io.write_exr(workdir / "texture.exr", texture, {})
+    return overrides(workdir, "film", {"fabrication": {"film": {"texture": "texture.exr", "dpi": 100}}})
+
+
+@pytest.fixture(scope="module")
+def made(tmp_path_factory):
+    workdir = copy_workflow(tmp_path_factory.mktemp("mill"))
+    film = with_film(workdir)
+    snakemake(workdir, TINY_MILL, film, dry_run=False)
+    return workdir, film
+
+
+def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
+    workdir, _ = made
+    keys = keys_of(workdir, "tiny-mill")
+    assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package"}
+    archive = workdir / f"results/package/{keys['package']}/job.zip"
+    manifest = package.verify_package(archive)
+    assert manifest["kind"] == "mill" and manifest["config_hash"] == keys["package"]
+    assert manifest["film"] == "film.png" and manifest["assembly_step"] == "assembly.step"
+    assert [piece["name"] for piece in manifest["pieces"]] == list(reversed(manifest["assembly_order"]))
+    assert package.reassemble(archive).ok
+    cad = json.loads((workdir / f"results/cad/{keys['cad']}/cad.json").read_text())
+    for piece in cad["pieces"]:
+        assert piece["verification"]["ok"] and piece["verification"]["overcut_mm"] <= 0.005
+        assert piece["solid"]["valid"] and piece["solid"]["volume_relative_error"] <= 1e-6
+        text = (workdir / f"results/cad/{keys['cad']}/files/{piece['files']['gcode']}").read_text()
+        assert gcode.parse_program(text)[-1].kind in ("rapid", "feed")
+
+
+def test_a_feed_change_reruns_only_the_programs_and_the_package(made):
+    workdir, film = made
+    feed = overrides(workdir, "feed", {"fabrication": {"mill": {"cutting": {"default": {
+        "spindle_rpm": 9000, "feed_mm_min": 800, "plunge_mm_min": 200}}}}})
+    assert set(planned(snakemake(workdir, TINY_MILL, film, feed))) == {"cad", "package", "all"}
+
+
+def test_a_finishing_tool_change_reruns_the_split(made):
+    workdir, film = made
+    tool = overrides(workdir, "tool", {"fabrication": {"mill": {"finishing_tool": 4}}})
+    assert set(planned(snakemake(workdir, TINY_MILL, film, tool))) == {"split", "cad", "package", "all"}
+
+
+def test_a_film_resolution_change_reruns_only_the_film_and_the_package(made):
+    workdir, film = made
+    dpi = overrides(workdir, "dpi", {"fabrication": {"film": {"dpi": 150}}})
+    assert set(planned(snakemake(workdir, TINY_MILL, film, dpi))) == {"film", "package", "all"}
+
+
+@pytest.mark.parametrize(
+    "settings, message",
+    [
+        ({"fabrication": {"mill": {"finishing_tool": 9}}}, "fabrication.mill.finishing_tool: tool 9 is not in"),
+        ({"fabrication": {"mill": {"roughing_tool": 3}}}, "fabrication.mill.roughing_tool: tool 3 is a ball"),
+        ({"fabrication": {"film": {"texture": "missing.exr"}}}, "fabrication.film.texture: file 'missing.exr'"),
+        ({"fabrication": {"mill": {"stepdown_mm": -1}}}, "stepdown_mm"),
+    ],
+)
+def test_bad_fabrication_settings_stop_before_any_job(tmp_path, settings, message):
+    workdir = copy_workflow(tmp_path)
+    with pytest.raises(SnakemakeFailed, match=message):
+        snakemake(workdir, TINY_MILL, overrides(workdir, "bad", settings))
+    assert not (workdir / "results").exists()

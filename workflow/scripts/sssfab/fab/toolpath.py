@@ -1,0 +1,715 @@
+"""Milling toolpaths of one piece: the drop-cutter, roughing, rest machining, finishing.
+
+Frame: the piece's machine frame (:mod:`sssfab.fab.heightfield`): x, y on the
+table, Z up, the flat side on the table at Z = 0, the shaped side at Z =
+``piece.machining_heights()``; the stock fills the footprint [0, X] x [0, Y]
+from Z = 0 to the stock top. Tool positions are tool-tip points (x, y, Z) in mm.
+
+Drop-cutter. The lowest tip height at which a tool does not enter the piece is
+the largest requirement over the features of the piecewise-linear surface
+within the tool's radius R (the surface's triangles, their edges and their
+vertices; the piece's side walls add nothing, since a wall is never higher
+than its top edge):
+
+* ball (centre c = Z + R): c is the maximum of the concave function
+  p_z + sqrt(R^2 - d^2) over the surface points p at horizontal distance d <=
+  R; on a triangle its maximum is the facet contact (plane value + R sqrt(1 +
+  |g|^2), valid where the contact point p + R g / sqrt(1 + |g|^2) lies in the
+  triangle), else on an edge (the contact of a circle of radius sqrt(R^2 -
+  e^2), e the distance to the edge's line, with the edge's slope m: value z +
+  m s0 + sqrt(R^2 - e^2) sqrt(1 + m^2), valid where its contact point lies on
+  the edge), else at a vertex (z + sqrt(R^2 - d^2));
+* flat (the tip plane is the disk): Z is the maximum of the linear surface
+  over disk and triangle, reached on the circle (plane value + R |g| at p + R
+  g / |g|, valid inside the triangle) or at an end of an edge clipped to the
+  disk (which covers the vertices).
+
+Only the grid squares that meet the disk's bounding box are visited, one
+offset of that window at a time over all positions at once. Positions whose
+tool meets no part of the footprint see no material: -inf.
+
+Planning (:func:`plan`): roughing with a flat end mill in levels from the
+stock top down, rest machining with smaller tools where the earlier ones left
+material, both leaving the finish allowance above their drop-cutter surface;
+then finishing rasters along x and along y on the finishing tool's
+drop-cutter surface, sampled at a spacing proven to keep every straight move
+within the chord tolerance of it (:func:`_finishing_spacing`). Cuts are
+separated by retracts to the safe height; the lines of one raster are joined
+by feed moves along the footprint's edge that follow the same surfaces.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.ndimage
+
+from .heightfield import Heightfield, Piece
+from .machining import Stock
+from .tools import Tool
+
+log = logging.getLogger(__name__)
+
+#: Positions evaluated together by the drop-cutter (bounds its temporary arrays).
+DROP_CUTTER_CHUNK = 1 << 15
+#: Slack of the point-in-triangle tests (in units of the grid square).
+_INSIDE_SLACK = 1e-12
+
+
+class _SurfaceFeatures:
+    """The features of a heightfield, arranged on its grid for the drop-cutter.
+
+    Squares (j, i), [ny, nx]: the four triangles (bottom, right, top, left, as
+    in :meth:`Heightfield.at`) with their gradients, the four diagonals from
+    the corners (0,0), (1,0), (1,1), (0,1) to the centre, and the centre.
+    Horizontal edges (j, i) from node (j, i) to (j, i+1) [ny+1, nx], vertical
+    edges from (j, i) to (j+1, i) [ny, nx+1], corners [ny+1, nx+1].
+    """
+
+    def __init__(self, surface: Heightfield):
+        z = surface.nodes
+        px, py = surface.pitch_mm
+        self.px, self.py = px, py
+        self.ny, self.nx = surface.cells
+        c = surface.centres()
+        z00, z10, z01, z11 = z[:-1, :-1], z[:-1, 1:], z[1:, :-1], z[1:, 1:]
+        self.centre = c.ravel()
+        self.corner = z.ravel()
+        # Gradients (g_x, g_y) of the bottom, right, top and left triangles: each
+        # is the plane through its two corners and the square's centre.
+        gx = np.stack([(z10 - z00) / px, (z10 + z11 - 2 * c) / px, (z11 - z01) / px, (2 * c - z00 - z01) / px])
+        gy = np.stack([(2 * c - z00 - z10) / py, (z11 - z10) / py, (z01 + z11 - 2 * c) / py, (z01 - z00) / py])
+        self.gx = gx.reshape(4, -1)
+        self.gy = gy.reshape(4, -1)
+        self.slope = np.hypot(gx, gy).max(axis=0)  # steepest triangle of each square [ny, nx]
+        half_diagonal = 0.5 * np.hypot(px, py)
+        self.diagonal_length = half_diagonal
+        # Diagonal k starts at corner (sx, sy) of the square and runs to the centre.
+        self.diagonal_start = ((0.0, 0.0), (px, 0.0), (px, py), (0.0, py))
+        self.diagonal_direction = tuple(
+            ((0.5 * px - sx) / half_diagonal, (0.5 * py - sy) / half_diagonal) for sx, sy in self.diagonal_start
+        )
+        corners = np.stack([z00, z10, z11, z01]).reshape(4, -1)
+        self.diagonal_z = corners
+        self.diagonal_slope = (self.centre[None, :] - corners) / half_diagonal
+        self.h_slope = ((z[:, 1:] - z[:, :-1]) / px).ravel()  # along +x
+        self.v_slope = ((z[1:, :] - z[:-1, :]) / py).ravel()  # along +y
+
+
+def _edge_ball(best, valid, z0, slope, along, across, length, radius):
+    """Raise ``best`` (ball centres) by the contacts with edges of ``slope`` starting at height z0.
+
+    along, across: the position relative to the edge's start, along it and
+    across it (mm); length: the edge's horizontal length (mm).
+    """
+    chord2 = radius**2 - across**2
+    valid = valid & (chord2 > 0.0)
+    chord = np.sqrt(np.where(valid, chord2, 0.0))
+    stretch = np.sqrt(1.0 + slope**2)
+    contact = along + chord * slope / stretch
+    valid &= (contact >= 0.0) & (contact <= length)
+    np.maximum(best, np.where(valid, z0 + slope * along + chord * stretch, -np.inf), out=best)
+
+
+def _edge_flat(best, valid, z0, slope, along, across, length, radius):
+    """Raise ``best`` (flat tips) by the highest point of edges of ``slope`` clipped to the disk."""
+    chord2 = radius**2 - across**2
+    valid = valid & (chord2 >= 0.0)
+    chord = np.sqrt(np.where(valid, chord2, 0.0))
+    lo = np.maximum(along - chord, 0.0)
+    hi = np.minimum(along + chord, length)
+    valid &= lo <= hi
+    top = z0 + np.maximum(slope * lo, slope * hi)
+    np.maximum(best, np.where(valid, top, -np.inf), out=best)
+
+
+def _inside_triangle(k, s, t):
+    """Whether (s, t), the position in units of the square, lies in its triangle k."""
+    a, b = s - t, s + t - 1.0
+    e = _INSIDE_SLACK
+    if k == 0:
+        return (a >= -e) & (b <= e) & (t >= -e)
+    if k == 1:
+        return (a >= -e) & (b >= -e) & (s <= 1.0 + e)
+    if k == 2:
+        return (a <= e) & (b >= -e) & (t <= 1.0 + e)
+    return (a <= e) & (b <= e) & (s >= -e)
+
+
+def _drop_chunk(features: _SurfaceFeatures, ball: bool, radius: float, x, y):
+    """Drop-cutter of one chunk of positions: ball centres (ball) or flat tips (flat); -inf where nothing."""
+    f = features
+    px, py, nx, ny = f.px, f.py, f.nx, f.ny
+    i_lo = np.floor((x - radius) / px).astype(np.int64)
+    j_lo = np.floor((y - radius) / py).astype(np.int64)
+    window_i = int((np.floor((x + radius) / px).astype(np.int64) - i_lo).max()) + 1
+    window_j = int((np.floor((y + radius) / py).astype(np.int64) - j_lo).max()) + 1
+    best = np.full(x.shape, -np.inf)
+    edge = _edge_ball if ball else _edge_flat
+    for dj in range(window_j):
+        j = j_lo + dj
+        for di in range(window_i):
+            i = i_lo + di
+            wx, wy = x - i * px, y - j * py  # position relative to node (j, i)
+            in_i, in_j = (i >= 0) & (i < nx), (j >= 0) & (j < ny)
+            square = in_i & in_j
+            sq = np.where(square, j * nx + i, 0)
+            centre = f.centre[sq]
+            for k in range(4):
+                gx, gy = f.gx[k, sq], f.gy[k, sq]
+                plane = centre + gx * (wx - 0.5 * px) + gy * (wy - 0.5 * py)
+                if ball:
+                    stretch = np.sqrt(1.0 + gx**2 + gy**2)
+                    value = plane + radius * stretch
+                    sx, sy = wx + radius * gx / stretch, wy + radius * gy / stretch
+                else:
+                    slope = np.hypot(gx, gy)
+                    value = plane + radius * slope
+                    unit = np.where(slope > 0.0, radius / np.where(slope > 0.0, slope, 1.0), 0.0)
+                    sx, sy = wx + unit * gx, wy + unit * gy
+                inside = square & _inside_triangle(k, sx / px, sy / py)
+                np.maximum(best, np.where(inside, value, -np.inf), out=best)
+                (ox, oy), (ux, uy) = f.diagonal_start[k], f.diagonal_direction[k]
+                rx, ry = wx - ox, wy - oy
+                edge(best, square, f.diagonal_z[k, sq], f.diagonal_slope[k, sq],
+                     rx * ux + ry * uy, ux * ry - uy * rx, f.diagonal_length, radius)
+            corner_valid = (i >= 0) & (i <= nx) & (j >= 0) & (j <= ny)
+            node = np.where(corner_valid, j * (nx + 1) + i, 0)
+            corner = f.corner[node]
+            h_valid = in_i & (j >= 0) & (j <= ny)
+            edge(best, h_valid, corner, f.h_slope[np.where(h_valid, j * nx + i, 0)], wx, wy, px, radius)
+            v_valid = in_j & (i >= 0) & (i <= nx)
+            v = np.where(v_valid, j * (nx + 1) + i, 0)
+            edge(best, v_valid, corner, f.v_slope[v], wy, wx, py, radius)
+            if ball:
+                d2 = (wx - 0.5 * px) ** 2 + (wy - 0.5 * py) ** 2
+                reach = square & (d2 <= radius**2)
+                np.maximum(best, np.where(reach, centre + np.sqrt(np.clip(radius**2 - d2, 0.0, None)), -np.inf),
+                           out=best)
+                d2 = wx**2 + wy**2
+                reach = corner_valid & (d2 <= radius**2)
+                np.maximum(best, np.where(reach, corner + np.sqrt(np.clip(radius**2 - d2, 0.0, None)), -np.inf),
+                           out=best)
+    return best
+
+
+def drop_cutter(heightfield: Heightfield, tool: Tool, x, y) -> np.ndarray:
+    """Lowest tool-tip height Z (mm) at tool-axis positions (x, y) (mm, arrays of one shape).
+
+    The tool, lowered along its axis, touches but does not enter the piece
+    under ``heightfield`` (machine frame). -inf where the tool meets no part of
+    the footprint (no material there).
+    """
+    x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
+    features = _SurfaceFeatures(heightfield)
+    ball = tool.kind == "ball"
+    flat_x, flat_y = x.ravel(), y.ravel()
+    out = np.empty(flat_x.shape)
+    for start in range(0, flat_x.size, DROP_CUTTER_CHUNK):
+        part = slice(start, start + DROP_CUTTER_CHUNK)
+        out[part] = _drop_chunk(features, ball, tool.radius_mm, flat_x[part], flat_y[part])
+    if ball:
+        out -= tool.radius_mm
+    return out.reshape(x.shape)
+
+
+# --- Path planning -------------------------------------------------------------------------------
+
+#: Default largest distance (mm) a straight move between finishing samples may dip below the drop-cutter.
+CHORD_TOLERANCE_MM = 0.002
+#: Largest roughing and rest sample spacing (mm).
+ROUGH_SPACING_MM = 0.1
+#: Finest roughing and rest sample spacing (mm); a smaller allowance over a steeper surface is refused.
+MIN_ROUGH_SPACING_MM = 0.01
+#: Material thinner than this (mm) is not worth a rest pass.
+MIN_CUT_MM = 0.01
+#: Rapid approach ends this far (mm) above the material known under the tool, then the plunge feed takes over.
+CLEARANCE_MM = 1.0
+#: Most finishing samples a program may need (a flat end mill follows slopes only at a tiny spacing).
+MAX_FINISHING_SAMPLES = 1e7
+#: Points dropped from a cut may lie at most this far (mm) from the straight move that replaces them.
+COLLINEAR_MM = 1e-6
+
+REQUIRED_PARAMS = ("roughing_tool", "rest_tools", "finishing_tool", "stepdown_mm", "roughing_stepover",
+                   "finish_allowance_mm", "finishing_stepover_mm", "safe_height_mm", "work_offset", "cutting")
+WORK_OFFSETS = ("G54", "G55", "G56", "G57", "G58", "G59")
+
+
+@dataclass(frozen=True)
+class Cut:
+    """One continuous cut at feed through tip points [n, 3] (mm).
+
+    ``material_top_mm``: an upper bound of the material under the tool at the
+    first point, where the rapid approach from the safe height ends
+    (``CLEARANCE_MM`` above it) and the plunge begins.
+    """
+
+    points: np.ndarray
+    material_top_mm: float
+
+
+@dataclass(frozen=True)
+class Operation:
+    """The cuts of one tool: ``name`` is "roughing", "rest" or "finishing"."""
+
+    name: str
+    tool: Tool
+    cuts: list[Cut]
+
+
+def check_params(params: dict, tools: dict[int, Tool]) -> dict:
+    """The milling parameters (see the module docstring of :mod:`sssfab.fab.gcode`) validated, with defaults."""
+    missing = [key for key in REQUIRED_PARAMS if key not in params]
+    if missing:
+        raise ValueError(f"milling params: missing {missing}; expected {list(REQUIRED_PARAMS)}")
+    checked = dict(params)
+    for key in ("stepdown_mm", "roughing_stepover", "finish_allowance_mm", "finishing_stepover_mm", "safe_height_mm"):
+        checked[key] = _positive(params[key], f"params.{key}")
+    if checked["roughing_stepover"] > 1.0:
+        raise ValueError(f"params.roughing_stepover = {params['roughing_stepover']}: expected a fraction of the "
+                         "tool diameter in (0, 1]")
+    checked["chord_tolerance_mm"] = _positive(params.get("chord_tolerance_mm", CHORD_TOLERANCE_MM),
+                                              "params.chord_tolerance_mm")
+    checked["rapid_mm_min"] = _positive(params.get("rapid_mm_min", 5000.0), "params.rapid_mm_min")
+    checked["coolant"] = bool(params.get("coolant", False))
+    if params["work_offset"] not in WORK_OFFSETS:
+        raise ValueError(f"params.work_offset = {params['work_offset']!r}: expected one of {WORK_OFFSETS}")
+    cutting = params["cutting"]
+    if not isinstance(cutting, dict):
+        raise ValueError(f"params.cutting = {cutting!r}: expected {{spindle_rpm, feed_mm_min, plunge_mm_min}}")
+    checked["cutting"] = {key: _positive(cutting.get(key), f"params.cutting.{key}")
+                          for key in ("spindle_rpm", "feed_mm_min", "plunge_mm_min")}
+    rest = params["rest_tools"]
+    if not isinstance(rest, (list, tuple)):
+        raise ValueError(f"params.rest_tools = {rest!r}: expected a list of tool numbers")
+    for key, number in [("roughing_tool", params["roughing_tool"]), ("finishing_tool", params["finishing_tool"])] + [
+            (f"rest_tools[{k}]", n) for k, n in enumerate(rest)]:
+        if number not in tools:
+            raise ValueError(f"params.{key} = {number!r}: no such tool; the table holds {sorted(tools)}")
+    if tools[params["roughing_tool"]].kind != "flat":
+        raise ValueError(f"params.roughing_tool = {params['roughing_tool']}: expected a flat end mill")
+    for key, number in [("roughing_tool", params["roughing_tool"])] + [(f"rest_tools[{k}]", n)
+                                                                        for k, n in enumerate(rest)]:
+        if tools[number].flute_length_mm < checked["stepdown_mm"]:
+            raise ValueError(f"params.{key}: tool {number}'s flutes ({tools[number].flute_length_mm} mm) are "
+                             f"shorter than params.stepdown_mm = {checked['stepdown_mm']}")
+    checked["rest_tools"] = sorted(rest, key=lambda n: -tools[n].diameter_mm)
+    return checked
+
+
+def _positive(value, where: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise ValueError(f"{where} = {value!r}: expected a positive number")
+    if not (np.isfinite(value) and value > 0):
+        raise ValueError(f"{where} = {value!r}: expected a positive number")
+    return float(value)
+
+
+@dataclass(frozen=True)
+class _Grid:
+    """The planning grid: nodes x [nx], y [ny] (mm) over the footprint; roughing and rest positions are nodes."""
+
+    x: np.ndarray
+    y: np.ndarray
+
+    @classmethod
+    def over(cls, size_mm, spacing_mm) -> "_Grid":
+        nx, ny = (int(np.ceil(extent / spacing_mm - 1e-9)) + 1 for extent in size_mm)
+        return cls(np.linspace(0.0, size_mm[0], nx), np.linspace(0.0, size_mm[1], ny))
+
+    @property
+    def spacing(self) -> tuple[float, float]:
+        return (self.x[1] - self.x[0], self.y[1] - self.y[0])
+
+    @property
+    def half_diagonal(self) -> float:
+        """Farthest any footprint point lies from its nearest node (mm)."""
+        return 0.5 * float(np.hypot(*self.spacing))
+
+
+def _raster_rows(n_rows: int, stepover_mm: float, spacing_mm: float) -> np.ndarray:
+    """Row indices of raster lines at most ``stepover_mm`` apart, the first and the last row included."""
+    step = max(1, int(np.floor(stepover_mm / spacing_mm + 1e-9)))
+    rows = np.arange(0, n_rows, step)
+    return rows if rows[-1] == n_rows - 1 else np.append(rows, n_rows - 1)
+
+
+def _material_in_disk(remaining: np.ndarray, grid: _Grid, rows: np.ndarray, radius_mm: float) -> np.ndarray:
+    """Upper bound [len(rows), nx] of the material under a tool of ``radius_mm`` at the nodes of ``rows``.
+
+    ``remaining`` bounds the material within half a grid diagonal of each node
+    (see :func:`_lower_remaining`), so the maximum over the nodes of a square
+    window of half-width radius + half diagonal bounds the whole disk.
+    """
+    gx, gy = grid.spacing
+    reach = radius_mm + grid.half_diagonal
+    wide = scipy.ndimage.maximum_filter1d(remaining, 2 * int(np.ceil(reach / gy)) + 1, axis=0, mode="nearest")
+    return scipy.ndimage.maximum_filter1d(wide[rows], 2 * int(np.ceil(reach / gx)) + 1, axis=1, mode="nearest")
+
+
+def _lower_remaining(remaining: np.ndarray, grid: _Grid, rows: np.ndarray, z_rows: np.ndarray, tool: Tool):
+    """Lower ``remaining`` (in place) by what a tool removed with its tip at nodes (rows, :) at heights ``z_rows``.
+
+    ``z_rows`` [len(rows), nx], inf where the tool did not go. After it, every
+    point within half a grid diagonal (delta) of a node q holds no material above
+    remaining[q]: the tool at p removed everything above z(p) + profile(d) at
+    distance d <= R, and a point near q is at most |q - p| + delta from p.
+    """
+    gx, gy = grid.spacing
+    delta = grid.half_diagonal
+    reach = tool.radius_mm - delta
+    if reach <= 0.0:
+        return
+    wy = int(np.floor(reach / gy))
+    for row, z in zip(rows, z_rows):
+        if not np.isfinite(z).any():
+            continue
+        for dy in range(-wy, wy + 1):
+            target = row + dy
+            if not 0 <= target < len(grid.y):
+                continue
+            wx = int(np.floor(np.sqrt(reach**2 - (dy * gy) ** 2) / gx))
+            distance = np.hypot(np.arange(-wx, wx + 1) * gx, dy * gy)
+            lowered = scipy.ndimage.grey_erosion(z, structure=-tool.profile(distance + delta), mode="constant",
+                                                 cval=np.inf)
+            np.minimum(remaining[target], lowered, out=remaining[target])
+
+
+def _zigzag(rows: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """Node indices (row, col) of a zig-zag raster along x over ``rows``, linked along the edge columns."""
+    row_parts, col_parts = [], []
+    for k, row in enumerate(rows):
+        cols = np.arange(n_cols) if k % 2 == 0 else np.arange(n_cols - 1, -1, -1)
+        row_parts.append(np.full(n_cols, row))
+        col_parts.append(cols)
+        if k + 1 < len(rows):
+            link = np.arange(row + 1, rows[k + 1])
+            row_parts.append(link)
+            col_parts.append(np.full(len(link), cols[-1]))
+    return np.concatenate(row_parts), np.concatenate(col_parts)
+
+
+def _levels(top: float, bottom: float, step: float) -> np.ndarray:
+    """Heights from below ``top`` down to ``bottom``, at most ``step`` apart, ``bottom`` last."""
+    count = max(1, int(np.ceil((top - bottom) / step - 1e-9)))
+    return top - (top - bottom) * np.arange(1, count + 1) / count
+
+
+def _corridor_vertices(s, lo, hi, z) -> list[int]:
+    """Samples (first and last kept) whose polyline through ``z`` stays within [lo, hi] at every sample.
+
+    s: positions along a straight leg; greedy: from each kept sample, the
+    farthest next sample whose chord from it passes every sample in between
+    within its bounds (the cone of feasible slopes, narrowed sample by sample).
+    """
+    s, lo, hi, z = s.tolist(), lo.tolist(), hi.tolist(), z.tolist()
+    kept, k, n = [0], 0, len(s)
+    while k < n - 1:
+        low, high, reach, i = -math.inf, math.inf, k + 1, k + 1
+        while i < n:
+            run = s[i] - s[k]
+            if low <= (z[i] - z[k]) / run <= high:
+                reach = i
+            low, high = max(low, (lo[i] - z[k]) / run), min(high, (hi[i] - z[k]) / run)
+            if low > high:
+                break
+            i += 1
+        kept.append(reach)
+        k = reach
+    return kept
+
+
+def _floor_vertices(xy: np.ndarray, floor: np.ndarray, slack_below: float, slack_above: float) -> np.ndarray:
+    """Vertices (sample indices) of a simplified floor along a path of straight legs through samples ``xy`` [n, 2].
+
+    The polyline through floor[vertices] stays within [floor - slack_below,
+    floor + slack_above] at every sample; the corners of the path are vertices.
+    """
+    step = np.sign(np.diff(xy, axis=0))
+    corners = np.flatnonzero(np.any(step[1:] != step[:-1], axis=1)) + 1
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    vertices = [np.array([0])]
+    for first, last in zip(np.concatenate([[0], corners]), np.concatenate([corners, [len(xy) - 1]])):
+        leg = slice(first, last + 1)
+        kept = _corridor_vertices(along[leg], floor[leg] - slack_below, floor[leg] + slack_above, floor[leg])
+        vertices.append(first + np.array(kept[1:]))
+    return np.concatenate(vertices)
+
+
+def _over_level(points: np.ndarray, level: float) -> np.ndarray:
+    """The polyline max(level, z) of a polyline [n, 3], with the points where it crosses the level added."""
+    z = points[:, 2]
+    a, b = points[:-1], points[1:]
+    crossing = (z[:-1] - level) * (z[1:] - level) < 0.0
+    t = ((level - a[crossing, 2]) / (b[crossing, 2] - a[crossing, 2]))[:, None]
+    added = a[crossing] + t * (b[crossing] - a[crossing])
+    order = np.concatenate([np.arange(len(points)), np.flatnonzero(crossing) + 0.5])
+    out = np.concatenate([points, added])[np.argsort(order, kind="stable")]
+    out[:, 2] = np.maximum(out[:, 2], level)
+    return out
+
+
+def _interpolated(xy: np.ndarray, vertices: np.ndarray, floor: np.ndarray) -> np.ndarray:
+    """The simplified floor's height at every sample of the path."""
+    along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+    return np.interp(along, along[vertices], floor[vertices])
+
+
+def _roughing(surface, tool, grid, stock, allowance, stepdown, stepover,
+              gap) -> tuple[Operation, np.ndarray, np.ndarray]:
+    """Levels of zig-zag rasters from the stock top down; each follows max(level, floor).
+
+    The floor is drop-cutter + allowance at the samples, simplified within
+    [allowance / 2 + gap, 1.5 allowance] above the drop-cutter (``gap``: how far
+    the drop-cutter can rise above a straight line between samples), so it
+    never comes nearer than half the allowance to the piece. Every level
+    follows the same floor over the same path, so none cuts deeper than the
+    step between levels. Returns the operation, its raster rows and the tip
+    heights of its last level at their nodes.
+    """
+    rows = _raster_rows(len(grid.y), stepover * tool.diameter_mm, grid.spacing[1])
+    path_rows, path_cols = _zigzag(rows, len(grid.x))
+    xy = np.column_stack([grid.x[path_cols], grid.y[path_rows]])
+    floor = drop_cutter(surface, tool, xy[:, 0], xy[:, 1]) + allowance
+    vertices = _floor_vertices(xy, floor, 0.5 * allowance - gap, 0.5 * allowance)
+    floor_path = np.column_stack([xy[vertices], floor[vertices]])
+    tips = _interpolated(xy, vertices, floor)
+    cuts = [Cut(_drop_collinear(_over_level(floor_path, level)), stock.top_mm)
+            for level in _levels(stock.top_mm, float(floor[vertices].min()), stepdown)]
+    on_lines = np.full((len(rows), len(grid.x)), np.inf)
+    line_index = np.searchsorted(rows, path_rows)
+    is_line = rows[np.minimum(line_index, len(rows) - 1)] == path_rows
+    on_lines[line_index[is_line], path_cols[is_line]] = tips[is_line]
+    log.info("roughing with tool %d: %d levels of %d lines, %d samples, %d floor vertices", tool.number, len(cuts),
+             len(rows), len(xy), len(vertices))
+    return Operation("roughing", tool, cuts), rows, on_lines
+
+
+def _runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """(start, stop) of the runs of True in a 1D mask."""
+    edges = np.diff(np.concatenate([[0], mask.astype(np.int8), [0]]))
+    return list(zip(np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)))
+
+
+def _rest(surface, tool, grid, remaining, allowance, stepdown, stepover,
+          gap) -> tuple[Operation | None, np.ndarray, np.ndarray]:
+    """Rest machining: zig-zag rasters of ``tool``, in levels, only where it would remove material.
+
+    The floor along each raster line is simplified as in :func:`_roughing`.
+    The material under the tool at a node is bounded by
+    :func:`_material_in_disk` of what earlier tools left (``remaining``) and by
+    the tool's own tip at the previous level there; a level visits the nodes
+    where that bound exceeds its tip by more than ``MIN_CUT_MM``, each run
+    extended by the tool radius and runs closer than two diameters joined.
+    Levels are spaced ``stepdown - MIN_CUT_MM`` apart, so no pass cuts deeper
+    than the step down.
+    """
+    gx = grid.spacing[0]
+    rows = _raster_rows(len(grid.y), stepover * tool.diameter_mm, grid.spacing[1])
+    xx, yy = np.meshgrid(grid.x, grid.y[rows])
+    exact = drop_cutter(surface, tool, xx, yy) + allowance
+    line = np.column_stack([grid.x, np.zeros_like(grid.x)])
+    vertices = [_floor_vertices(line, row, 0.5 * allowance - gap, 0.5 * allowance) for row in exact]
+    floor = np.array([_interpolated(line, v, row) for v, row in zip(vertices, exact)])
+    material = _material_in_disk(remaining, grid, rows, tool.radius_mm)
+    needed = material - floor > MIN_CUT_MM
+    visited_low = np.full(floor.shape, np.inf)
+    if not needed.any():
+        log.info("rest machining with tool %d: nothing left for it", tool.number)
+        return None, rows, visited_low
+    extend = int(np.ceil(tool.radius_mm / gx))
+    bridge = int(np.ceil(2 * tool.diameter_mm / gx))
+    previous = np.full(floor.shape, np.inf)
+    cuts = []
+    levels = _levels(float(material[needed].max()), float(floor[needed].min()), stepdown - MIN_CUT_MM)
+    for level in levels:
+        z = np.maximum(level, floor)
+        cutting = np.minimum(material, previous) - z > MIN_CUT_MM
+        visit = scipy.ndimage.binary_dilation(cutting, structure=np.ones((1, 2 * extend + 1), bool))
+        visit = scipy.ndimage.binary_closing(visit, structure=np.ones((1, bridge + 1), bool)) | visit
+        for k in range(len(rows)):
+            runs = _runs(visit[k])
+            for a, b in (reversed(runs) if k % 2 else runs):
+                inner = vertices[k][(vertices[k] > a) & (vertices[k] < b - 1)]
+                cols = np.concatenate([[a], inner, [b - 1]]) if b - 1 > a else np.array([a])
+                points = _over_level(np.column_stack([grid.x[cols], np.full(len(cols), grid.y[rows[k]]),
+                                                      floor[k, cols]]), level)
+                entry = b - 1 if k % 2 else a
+                cuts.append(Cut(_drop_collinear(points[::-1] if k % 2 else points), float(material[k, entry])))
+        previous = np.where(visit, z, previous)
+        visited_low = np.where(visit, np.minimum(visited_low, z), visited_low)
+    log.info("rest machining with tool %d: %d levels, %d cuts", tool.number, len(levels), len(cuts))
+    return Operation("rest", tool, cuts), rows, visited_low
+
+
+def _finishing_spacing(features: _SurfaceFeatures, tool: Tool, tolerance: float) -> np.ndarray:
+    """Sample spacing (mm) along finishing lines from each grid square [ny, nx], proven safe.
+
+    Let s bound the slope of every triangle within R + h of the square (R the
+    tool radius, h the spacing) and sin(theta) = s / sqrt(1 + s^2). Ball: at a
+    tool position x0 the contact point p, the maximiser of p_z + sqrt(R^2 -
+    |x0 - p|^2), satisfies |x0 - p| <= R sin(theta) (the contact normal lies in
+    the cone of the adjacent facets' normals). Along a line, that function of the
+    position is below the drop-cutter everywhere and equal to it at x0, and its
+    second derivative is at most 1 / (R cos^3(theta')) in size within h of x0,
+    sin(theta') = sin(theta) + h / R; so the drop-cutter rises above the chord
+    between two samples h apart by at most h^2 / (8 R cos^3(theta')).
+    Flat: the drop-cutter is s-Lipschitz there, so by at most s h / 2. The
+    spacing is the largest h (at most R / 4) with that bound <= ``tolerance``.
+    """
+    radius = tool.radius_mm
+    cap = 0.25 * radius
+    reach = int(np.ceil((radius + cap) / min(features.px, features.py)))
+    slope = scipy.ndimage.maximum_filter(features.slope, size=2 * reach + 1, mode="nearest")
+    if tool.kind == "flat":
+        return np.minimum(cap, 2.0 * tolerance / np.maximum(slope, 1e-12))
+    sin_theta = slope / np.sqrt(1.0 + slope**2)
+
+    def rise(h):
+        sin = sin_theta + h / radius
+        cos2 = np.clip(1.0 - sin**2, 0.0, None)
+        return np.where(sin < 1.0, h**2 / (8.0 * radius * np.maximum(cos2, 1e-200) ** 1.5), np.inf)
+
+    lo, hi = np.zeros_like(slope), np.full_like(slope, cap)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        ok = rise(mid) <= tolerance
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return np.where(rise(np.full_like(slope, cap)) <= tolerance, cap, lo)
+
+
+def _sample_leg(start: float, stop: float, spacing: np.ndarray, pitch: float) -> np.ndarray:
+    """Positions from ``start`` to ``stop`` (both included) along one grid axis.
+
+    ``spacing``: the largest sample spacing (mm) in each grid cell along the
+    axis; each part of the leg inside one cell is split evenly at its spacing.
+    """
+    lo, hi = min(start, stop), max(start, stop)
+    inner = np.arange(np.floor(lo / pitch) + 1, np.ceil(hi / pitch)) * pitch
+    bounds = np.concatenate([[lo], inner[(inner > lo) & (inner < hi)], [hi]])
+    cells = np.clip(np.floor(0.5 * (bounds[:-1] + bounds[1:]) / pitch).astype(int), 0, len(spacing) - 1)
+    lengths = np.diff(bounds)
+    counts = np.maximum(1, np.ceil(lengths / spacing[cells] - 1e-9).astype(int))
+    part = np.repeat(np.arange(len(counts)), counts)
+    within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
+    positions = np.append(bounds[part] + lengths[part] * within / counts[part], hi)
+    return positions if start <= stop else positions[::-1]
+
+
+def _finishing_raster(size_mm, pitch, spacing: np.ndarray, stepover: float, along: int) -> np.ndarray:
+    """Tool-axis positions [n, 2] of a zig-zag finishing raster along axis ``along`` (0: x, 1: y).
+
+    Lines at most ``stepover`` apart, the footprint's two edges included, each
+    sampled by :func:`_sample_leg`; consecutive lines are joined along the
+    other axis at the footprint's edge.
+    """
+    across = 1 - along
+    length, width = size_mm[along], size_mm[across]
+    lines = np.linspace(0.0, width, int(np.ceil(width / stepover - 1e-9)) + 1)
+    # spacing is [ny, nx]: the cells along the line are a row (along x) or a column (along y).
+    cells = spacing if along == 0 else spacing.T
+    n_across = cells.shape[0]
+    parts = []
+    for k, line in enumerate(lines):
+        row = cells[min(max(int(np.floor(line / pitch[across])), 0), n_across - 1)]
+        start, stop = (0.0, length) if k % 2 == 0 else (length, 0.0)
+        samples = _sample_leg(start, stop, row, pitch[along])
+        parts.append(np.column_stack([samples, np.full(len(samples), line)]))
+        if k + 1 < len(lines):
+            column = cells[:, min(max(int(np.floor(stop / pitch[along])), 0), cells.shape[1] - 1)]
+            link = _sample_leg(line, lines[k + 1], column, pitch[across])[1:-1]
+            parts.append(np.column_stack([np.full(len(link), stop), link]))
+    positions = np.concatenate(parts)
+    return positions if along == 0 else positions[:, ::-1]
+
+
+def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation:
+    """A zig-zag raster along x, then one along y, at the drop-cutter height, sampled by :func:`_finishing_spacing`."""
+    spacing = _finishing_spacing(_SurfaceFeatures(surface), tool, tolerance)
+    px, py = surface.pitch_mm
+    samples = 2.0 * float(np.sum(px * py / (stepover * spacing)))  # about, both rasters
+    if samples > MAX_FINISHING_SAMPLES:
+        raise ValueError(f"finishing with tool {tool.number} ({tool.kind}) within params.chord_tolerance_mm = "
+                         f"{tolerance} needs about {samples:.3g} samples (at most {MAX_FINISHING_SAMPLES:.0e}); use a "
+                         "ball end mill as params.finishing_tool or a larger tolerance")
+    material_at_start = float(_material_in_disk(remaining, grid, np.array([0]), tool.radius_mm)[0, 0])
+    cuts = []
+    for along in (0, 1):
+        xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, stepover, along)
+        z = drop_cutter(surface, tool, xy[:, 0], xy[:, 1])
+        cuts.append(Cut(_drop_collinear(np.column_stack([xy, z])), material_at_start))
+        log.info("finishing with tool %d along %s: %d samples, %d moves", tool.number, "xy"[along], len(xy),
+                 len(cuts[-1].points) - 1)
+    return Operation("finishing", tool, cuts)
+
+
+def _drop_collinear(points: np.ndarray) -> np.ndarray:
+    """The points of a cut without those inside straight runs.
+
+    A run of points each in line with its neighbours is replaced by the move
+    from the point before it to the point after it, if every dropped point lies
+    within ``COLLINEAR_MM`` (vertically) of that move.
+    """
+    if len(points) < 3:
+        return points
+    d1, d2 = points[1:-1] - points[:-2], points[2:] - points[1:-1]
+    n1, n2 = np.linalg.norm(d1, axis=1), np.linalg.norm(d2, axis=1)
+    straight = (np.linalg.norm(np.cross(d1, d2), axis=1) <= 1e-9 * n1 * n2) & ((d1 * d2).sum(axis=1) > 0)
+    keep = np.ones(len(points), bool)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points[:, :2], axis=0), axis=1))])
+    for start, stop in _runs(straight):
+        a, b = start, stop + 1  # the run is points[start + 1 : stop + 1], between points a and b
+        inner = np.arange(a + 1, b)
+        if s[b] <= s[a]:
+            continue
+        chord = points[a, 2] + (points[b, 2] - points[a, 2]) * (s[inner] - s[a]) / (s[b] - s[a])
+        if np.abs(points[inner, 2] - chord).max() <= COLLINEAR_MM:
+            keep[inner] = False
+    return points[keep]
+
+
+def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> list[Operation]:
+    """The operations that mill ``piece`` from ``stock``: roughing, rest machining with each rest tool, finishing.
+
+    ``params``: see :func:`check_params` (keys in ``REQUIRED_PARAMS``).
+    Roughing and rest passes run over the nodes of a planning grid at most
+    allowance / (steepest slope) apart: between two samples the flat
+    drop-cutter (which is steepest-Lipschitz) rises at most half the spacing
+    times the steepest slope above the straight line, and their floors keep
+    that much more than half the allowance above it at the samples.
+    """
+    params = check_params(params, tools)
+    surface = piece.machining_heights()
+    if not np.allclose(stock.size_mm, surface.extent_mm, rtol=0.0, atol=1e-9):
+        raise ValueError(f"stock {stock.size_mm} mm: expected the footprint of piece {piece.name}, "
+                         f"{surface.extent_mm} mm")
+    if stock.top_mm < surface.nodes.max():
+        raise ValueError(f"stock top {stock.top_mm} mm is below the highest point of piece {piece.name}, "
+                         f"{surface.nodes.max():.4f} mm")
+    allowance = params["finish_allowance_mm"]
+    steepest = float(_SurfaceFeatures(surface).slope.max())
+    spacing = min(ROUGH_SPACING_MM, allowance / max(steepest, 1e-9))
+    if spacing < MIN_ROUGH_SPACING_MM:
+        raise ValueError(f"params.finish_allowance_mm = {allowance}: over slopes up to {steepest:.3g} the roughing "
+                         f"samples would have to be {spacing:.3g} mm apart (at least {MIN_ROUGH_SPACING_MM} mm); "
+                         "raise the allowance")
+    grid = _Grid.over(stock.size_mm, spacing)
+    remaining = np.full((len(grid.y), len(grid.x)), stock.top_mm)
+    gap = 0.5 * steepest * max(grid.spacing)  # the flat drop-cutter is steepest-Lipschitz
+    roughing_tool = tools[params["roughing_tool"]]
+    operation, rows, z_rows = _roughing(surface, roughing_tool, grid, stock, allowance, params["stepdown_mm"],
+                                        params["roughing_stepover"], gap)
+    operations = [operation]
+    _lower_remaining(remaining, grid, rows, z_rows, roughing_tool)
+    for number in params["rest_tools"]:
+        operation, rows, z_rows = _rest(surface, tools[number], grid, remaining, allowance, params["stepdown_mm"],
+                                        params["roughing_stepover"], gap)
+        if operation is not None:
+            operations.append(operation)
+            _lower_remaining(remaining, grid, rows, z_rows, tools[number])
+    operations.append(_finishing(surface, tools[params["finishing_tool"]], grid, remaining,
+                                 params["finishing_stepover_mm"], params["chord_tolerance_mm"]))
+    return operations
