@@ -24,6 +24,7 @@ from .. import io
 from ..volume import LayeredVolume
 from .boundaries import make_feasible
 from .heightfield import Heightfield, Piece
+from .machining import Stock
 from .tools import tool_table
 
 log = logging.getLogger(__name__)
@@ -122,11 +123,9 @@ def split_layers(volume_as_made: LayeredVolume, surfaces: list[Heightfield], min
 
 
 def stock_size_mm(piece: Piece, allowance_mm: float) -> tuple[float, float, float]:
-    """The raw block (x, y, z in mm) a piece is milled from: its footprint by its highest point plus the allowance."""
-    if allowance_mm < 0:
-        raise ValueError(f"stock allowance_mm must not be negative, got {allowance_mm}")
-    x, y = piece.extent_mm
-    return (float(x), float(y), float(piece.machining_heights().nodes.max()) + allowance_mm)
+    """The raw block (x, y, z in mm) a piece is milled from (:meth:`sssfab.fab.machining.Stock.for_piece`)."""
+    stock = Stock.for_piece(piece, allowance_mm)
+    return (*stock.size_mm, stock.top_mm)
 
 
 def check_envelope(pieces: list[Piece], allowance_mm: float, envelope_mm) -> None:

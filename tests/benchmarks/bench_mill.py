@@ -1,0 +1,97 @@
+"""Time and peak memory of a mill job for a heterogeneous 3-layer 130 x 130 volume: split, cad, package.
+
+Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_mill.py [columns]`` (default 130:
+the paper's 130 mm block at 1 mm columns, 0.1 mm z steps). Prints figures; asserts nothing.
+The volume is the mill sample's three materials (white over translucent over red); its two
+inner boundaries vary smoothly over the surface (1.5 to 3.5 mm and 7 to 9 mm deep) with 5
+percent of the columns stepped by 1 mm, quantised to the 0.1 mm z grid, so that the middle
+layer's pieces can be cut apart by a plane. The settings are
+the defaults of ``fabrication.mill`` (2 mm ball finisher), with two worker processes.
+"""
+
+import logging
+import os
+import platform
+import resource
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+from sssfab import io
+from sssfab.fab import cad, jobs, split
+from sssfab.materials import Material
+from sssfab.volume import Hardware, LayeredVolume
+
+REPO = Path(__file__).resolve().parents[2]
+MATERIALS = [
+    Material("white", [0.010, 0.012, 0.015], [3.0, 3.1, 3.2]),
+    Material("translucent", [0.004, 0.006, 0.008], [0.9, 1.0, 1.1]),
+    Material("red", [0.015, 0.05, 0.07], [1.8, 1.5, 1.4]),
+]
+
+
+def mill_defaults() -> dict:
+    """The schema's defaults of fabrication.mill."""
+    schema = yaml.safe_load((REPO / "workflow" / "schemas" / "config.schema.yaml").read_text())
+    properties = schema["properties"]["fabrication"]["properties"]["mill"]["properties"]
+    defaults = {key: value["default"] for key, value in properties.items() if "default" in value}
+    defaults["cutting"] = {"default": properties["cutting"]["properties"]["default"]["default"], "materials": {}}
+    return defaults
+
+
+def heterogeneous_volume(columns: int, seed: int = 0) -> LayeredVolume:
+    rng = np.random.default_rng(seed)
+    y, x = np.mgrid[0:columns, 0:columns] / columns
+    wave = np.sin(2 * np.pi * (1.1 * x + 0.3 * y)) * np.cos(2 * np.pi * 0.8 * y)
+    first = np.round((2.5 + 1.0 * wave + (rng.random((columns, columns)) < 0.05)) * 10) / 10
+    second = np.round((8.0 + 1.0 * np.sin(2 * np.pi * 1.7 * x) - (rng.random((columns, columns)) < 0.05)) * 10) / 10
+    boundaries = np.stack([np.zeros_like(first), first, second, np.full_like(first, 130.0)], axis=-1)
+    materials = np.broadcast_to(np.arange(3, dtype=np.int16), (columns, columns, 3)).copy()
+    return LayeredVolume(tuple(m.name for m in MATERIALS), materials, boundaries, (1.0, 1.0, 0.1))
+
+
+def main(columns: int) -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stdout)
+    mill = mill_defaults()
+    volume = heterogeneous_volume(columns)
+    hardware = Hardware("mill", "mill", 3, 1.0, (1.0, 1.0, 0.1), (float(columns), float(columns), 130.0))
+    timings = {}
+    with tempfile.TemporaryDirectory() as work:
+        work = Path(work)
+        start = time.perf_counter()
+        pieces, as_made, report = split.split_for_mill(volume, hardware.min_layer_mm, mill)
+        as_made.save(work / "volume.npz")
+        timings["split"] = time.perf_counter() - start
+        mark = time.perf_counter()
+        cad_report = cad.mill_job(pieces, volume.material_names, mill, work / "files", workers=2)
+        timings["cad"] = time.perf_counter() - mark
+        mark = time.perf_counter()
+        io.write_json(work / "cad.json", cad_report)
+        jobs.package_job(hardware, mill, MATERIALS, cad_report, work / "files", work / "volume.npz", pieces, None,
+                         "0" * 12, work / "job.zip", work / "manifest.json", work / "setup.html")
+        timings["package"] = time.perf_counter() - mark
+        total = time.perf_counter() - start
+        archive_mb = (work / "job.zip").stat().st_size / 2**20
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f} at the end")
+    print(f"volume: {columns} x {columns} columns x 3 layers, 130 mm thick; pieces: "
+          + ", ".join(f"{p.name} ({p.flat} flat)" for p in pieces))
+    for entry in report["boundaries"]:
+        print(f"boundary {entry['boundary']}: interference {entry['raw_interference_mm']:.3f} -> "
+              f"{entry['interference_mm']:.4f} mm, max shift {entry['max_shift_mm']:.3f} mm")
+    for piece in cad_report["pieces"]:
+        v = piece["verification"]
+        print(f"{piece['name']}: {piece['program']['lines']} lines, {piece['program']['minutes']:.0f} min milling, "
+              f"overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm, "
+              f"made in {piece['seconds']:.1f} s")
+    print("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + f", total {total:.1f}")
+    print(f"archive {archive_mb:.0f} MB; peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB,"
+          f" of the workers {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main(int(sys.argv[1]) if len(sys.argv) > 1 else 130)
