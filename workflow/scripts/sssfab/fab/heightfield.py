@@ -184,8 +184,9 @@ class Piece:
         """Closed triangle mesh of the piece in the machine frame: vertices [n, 3] (mm), faces [m, 3].
 
         The shaped side is :meth:`Heightfield.triangles` of the machining
-        heights, the flat side the same triangulation at Z = 0 (reversed), and
-        the four side walls join the border nodes of both; faces point outward.
+        heights; the four side walls join its border nodes to the same nodes
+        at Z = 0; the flat side is a fan from its centre to those border nodes
+        (it needs no inner nodes, which halves the mesh). Faces point outward.
         A piece whose shaped side is flat too (a slab) is its box: 8 vertices, 12 faces.
         """
         heights = self.machining_heights()
@@ -193,16 +194,21 @@ class Piece:
             return _box(*heights.extent_mm, float(heights.nodes[0, 0]))
         top_vertices, top_faces = heights.triangles()
         n = len(top_vertices)
-        bottom_vertices = top_vertices.copy()
-        bottom_vertices[:, 2] = 0.0
         ny, nx = self.surface.cells
         index = np.arange((ny + 1) * (nx + 1)).reshape(ny + 1, nx + 1)
         # The border nodes counter-clockwise seen from +Z: the outside lies to the right of each edge.
         ring = np.concatenate([index[0, :-1], index[:-1, -1], index[-1, :0:-1], index[:0:-1, 0]])
-        a, b = ring, np.roll(ring, -1)
-        walls = np.concatenate([np.column_stack([a, a + n, b]), np.column_stack([b, a + n, b + n])])
-        faces = np.concatenate([top_faces, top_faces[:, ::-1] + n, walls])
-        return np.vstack([top_vertices, bottom_vertices]), faces
+        bottom = top_vertices[ring].copy()
+        bottom[:, 2] = 0.0
+        ex, ey = heights.extent_mm
+        centre = n + len(ring)
+        a = np.arange(len(ring))
+        b = np.roll(a, -1)
+        walls = np.concatenate([np.column_stack([ring[a], n + a, ring[b]]),
+                                np.column_stack([ring[b], n + a, n + b])])
+        fan = np.column_stack([np.full(len(ring), centre), n + b, n + a])  # clockwise from +Z: facing down
+        vertices = np.vstack([top_vertices, bottom, [[0.5 * ex, 0.5 * ey, 0.0]]])
+        return vertices, np.concatenate([top_faces, walls, fan])
 
     def volume_mm3(self) -> float:
         """Exact volume of the piece (mm^3)."""
