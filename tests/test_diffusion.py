@@ -1,9 +1,10 @@
-"""The diffusion reference solver: reciprocity, energy, and the adjoint gradient against finite differences."""
+"""The diffusion reference solver: reciprocity, energy, the adjoint gradient against finite differences, and
+consistency with the layered optics (the source and detector of the module docstring)."""
 
 import numpy as np
 import pytest
 
-from sssfab import diffusion
+from sssfab import diffusion, optics
 from sssfab.materials import Material
 from sssfab.volume import LayeredVolume, boundary_gradient, voxelise
 
@@ -49,10 +50,13 @@ def test_responses_are_reciprocal():
 
 
 @pytest.mark.parametrize("sides, bottom", [("black", "black"), ("air", "air")])
-def test_power_is_conserved_and_reflection_is_below_one(sides, bottom):
+def test_power_balances_within_the_detector_model_and_reflection_is_below_one(sides, bottom):
+    """reflected + absorbed + lost is 1 + (detected - the diffusion's top flux): for a half-space
+    R_t - alpha' / ((1 + x)(1 + a x)), up to 0.028 for these albedos (0.94 to 0.998); this 1.6 mm slab
+    measured 1.029 to 1.036 on black faces, 1.035 to 1.044 on air ones."""
     grid, kappa, sigma_a = heterogeneous(np.random.default_rng(1), shape=(8, 7, 7))
     response, balance = diffusion.point_response(kappa, sigma_a, grid, (3, 3), diffusion.Boundaries(1.5, bottom, sides))
-    np.testing.assert_allclose(balance, 1.0, atol=1e-9)
+    np.testing.assert_array_less(np.abs(balance - 1.0), 0.05)
     reflected = response.reshape(-1, 3).sum(axis=0) * grid.pixel_area
     assert np.all(reflected < 1.0) and np.all(reflected > 0.0)
 
@@ -150,3 +154,158 @@ def test_implementations_share_one_interface():
         assert callable(getattr(diffusion_cl, name))
     with pytest.raises(ValueError, match="reference"):
         diffusion.implementation("cuda")
+
+
+# --------------------------------------------------------------------------- consistency with the layered optics
+
+TWO_LAYERS = [(1.0, (2.0, 1.5, 3.0), (0.02, 0.01, 0.05)), (2.0, (1.0, 0.8, 0.6), (0.005, 0.03, 0.01))]
+THREE_LAYERS = [(1.0, (2.0, 1.5, 3.0), (0.02, 0.01, 0.05)), (2.0, (1.0, 0.8, 0.6), (0.005, 0.003, 0.01)),
+                (2.0, (4.0, 3.5, 3.0), (0.3, 0.2, 0.4))]
+
+
+def laterally_uniform(layers, grid):
+    """kappa, sigma_a [nz, ny, nx, 3] of ``layers`` [(thickness mm, sigma_s' [3], sigma_a [3]), ...], top first,
+    on the black backing at their total thickness (each layer a whole number of cells)."""
+    depth = (np.arange(grid.shape[0]) + 0.5) * grid.spacing[0]
+    bottoms = np.cumsum([layer[0] for layer in layers])
+    index = np.searchsorted(bottoms, depth)
+    sigma_s = np.array([layer[1] for layer in layers])[index]
+    sigma_a = np.array([layer[2] for layer in layers])[index]
+    kappa = 1.0 / (3.0 * (sigma_a + sigma_s))
+    expand = (slice(None), None, None, slice(None))
+    return (np.broadcast_to(kappa[expand], grid.shape + (3,)).copy(),
+            np.broadcast_to(sigma_a[expand], grid.shape + (3,)).copy())
+
+
+def stack(layers):
+    """(sigma_a [n, 3], sigma_s' [n, 3], thickness [n]) for :mod:`sssfab.optics`."""
+    return (np.array([layer[2] for layer in layers]), np.array([layer[1] for layer in layers]),
+            np.array([layer[0] for layer in layers]))
+
+
+def pixel_averaged_optics(layers, pitch, window):
+    """optics.layered_profile [2W+1, 2W+1, 3] (mm^-2) averaged over the points of the lit pixel and of each
+    window pixel: the pixels' offset is a tent on [-pitch, pitch] per axis (Gauss-Legendre on each half)."""
+    nodes, weights = np.polynomial.legendre.leggauss(16)
+    offset = np.concatenate([(nodes - 1) * pitch / 2, (nodes + 1) * pitch / 2])
+    weight = np.concatenate([weights, weights]) * pitch / 2 * (pitch - np.abs(offset)) / pitch**2
+    dy, dx = diffusion.window_offsets(window)
+    x = dx[..., None, None] * pitch + offset[:, None]
+    y = dy[..., None, None] * pitch + offset[None, :]
+    r = np.hypot(x, y)
+    profile = optics.layered_profile(*stack(layers), r.ravel()).reshape(r.shape + (3,))
+    return np.einsum("yxabc,a,b->yxc", profile, weight, weight)
+
+
+def eq5(model, reference, skip_lit=False):
+    """Eq. 5 per channel over a window [2W+1, 2W+1, 3]: sum (R' - R)^2 / sum R^2 (equal pixel areas)."""
+    keep = np.ones(model.shape[:2], bool)
+    if skip_lit:
+        keep[model.shape[0] // 2, model.shape[1] // 2] = False
+    return np.sum(((model - reference) ** 2)[keep], axis=0) / np.sum((reference**2)[keep], axis=0)
+
+
+def centre_window(response, window):
+    y, x = response.shape[0] // 2, response.shape[1] // 2
+    return response[y - window : y + window + 1, x - window : x + window + 1]
+
+
+@pytest.mark.parametrize("alpha", [0.999, 0.99, 0.95, 0.8])
+def test_the_normalisation_gives_a_half_space_the_dipole_total(alpha):
+    """The derivation of nu, checked by an independent fine 1D finite-volume solve of the laterally
+    integrated half-space (sigma_t' = 1 mm^-1, 400 mm deep, 4e-4 mm cells): int int s G s = R_t (measured: to 2e-8)."""
+    import scipy.linalg
+
+    eta, h, depth = 1.5, 4e-4, 400.0
+    n = int(depth / h)
+    kappa, sigma_a = 1.0 / 3.0, 1.0 - alpha
+    c = optics.boundary_coefficient(eta)
+    nu = diffusion.source_normalisation(np.array(alpha), eta)[0]
+    top = np.arange(n) * h
+    source = nu * np.exp(-2.0 * top) * -np.expm1(-2.0 * h)  # cell integrals of nu q e^{-q z}, q = 2 sigma_t'
+    diagonal = np.full(n, sigma_a * h + 2.0 * kappa / h)
+    diagonal[0] += 2.0 * kappa / (h + 4.0 * c * kappa) - kappa / h
+    diagonal[-1] += 2.0 * kappa / (h + 4.0 * kappa) - kappa / h
+    bands = np.zeros((3, n))
+    bands[0, 1:] = bands[2, :-1] = -kappa / h
+    bands[1] = diagonal
+    total = source @ scipy.linalg.solve_banded((1, 1), bands, source)
+    expected = optics.dipole_total_reflectance(np.array([sigma_a]), np.array([alpha]), eta)[0]
+    assert total == pytest.approx(expected, rel=1e-6)
+
+
+def test_a_half_space_reflects_the_dipole_total_and_balances_power():
+    """A deep homogeneous block at 1 mm x 1 mm x 0.1 mm cells: the total reflectance is the optics'
+    within the discretisation error (measured: +0.3 to +1.1 percent), and the power balance is
+    1 + R_t - alpha' / ((1 + x)(1 + a x)) (module docstring, "Power balance"; measured within 0.15 percent)."""
+    sigma_s, sigma_a = np.array([2.0, 1.5, 3.0]), np.array([0.05, 0.08, 0.1])
+    grid = diffusion.Grid((120, 25, 25), (0.1, 1.0, 1.0))
+    kappa, absorb = laterally_uniform([(12.0, sigma_s, sigma_a)], grid)
+    response, balance = diffusion.point_response(kappa, absorb, grid, (12, 12))
+    dipole = optics.dipole_total_reflectance(sigma_a, sigma_s)
+    total = response.reshape(-1, 3).sum(axis=0) * grid.pixel_area
+    np.testing.assert_array_less(np.abs(total / dipole - 1), 0.015)
+    albedo = sigma_s / (sigma_a + sigma_s)
+    x, a = np.sqrt(3 * (1 - albedo)), 2 * optics.boundary_coefficient(1.5) / 3
+    np.testing.assert_allclose(balance, 1 + total - albedo / ((1 + x) * (1 + a * x)), atol=0.003)
+
+
+@pytest.mark.parametrize("layers", [TWO_LAYERS, THREE_LAYERS], ids=["two layers", "three layers"])
+def test_layered_responses_agree_with_the_optics_at_1mm_pixels(layers):
+    """Eq. 5 of the centre light's responses against optics.layered_profile averaged over the same pixels,
+    over 11 x 11 pixels (1 mm, hz 0.1 mm, black sides 8 mm out), with and without the lit pixel
+    (measured: at most 0.035 and 0.076), and the window's totals (measured: -1.3 to +4.1 percent)."""
+    window = 5
+    grid = diffusion.Grid((int(round(sum(layer[0] for layer in layers) / 0.1)), 17, 17), (0.1, 1.0, 1.0))
+    response, _ = diffusion.point_response(*laterally_uniform(layers, grid), grid, (8, 8))
+    model, reference = centre_window(response, window), pixel_averaged_optics(layers, 1.0, window)
+    np.testing.assert_array_less(eq5(model, reference), 0.05)
+    np.testing.assert_array_less(eq5(model, reference, skip_lit=True), 0.09)
+    np.testing.assert_array_less(np.abs(model.sum(axis=(0, 1)) / reference.sum(axis=(0, 1)) - 1), 0.06)
+
+
+def responses_on_1mm_pixels(layers, pitch, size, window):
+    """R' [2W+1, 2W+1, 3] of a light spread over the centre 1 mm pixel, averaged over 1 mm pixels, on a grid of
+    pitch x pitch x pitch/10 mm cells ``size`` mm square (by linearity: one solve of the mean of its
+    fine pixels' sources, and the mean of the detectors of each 1 mm pixel's fine pixels)."""
+    m = int(round(1.0 / pitch))
+    n = size * m
+    grid = diffusion.Grid((int(round(sum(layer[0] for layer in layers) / (0.1 * pitch))), n, n),
+                          (0.1 * pitch, pitch, pitch))
+    kappa, sigma_a = laterally_uniform(layers, grid)
+    centre = size // 2 * m
+    lit = (np.arange(centre, centre + m)[:, None] * n + np.arange(centre, centre + m)).ravel()
+    out = np.zeros((size, size, 3))
+    for c in range(3):
+        operator = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries())
+        sources = diffusion.column_sources(kappa[..., c], sigma_a[..., c], grid, operator.boundaries)
+        phi = operator.solve(diffusion.lights_rhs(sources, lit).mean(axis=1, keepdims=True))
+        out[..., c] = diffusion._emergent(sources, phi)[:, 0].reshape(size, m, size, m).mean(axis=(1, 3))
+    return centre_window(out, window)
+
+
+def test_the_responses_converge_under_lateral_refinement():
+    """hx = hy = 1, 0.5, 0.25 mm with hz = hx / 10, on the same 1 mm pixels: the responses change less at
+    each step (measured relative L2 changes 0.23, then 0.10) and their Eq. 5 against the optics, without
+    the lit pixel, falls (measured 0.075, 0.052, 0.045 in the worst channel). With the lit pixel it rises
+    (0.035, 0.096, 0.131): the optics' near field, which Monte Carlo does not bear out, is not diffusion's."""
+    window = 5
+    reference = pixel_averaged_optics(THREE_LAYERS, 1.0, window)
+    levels = [responses_on_1mm_pixels(THREE_LAYERS, pitch, 11, window) for pitch in (1.0, 0.5, 0.25)]
+    changes = [np.sqrt(np.sum((b - a) ** 2, axis=(0, 1)) / np.sum(b**2, axis=(0, 1))) for a, b in zip(levels, levels[1:])]
+    assert np.all(changes[1] < 0.6 * changes[0])
+    errors = [eq5(level, reference, skip_lit=True) for level in levels]
+    assert np.all(errors[1] < errors[0]) and np.all(errors[2] < errors[1])
+    np.testing.assert_array_less(errors[-1], 0.06)
+
+
+def test_sources_need_scattering_and_the_gradient_absorption():
+    grid, kappa, sigma_a = heterogeneous(np.random.default_rng(5), shape=(3, 3, 3))
+    operator = diffusion.Operator(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
+    sources = diffusion.column_sources(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
+    np.testing.assert_array_equal(diffusion.lights_rhs(operator, [4, 2]), diffusion.lights_rhs(sources, [4, 2]))
+    with pytest.raises(ValueError, match="3 kappa sigma_a"):
+        diffusion.point_response(kappa, np.full(sigma_a.shape, 4.0), grid, (1, 1))
+    target = np.zeros((3, 3, 3, 3, 3))
+    with pytest.raises(ValueError, match="sigma_a must be positive"):
+        diffusion.objective_and_gradient(kappa, np.where(np.arange(3) == 0, 0.0, sigma_a), grid, target)

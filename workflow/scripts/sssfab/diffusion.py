@@ -7,39 +7,108 @@ down from the top, RGB last).
 Discretisation. Cell-centred finite volumes on a regular grid of nz x ny x nx
 cells of size hz x hy x hx (mm; anisotropic allowed). Eq. 7,
 div(kappa grad phi) - sigma_a phi = 0, becomes per cell
-sum_faces C_f (phi - phi_neighbour) + sigma_a V phi + sum_boundary G_b (phi - S_b) = 0,
+sum_faces C_f (phi - phi_neighbour) + sigma_a V phi + sum_boundary G_b phi = b (the light's source, below),
 with face conductances C_f = (A_f / h_f) 2 kappa kappa' / (kappa + kappa')
 (harmonic mean: flux continuity across material boundaries). The matrix is
 symmetric positive definite, so responses are reciprocal.
 
-Boundaries. The top face carries the Robin condition of Eq. 8 with the outward
-normal n, phi + 2 c kappa dphi/dn = 4 q / (1 - F_dr), where q is the power
-entering per unit area (the paper's L_i). It follows from partial currents
-J+- = phi/4 -+ (kappa/2) dphi/dn: the inward current is J- = F_dr J+ + q.
-With phi_c at the cell centre, h/2 below the face, the face value is
-phi_s = (S + a phi_c) / (1 + a), a = 4 c kappa / h, S = 4 q / (1 - F_dr), and the
-net outward flux density is g (phi_c - S) with g = 2 kappa / (h + 4 c kappa).
-The bottom and the sides take the same form with no source and c = 1
-("black": an index-matched absorbing surround) or c of eta ("air").
+Boundaries. Every face of the block carries the Robin condition of Eq. 8
+without its source term, phi + 2 c kappa dphi/dn = 0 (outward normal n): from
+the partial currents J+- = phi/4 -+ (kappa/2) dphi/dn, the light coming back
+in is what the face reflects, J- = F_dr J+. With phi_c at the cell centre, h/2
+inside the face, the net outward flux density is g phi_c with
+g = 2 kappa / (h + 4 c kappa). The top face has c = (1 + F_dr) / (1 - F_dr)
+of eta (the A of :mod:`sssfab.optics`), the bottom and the sides c = 1
+("black": an index-matched absorbing surround) or the same c ("air"). The
+light enters through a volume source instead of Eq. 8's surface term.
 
-Responses. R'_d(x_i, x_o) is the flux density emerging into the air at x_o
-per unit power entering at x_i: (1 - F_dr) J+ = g (phi_c - S) + q. (Eq. 10
-as printed is J+ / pi; a constant factor aside it is the same quantity, and
-this normalisation is that of :func:`sssfab.optics.layered_profile`, in which
-targets are given.) A light is q = 1 / (hx hy) on one top pixel.
+Sources and responses. A light is unit power entering one top pixel (area
+A = hx hy), uniformly over it. Its source, and the detector of the light
+emerging from a pixel, are one distribution down the pixel's column: cell z
+(top first) holds
 
-Objective and gradient. E = sum_i sum_{o in window(i)} A^2 (R'_d(x_i, x_o) -
-R_d(x_i, x_o))^2 (Eq. 3 on the pixel grid, A = hx hy). For light i with
-M phi_i = b_i, the adjoint field solves M psi_i = dE_i/dphi (M is symmetric;
-dE_i/dphi = 2 A^2 (R' - R) g on the top cells). Then, for every cell
-parameter p, dE/dp = sum_i [ dE_i/dp|_phi + psi_i . (db_i/dp - dM/dp phi_i) ],
-which gives (the derivation of the garbled Eq. 13, 14 and 16):
+    b[z] = nu(alpha'_z) exp(-2 tau_z) (1 - exp(-2 sigma_t'_z hz)),
 
-* dE/dsigma_a(v) = - sum_i V psi_i(v) phi_i(v)                        (Eq. 14);
-* dE/dkappa(v)   = - sum_i sum_faces dC_f/dkappa(v) (psi_i(v) - psi_i(v')) (phi_i(v) - phi_i(v'))
-  plus the boundary terms of g (Eq. 13: the discrete grad psi . grad phi);
-* the adjoint's top condition is Robin with source proportional to
-  2 (R' - R) (Eq. 16's right-hand side, with 2 c kappa dpsi/dn on the left).
+with sigma_t' = 1 / (3 kappa), alpha' = 1 - 3 kappa sigma_a (= sigma_s' / sigma_t')
+and tau_z = hz sum_{z' < z} sigma_t'_z' the optical depth of the cell's top
+face: the cell's share of an exponential of rate 2 sigma_t' down the column.
+The response (mm^-2, per unit power entering at x_i, the normalisation of
+:func:`sssfab.optics.layered_profile`, in which targets are given) is
+
+    R'_d(x_i, x_o) = b_o^T M^-1 b_i,
+
+the mean over pixel o of what its detector sees. It is reciprocal: M is
+symmetric and the detector of pixel o is the source of a light at o, as the
+reciprocity of transport has it (the importance of diffuse detection at the
+surface propagates into the medium the way the light does). Eq. 10 instead
+detects the flux through the top face, which is not reciprocal with any
+source below the face, and Eq. 8's source (all power entering at the face)
+puts the light too shallow: totals 8 to 11 percent high and a peak that
+sharpens under lateral refinement.
+
+Why rate 2 sigma_t'. The optics (Sec. 4.1) places a point source at the mean
+first-interaction depth 1 / sigma_t' and detects at the surface. In a
+half-space the Green's function of two depths z, z' falls with the lateral
+frequency k as exp(-beta (z + z')), beta = sqrt(sigma_tr^2 + k^2), so the
+profile beyond the first millimetres depends on the sum of the source's and
+the detector's depths; a detector equal to the source takes half of it, and
+each is an exponential of mean depth 1 / (2 sigma_t'). (Rate sigma_t', the
+light's own first-interaction distribution, for both counts the depth twice:
+its profile is flatter than the optics' and its totals up to 18 percent low
+on thin slabs.)
+
+Normalisation. For a half-space of one material (top Robin with
+z_b = 2 c kappa) the laterally integrated (k = 0) Green's function of
+-kappa phi'' + sigma_a phi = delta(z - z'), phi = z_b phi' at z = 0, is
+G(z, z') = u(min(z, z')) exp(-beta max(z, z')) / (kappa beta (1 + beta z_b)),
+u(z) = sinh(beta z) + beta z_b cosh(beta z), beta = sigma_tr. With the source
+density s(z) = nu q exp(-q z), q = 2 sigma_t', the total reflectance is
+
+    int int s G s dz dz' = 3 nu^2 (1 + 4 a + a x) / ((2 + x)^2 (1 + a x)),
+    x = sigma_tr / sigma_t' = sqrt(3 (1 - alpha')),  a = sigma_t' z_b = 2 c / 3,
+
+and equating it to the optics' half-space total R_t(alpha') (Jensen et al.
+2001, :func:`sssfab.optics.dipole_total_reflectance`) gives
+nu^2 = R_t (2 + x)^2 (1 + a x) / (3 (1 + 4 a + a x)); each cell takes the nu
+of its own albedo (:func:`source_normalisation`).
+
+Power balance. Physically the entering light first interacts at rate
+sigma_t': of the share exp(-tau_z) (1 - exp(-sigma_t'_z hz)) of cell z,
+1 - alpha'_z is absorbed and alpha'_z feeds the diffusion, and exp(-tau) of
+the whole column leaves through the bottom unscattered.
+:func:`point_response` reports reflected (the detected total) + absorbed +
+lost, the diffusion of that physical source giving the absorbed and lost
+rest: 1 + (detected - the flux that diffusion lets out of the top), so 1
+where the detector agrees with the flux it stands for. For a half-space it is
+1 + R_t - alpha' / ((1 + x)(1 + a x)) (the second term is the top flux of
+the physical source, int alpha' sigma_t' e^{-sigma_t' z} e^{-beta z} dz / (1 + beta z_b)):
+1.004 at alpha' = 0.99, 1.023 at 0.95, 1.037 at 0.9.
+
+Objective and gradient. E = sum_i sum_{o in window(i)} A^2 (R'(i, o) -
+R(i, o))^2 (Eq. 3 on the pixel grid). With M phi_i = b_i and D(o, i) =
+2 A^2 (R'(i, o) - R(i, o)) (0 outside the window), the adjoint field solves
+M psi_i = sum_o D(o, i) b_o (M is symmetric; Eq. 15 and 16 with the detectors
+as the adjoint's source in place of Eq. 16's surface term), and for every
+cell parameter p
+
+    dE/dp = sum_i [ sum_o D(o, i) phi_i . db_o/dp + psi_i . (db_i/dp - dM/dp phi_i) ],
+
+which gives (the derivation of the garbled Eq. 13 and 14):
+
+* from M: dE/dsigma_a(v) = - sum_i V psi_i(v) phi_i(v) (Eq. 14) and
+  dE/dkappa(v) = - sum_i sum_faces dC_f/dkappa(v) (psi_i(v) - psi_i(v')) (phi_i(v) - phi_i(v'))
+  - sum_i sum_{boundary faces of v} dG_b/dkappa(v) psi_i(v) phi_i(v) (Eq. 13, the discrete
+  grad psi . grad phi);
+* from the sources and detectors: b of column c depends on the cells of c alone, and is
+  both the light at c and the detector at c, so with U_c[z] = psi_c[z] + sum_i D(c, i) phi_i[z]
+  (on column c), dE/dp(v) gains sum_z U_c[z] db_c[z]/dp(v) for v in c. Cell v enters b[v]
+  through nu and its share, and every b[z] below it through exp(-2 tau_z): with
+  E = exp(-2 tau_v), P = 1 - exp(-2 sigma_t'_v hz), nu' = dnu/dalpha' and
+  dsigma_t'/dkappa = -3 sigma_t'^2, dalpha'/dkappa = -3 sigma_a, dalpha'/dsigma_a = -3 kappa,
+
+      db[v]/dsigma_a(v) = -3 kappa nu' E P,
+      db[v]/dkappa(v)   = -3 sigma_a nu' E P - 6 hz sigma_t'^2 nu E (1 - P),
+      db[z]/dkappa(v)   = 6 hz sigma_t'(v)^2 b[z]  for z below v.
 
 The signs differ from the printed Eq. 13 and 14 because the adjoint here
 solves M psi = +dE/dphi; tests check every term against finite differences.
@@ -53,11 +122,13 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from .optics import boundary_coefficient, diffuse_fresnel_reflectance
+from .optics import boundary_coefficient, diffuse_fresnel_reflectance, dipole_total_reflectance
 
 CHANNELS = 3
 DIRECT_SOLVE_CELLS = 20_000  # above this, conjugate gradients (a sparse LU fills in badly in 3D)
 CG_TOLERANCE = 1e-10  # relative residual of the iterative solves
+POSITIVE_ABSORPTION = ("sigma_a must be positive for the gradient (the source normalisation's slope is infinite "
+                       "at sigma_a = 0)")
 
 
 @dataclass(frozen=True)
@@ -151,68 +222,111 @@ class Operator:
         self.g_top, self.dg_top = _conductance(k[self.top_cells], 1.0, hz, c_top)  # per unit area
         self.f_dr = diffuse_fresnel_reflectance(boundaries.eta)
 
-    def solve(self, rhs: np.ndarray) -> np.ndarray:
-        """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else column-preconditioned CG."""
+    def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE) -> np.ndarray:
+        """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else conjugate gradients
+        preconditioned by a column-relaxing multigrid V-cycle (:mod:`sssfab.multigrid`), all right-hand
+        sides at once, each to |M x - rhs| <= tolerance |rhs|."""
         if self.kappa.size <= DIRECT_SOLVE_CELLS:
             if not hasattr(self, "_lu"):
                 self._lu = scipy.sparse.linalg.splu(self.matrix)
             return self._lu.solve(rhs)
-        preconditioner = scipy.sparse.linalg.LinearOperator(self.matrix.shape, self._column_solve, dtype=float)
-        out = np.empty_like(rhs)
-        for j in range(rhs.shape[1]):
-            scale = np.linalg.norm(rhs[:, j])
-            if scale == 0:
-                out[:, j] = 0.0
-                continue
-            out[:, j], info = scipy.sparse.linalg.cg(self.matrix, rhs[:, j], rtol=CG_TOLERANCE, atol=0.0,
-                                                     maxiter=10000, M=preconditioner)
-            if info != 0:
-                raise RuntimeError(f"conjugate gradients did not converge ({info})")
-        return out
+        if not hasattr(self, "_multigrid"):
+            from .multigrid import ColumnMultigrid
 
-    def _column_solve(self, residual: np.ndarray) -> np.ndarray:
-        """Block-Jacobi preconditioner: solve each z column's tridiagonal block exactly (Thomas, all columns at once)."""
-        nz = self.grid.shape[0]
-        if not hasattr(self, "_columns"):
-            diagonal = self.matrix.diagonal().reshape(nz, -1)
-            lower = np.zeros_like(diagonal)
-            a, b, ratio = self.faces[0]
-            k = self.kappa.ravel()
-            lower.ravel()[b] = -ratio * 2.0 * k[a] * k[b] / (k[a] + k[b])  # coupling of cell b to the cell above
-            factor = np.empty_like(diagonal)
-            pivot = np.empty_like(diagonal)
-            pivot[0] = diagonal[0]
-            for z in range(1, nz):
-                factor[z] = lower[z] / pivot[z - 1]
-                pivot[z] = diagonal[z] - factor[z] * lower[z]
-            self._columns = (lower, factor, pivot)
-        lower, factor, pivot = self._columns
-        r = residual.reshape(nz, -1)
-        forward = np.empty_like(r)
-        forward[0] = r[0]
-        for z in range(1, nz):
-            forward[z] = r[z] - factor[z] * forward[z - 1]
-        x = np.empty_like(r)
-        x[-1] = forward[-1] / pivot[-1]
-        for z in range(nz - 2, -1, -1):
-            x[z] = (forward[z] - lower[z + 1] * x[z + 1]) / pivot[z]
-        return x.ravel()
+            self._multigrid = ColumnMultigrid(self.matrix, self.grid.shape)
+        return self._multigrid.solve(rhs, tolerance)[0]
 
 
-def lights_rhs(operator: Operator, lights: np.ndarray) -> np.ndarray:
-    """Right-hand sides [n_cells, n_lights] of unit-power lights on top pixels ``lights`` (flat y*nx+x)."""
-    rhs = np.zeros((operator.kappa.size, len(lights)))
-    rhs[operator.top_cells[lights], np.arange(len(lights))] = 4.0 * operator.g_top[lights] / (1.0 - operator.f_dr)
-    return rhs
+@dataclass(frozen=True)
+class ColumnSources:
+    """The source of a light on each top pixel, which is also the detector of that pixel, per column.
+
+    Each array is [nz, ny * nx] (cell z of the column under flat pixel y * nx + x):
+    ``weights`` b[z] (dimensionless), and their derivatives in the column's cells
+    (module docstring, "Objective and gradient"): ``d_kappa`` = db[z]/dkappa[z] (mm^-1),
+    ``d_sigma_a`` = db[z]/dsigma_a[z] (mm), ``d_depth`` = db[z']/dkappa[z] / b[z'] for every
+    z' > z (mm^-1).
+    """
+
+    weights: np.ndarray
+    d_kappa: np.ndarray
+    d_sigma_a: np.ndarray
+    d_depth: np.ndarray
 
 
-def _emergent(operator: Operator, phi_top: np.ndarray, lights: np.ndarray) -> np.ndarray:
-    """R'_d [n_pixels, n_lights] (mm^-2) from the top-cell fields phi_top [n_pixels, n_lights]."""
-    area = operator.grid.pixel_area
-    response = operator.g_top[:, None] * phi_top
-    columns = np.arange(len(lights))
-    response[lights, columns] += 1.0 / area - 4.0 * operator.g_top[lights] / ((1.0 - operator.f_dr) * area)
-    return response
+def _optical_depths(kappa: np.ndarray, sigma_a: np.ndarray, hz: float):
+    """sigma_t' = 1 / (3 kappa) (mm^-1), alpha' = 1 - 3 kappa sigma_a and the optical depth of each
+    cell's top face, tau_z = hz sum_{z' < z} sigma_t', all [nz, ny * nx], of one channel's kappa and
+    sigma_a [nz, ny, nx] (mm, mm^-1) on cells hz (mm) deep."""
+    nz = kappa.shape[0]
+    kappa = kappa.reshape(nz, -1)
+    albedo = 1.0 - 3.0 * kappa * sigma_a.reshape(nz, -1)
+    if np.any(albedo <= 0):
+        raise ValueError("3 kappa sigma_a must be below 1 in every cell (a positive reduced scattering coefficient)")
+    sigma_t = 1.0 / (3.0 * kappa)
+    tau = np.concatenate([np.zeros((1, kappa.shape[1])), np.cumsum(sigma_t * hz, axis=0)[:-1]])
+    return sigma_t, albedo, tau
+
+
+def source_normalisation(albedo: np.ndarray, eta: float):
+    """nu and dnu/dalpha' of the source and detector weights for reduced albedos ``albedo`` (0 < alpha' <= 1).
+
+    nu^2 = R_t (2 + x)^2 (1 + a x) / (3 (1 + 4 a + a x)), x = sqrt(3 (1 - alpha')), a = 2 c / 3,
+    R_t the half-space total of :func:`sssfab.optics.dipole_total_reflectance` (module docstring,
+    "Normalisation"). The slope is infinite at alpha' = 1 (x = 0), like that of R_t.
+    """
+    a = 2.0 * boundary_coefficient(eta) / 3.0
+    x = np.sqrt(3.0 * (1.0 - albedo))
+    total = dipole_total_reflectance(1.0 - albedo, albedo, eta)
+    nu = (2.0 + x) * np.sqrt(total * (1.0 + a * x) / (3.0 * (1.0 + 4.0 * a + a * x)))
+    # R_t = (alpha'/2)(e^-x + e^-(1+2a)x) and dx/dalpha' = -3 / (2 x).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        dx = -1.5 / x
+        d_total = total / albedo - 0.5 * albedo * (np.exp(-x) + (1.0 + 2.0 * a) * np.exp(-(1.0 + 2.0 * a) * x)) * dx
+        d_log_nu = (0.5 * d_total / total
+                    + (1.0 / (2.0 + x) + 0.5 * a / (1.0 + a * x) - 0.5 * a / (1.0 + 4.0 * a + a * x)) * dx)
+        return nu, nu * d_log_nu
+
+
+def column_sources(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries) -> ColumnSources:
+    """The weights b[z] = nu(alpha'_z) e^{-2 tau_z} (1 - e^{-2 sigma_t'_z hz}) of every column (module docstring)
+    for one channel's kappa, sigma_a [nz, ny, nx] (mm, mm^-1)."""
+    hz = grid.spacing[0]
+    sigma_t, albedo, tau = _optical_depths(kappa, sigma_a, hz)
+    nu, d_nu = source_normalisation(albedo, boundaries.eta)
+    reach = np.exp(-2.0 * tau)
+    share = -np.expm1(-2.0 * sigma_t * hz)
+    weights = nu * reach * share
+    kappa = kappa.reshape(weights.shape)
+    sigma_a = sigma_a.reshape(weights.shape)
+    # d sigma_t'/d kappa = -3 sigma_t'^2, d alpha'/d kappa = -3 sigma_a, d alpha'/d sigma_a = -3 kappa.
+    d_kappa = -3.0 * sigma_a * d_nu * reach * share - 6.0 * hz * sigma_t**2 * nu * reach * (1.0 - share)
+    d_sigma_a = -3.0 * kappa * d_nu * reach * share
+    return ColumnSources(weights, d_kappa, d_sigma_a, 6.0 * hz * sigma_t**2)
+
+
+def lights_rhs(sources: ColumnSources | Operator, lights: np.ndarray) -> np.ndarray:
+    """Right-hand sides [n_cells, n_lights] of unit-power lights on top pixels ``lights`` (flat y*nx+x), from
+    the :func:`column_sources` of an operator (computed here when the operator itself is given)."""
+    if isinstance(sources, Operator):
+        sources = column_sources(sources.kappa, sources.sigma_a, sources.grid, sources.boundaries)
+    nz, n_pixels = sources.weights.shape
+    rhs = np.zeros((nz, n_pixels, len(lights)))
+    rhs[:, lights, np.arange(len(lights))] = sources.weights[:, lights]
+    return rhs.reshape(nz * n_pixels, len(lights))
+
+
+def _emergent(sources: ColumnSources, phi: np.ndarray) -> np.ndarray:
+    """R'_d [n_pixels, n_lights] (mm^-2): every pixel's detector b_o applied to the fields phi [n_cells, n_lights]."""
+    nz, n_pixels = sources.weights.shape
+    return np.einsum("zo,zoi->oi", sources.weights, phi.reshape(nz, n_pixels, -1))
+
+
+def _source_gradient(sources: ColumnSources, weight: np.ndarray):
+    """sum_z weight[z] db[z]/dkappa(v) and db[z]/dsigma_a(v) for every cell v of every column ([nz, n_pixels] each)."""
+    weighted = weight * sources.weights
+    below = np.cumsum(weighted[::-1], axis=0)[::-1] - weighted  # sum over z' > z of weight b
+    return weight * sources.d_kappa + sources.d_depth * below, weight * sources.d_sigma_a
 
 
 def window_offsets(window: int) -> tuple[np.ndarray, np.ndarray]:
@@ -243,15 +357,20 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
     out = np.zeros((ny * nx,) + flat.shape[1:] + (CHANNELS,))
     for c in range(CHANNELS):
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        phi = operator.solve(lights_rhs(operator, lights))
-        emergent = _emergent(operator, phi[operator.top_cells], lights)  # [pixel o, light i]
+        sources = column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+        emergent = _emergent(sources, operator.solve(lights_rhs(sources, lights)))  # [pixel o, light i]
         out[..., c] = np.where(inside, emergent[flat, lights[:, None, None]], 0.0)
     return out.reshape(ny, nx, *flat.shape[1:], CHANNELS)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries()):
-    """E (Eq. 3 over the windows of ``target`` [ny, nx, 2W+1, 2W+1, 3]) and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3]."""
+    """E (Eq. 3 over the windows of ``target`` [ny, nx, 2W+1, 2W+1, 3]) and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3].
+
+    sigma_a must be positive: the source normalisation's slope is infinite at sigma_a = 0.
+    """
+    if np.any(sigma_a <= 0):
+        raise ValueError(POSITIVE_ABSORPTION)
     nz, ny, nx = grid.shape
     window = (target.shape[2] - 1) // 2
     flat, inside = _window_gather(grid, window)
@@ -263,16 +382,15 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     d_sigma = np.zeros(sigma_a.shape)
     for c in range(CHANNELS):
         op = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        phi = op.solve(lights_rhs(op, lights))
-        emergent = _emergent(op, phi[op.top_cells], lights)
+        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries)
+        phi = op.solve(lights_rhs(sources, lights))
+        emergent = _emergent(sources, phi)
         residual = np.where(inside, emergent[flat, columns] - target.reshape(ny * nx, *flat.shape[1:], CHANNELS)[..., c], 0.0)
         total += area**2 * float(np.sum(residual**2))
-        # dE/dR' scattered back onto [pixel o, light i].
+        # D(o, i) = dE/dR'(i, o) scattered back onto [pixel o, light i]; the adjoint source is sum_o D(o, i) b_o.
         d_response = np.zeros_like(emergent)
         np.add.at(d_response, (flat[inside], np.broadcast_to(columns, flat.shape)[inside]), 2.0 * area**2 * residual[inside])
-        adjoint_rhs = np.zeros_like(phi)
-        adjoint_rhs[op.top_cells] = op.g_top[:, None] * d_response
-        psi = op.solve(adjoint_rhs)
+        psi = op.solve((sources.weights[:, :, None] * d_response[None]).reshape(phi.shape))
         grad_k = np.zeros(kappa[..., c].size)
         k = op.kappa.ravel()
         for a, b, ratio in op.faces:
@@ -282,19 +400,16 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
             sum_k = k[a] + k[b]
             grad_k -= np.bincount(a, ratio * 2.0 * k[b] ** 2 / sum_k**2 * product, k.size)
             grad_k -= np.bincount(b, ratio * 2.0 * k[a] ** 2 / sum_k**2 * product, k.size)
-        for cells, area_b, length, cb in op.boundary_faces[1:]:
+        for cells, area_b, length, cb in op.boundary_faces:
             derivative = _conductance(k[cells], area_b, length, cb)[1]
             grad_k -= np.bincount(cells, derivative * np.sum(psi[cells] * phi[cells], axis=1), k.size)
-        # Top cells: g enters M (diagonal g A), b (4 g / (1 - F_dr) at the lit cell) and R' (g phi, and the lit pixel's constant).
-        top = op.top_cells
-        dg = op.dg_top
-        grad_top = -dg * area * np.sum(psi[top] * phi[top], axis=1)
-        grad_top += dg * 4.0 / (1.0 - op.f_dr) * psi[top, lights]
-        grad_top += dg * np.sum(d_response * phi[top], axis=1)
-        grad_top -= dg * 4.0 / ((1.0 - op.f_dr) * area) * d_response[lights, lights]
-        grad_k[top] += grad_top
-        d_kappa[..., c] = grad_k.reshape(grid.shape)
-        d_sigma[..., c] = -grid.cell_volume * np.sum(psi * phi, axis=1).reshape(grid.shape)
+        grad_s = -grid.cell_volume * np.sum(psi * phi, axis=1)
+        # Column c's b is the light at c (weighted by psi_c) and the detector at c (by sum_i D(c, i) phi_i).
+        field_shape = (nz, ny * nx, len(lights))
+        weight = psi.reshape(field_shape)[:, lights, lights] + np.einsum("zoi,oi->zo", phi.reshape(field_shape), d_response)
+        source_k, source_s = _source_gradient(sources, weight)
+        d_kappa[..., c] = (grad_k + source_k.ravel()).reshape(grid.shape)
+        d_sigma[..., c] = (grad_s + source_s.ravel()).reshape(grid.shape)
     return total, d_kappa, d_sigma
 
 
@@ -302,22 +417,30 @@ def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tu
                    boundaries: Boundaries = Boundaries()):
     """R'_d [ny, nx, 3] (mm^-2) of one unit-power light at ``pixel`` (y, x), and the power balance.
 
-    Returns (response, balance) where balance [3] holds, per channel, the
-    emerging + absorbed + lost-through-bottom-and-sides power (1 when the
-    solve conserves energy).
+    Returns (response, balance) where balance [3] holds, per channel, the reflected
+    (the response's total), absorbed and lost (through the bottom and sides) power,
+    the last two from the light's physical first interactions and their diffusion
+    (module docstring, "Power balance"): 1 where the detector agrees with the flux
+    the diffusion lets out through the top.
     """
-    _, ny, nx = grid.shape
-    light = np.array([pixel[0] * nx + pixel[1]])
+    nz, ny, nx = grid.shape
+    light = pixel[0] * nx + pixel[1]
     out = np.zeros((ny * nx, CHANNELS))
     balance = np.zeros(CHANNELS)
     for c in range(CHANNELS):
         op = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        phi = op.solve(lights_rhs(op, light))[:, 0]
-        out[:, c] = _emergent(op, phi[op.top_cells, None], light)[:, 0]
+        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries)
+        out[:, c] = _emergent(sources, op.solve(lights_rhs(sources, np.array([light]))))[:, 0]
+        sigma_t, albedo, tau = (value[:, light] for value in _optical_depths(op.kappa, op.sigma_a, grid.spacing[0]))
+        interacting = np.exp(-tau) * -np.expm1(-sigma_t * grid.spacing[0])  # first interactions per cell
+        scattered = np.zeros((nz, ny * nx, 1))
+        scattered[:, light, 0] = albedo * interacting
+        phi = op.solve(scattered.reshape(-1, 1))[:, 0]
         k = op.kappa.ravel()
         lost = sum(float(np.sum(_conductance(k[cells], area, length, cb)[0] * phi[cells]))
                    for cells, area, length, cb in op.boundary_faces[1:])
-        absorbed = float(np.sum(op.sigma_a.ravel() * phi)) * grid.cell_volume
+        lost += float(np.exp(-tau[-1] - sigma_t[-1] * grid.spacing[0]))  # unscattered through the bottom
+        absorbed = float(np.sum(op.sigma_a.ravel() * phi)) * grid.cell_volume + float(np.sum((1.0 - albedo) * interacting))
         balance[c] = float(np.sum(out[:, c])) * grid.pixel_area + absorbed + lost
     return out.reshape(ny, nx, CHANNELS), balance
 

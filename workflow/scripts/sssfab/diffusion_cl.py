@@ -15,9 +15,11 @@ with the same public functions :func:`responses` and
   solved exactly, one work item per right-hand side and column) and its
   stopping rule (|r| < ``diffusion.CG_TOLERANCE`` |b|, per right-hand side;
   converged ones stop updating), so iteration counts match scipy's ``cg``;
-* the window gather of the responses, the residuals, the adjoint sources and
-  the per-cell accumulation of dE/dkappa and dE/dsigma_a are kernels too; the
-  host only sums the squared residuals (in float64).
+* the window gather of the responses, the residuals, the adjoint sources, the
+  per-cell accumulation of dE/dkappa and dE/dsigma_a and the per-column source
+  and detector terms are kernels too; the column source weights and their
+  derivatives come from :func:`sssfab.diffusion.column_sources` (on the host,
+  once per solver), and the host only sums the squared residuals (in float64).
 
 Lights are processed in batches sized to a quarter of the device's memory.
 
@@ -47,8 +49,8 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from .diffusion import CG_TOLERANCE, CHANNELS, Boundaries, Grid
-from .optics import boundary_coefficient, diffuse_fresnel_reflectance
+from .diffusion import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
+from .optics import boundary_coefficient
 
 LOG = logging.getLogger(__name__)
 
@@ -183,7 +185,6 @@ class DiffusionSolver:
         self.compute = compute_for(device, precision)
         self.grid, self.boundaries = grid, boundaries
         self.n_cells = int(np.prod(grid.shape))
-        self.f_dr = diffuse_fresnel_reflectance(boundaries.eta)
         self.tolerance = CG_TOLERANCE if self.compute.precision == "double" else SINGLE_CG_TOLERANCE
         nz, ny, nx = grid.shape
         hz, hy, hx = grid.spacing
@@ -197,10 +198,14 @@ class DiffusionSolver:
         sigma = self.compute.to_device(np.moveaxis(sigma_a, -1, 0))
         self.diagonal, self.cz, self.cy, self.cx, self.factor, self.pivot = (
             self.compute.zeros(CHANNELS * self.n_cells) for _ in range(6))
-        self.g_top, self.dg_top = (self.compute.zeros(CHANNELS * ny * nx) for _ in range(2))
         self.compute.run("coefficients", (CHANNELS * self.n_cells,), self.kappa.data, sigma.data,
-                         self.diagonal.data, self.cz.data, self.cy.data, self.cx.data, self.g_top.data,
-                         self.dg_top.data, *self._shape_args, *self._spacing_args, *self._boundary_args)
+                         self.diagonal.data, self.cz.data, self.cy.data, self.cx.data,
+                         *self._shape_args, *self._spacing_args, *self._boundary_args)
+        sources = [column_sources(kappa[..., c], sigma_a[..., c], grid, boundaries) for c in range(CHANNELS)]
+        self.source, self.source_d_kappa, self.source_d_sigma, self.source_d_depth = (
+            self.compute.to_device(np.stack([getattr(channel, field) for channel in sources]))
+            for field in ("weights", "d_kappa", "d_sigma_a", "d_depth"))
+        self.positive_absorption = bool(np.all(sigma_a > 0))
         self.compute.run("column_factors", (CHANNELS * ny * nx,), self.diagonal.data, self.cz.data,
                          self.factor.data, self.pivot.data, *self._shape_args)
 
@@ -299,9 +304,9 @@ class DiffusionSolver:
 
     def _solve_lights(self, channel: cla.Array, light: cla.Array, phi, r, p, w):
         r.fill(0)
-        self.compute.run("light_sources", (channel.size,), r.data, channel.data, light.data, self.g_top.data,
+        self.compute.run("light_sources", (channel.size,), r.data, channel.data, light.data, self.source.data,
                          np.int64(self.n_cells), np.int32(self.grid.shape[1] * self.grid.shape[2]),
-                         self.compute.real(self.f_dr), np.int32(channel.size))
+                         np.int32(channel.size))
         return self._pcg(phi, r, p, w, channel)
 
     def _vectors(self, n_batch: int, count: int):
@@ -337,9 +342,8 @@ class DiffusionSolver:
             phi, r, p, w = self._vectors(channel.size, 4)
             self._solve_lights(channel, light, phi, r, p, w)
             self.compute.run("gather_responses", (side * side, channel.size), phi.data, out.data, channel.data,
-                             light.data, self.g_top.data, np.int64(self.n_cells), np.int32(ny), np.int32(nx),
-                             np.int32(window), self.compute.real(self.grid.pixel_area),
-                             self.compute.real(self.f_dr))
+                             light.data, self.source.data, np.int64(self.n_cells), np.int32(ny), np.int32(nx),
+                             np.int32(window))
             progress.advance(len(lights))
         return out.get().astype(np.float64).reshape(ny, nx, side, side, CHANNELS)
 
@@ -349,6 +353,8 @@ class DiffusionSolver:
         side = target.shape[2] if target.ndim == 5 else 0
         if target.shape != (ny, nx, side, side, CHANNELS) or side % 2 == 0:
             raise ValueError(f"target {target.shape} must be [ny, nx, 2W+1, 2W+1, 3] with ny, nx = {ny}, {nx}")
+        if not self.positive_absorption:
+            raise ValueError(POSITIVE_ABSORPTION)
         c = self.compute
         window = (side - 1) // 2
         area = self.grid.pixel_area
@@ -364,13 +370,16 @@ class DiffusionSolver:
             d_response = c.zeros(n_batch * ny * nx)
             r.fill(0)
             c.run("window_residuals", (side * side, n_batch), phi.data, target_device.data, channel.data, light.data,
-                  self.g_top.data, squares.data, d_response.data, r.data, np.int64(self.n_cells), np.int32(ny),
-                  np.int32(nx), np.int32(window), c.real(area), c.real(self.f_dr))
+                  self.source.data, squares.data, d_response.data, r.data, np.int64(self.n_cells), np.int32(ny),
+                  np.int32(nx), np.int32(window), c.real(area))
             total += area**2 * float(np.sum(squares.get().astype(np.float64)))
             self._pcg(psi, r, p, w, channel)
-            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, channel.data, light.data,
-                  d_response.data, self.kappa.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch),
-                  *self._shape_args, *self._spacing_args, *self._boundary_args, c.real(self.f_dr))
+            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, channel.data,
+                  self.kappa.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch),
+                  *self._shape_args, *self._spacing_args, *self._boundary_args)
+            c.run("source_gradient", (CHANNELS * ny * nx,), phi.data, psi.data, channel.data, light.data,
+                  d_response.data, self.source.data, self.source_d_kappa.data, self.source_d_sigma.data,
+                  self.source_d_depth.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch), *self._shape_args)
             progress.advance(len(lights))
         shape = (CHANNELS,) + tuple(self.grid.shape)
 

@@ -1,12 +1,13 @@
 /* Kernels of sssfab.diffusion_cl: the finite-volume diffusion operator of
  * sssfab.diffusion (its module docstring gives the discretisation, the Robin
- * boundaries of Eq. 8, the responses of Eq. 10 and the adjoint gradient),
- * applied matrix-free to batches of vectors, and the pieces of a batched
- * column-preconditioned conjugate gradient solver.
+ * boundaries of Eq. 8, the column sources and detectors of the responses and the
+ * adjoint gradient), applied matrix-free to batches of vectors, the pieces of a
+ * batched column-preconditioned conjugate gradient solver, and the responses and
+ * gradient terms.
  *
  * Layouts (all contiguous, x fastest): a batch of vectors is [n_batch][nz][ny][nx];
- * per-channel coefficients are [3][nz][ny][nx]; top-face fields [3][ny][nx]
- * (coefficients) or [n_batch][ny][nx] (per right-hand side). Right-hand side b
+ * per-channel coefficients and column source weights are [3][nz][ny][nx]; top-face
+ * fields [n_batch][ny][nx] (per right-hand side). Right-hand side b
  * belongs to channel[b]; only those with active[b] != 0 are updated.
  * Lengths in mm, kappa in mm, sigma_a in mm^-1. Built with DOUBLE_PRECISION 0 or 1.
  */
@@ -42,11 +43,10 @@ static real boundary_derivative(real k, real area, real length, real c)
     return area * 2 * length / (denominator * denominator);
 }
 
-/* Per channel and cell: the diagonal of M, the conductances to the next cell along z, y, x
- * (0 at the last cell), and on the top cells g = 2k / (hz + 4 c_top k) per unit area and dg/dk. */
+/* Per channel and cell: the diagonal of M and the conductances to the next cell along z, y, x
+ * (0 at the last cell). */
 __kernel void coefficients(__global const real *kappa, __global const real *sigma_a,
                            __global real *diagonal, __global real *cz, __global real *cy, __global real *cx,
-                           __global real *g_top, __global real *dg_top,
                            int nz, int ny, int nx, real hz, real hy, real hx,
                            real c_top, real c_bottom, real c_sides)
 {
@@ -86,11 +86,6 @@ __kernel void coefficients(__global const real *kappa, __global const real *sigm
     if (x == 0) d += boundary_conductance(k, hz * hy, hx, c_sides);
     if (x == nx - 1) d += boundary_conductance(k, hz * hy, hx, c_sides);
     diagonal[i] = d;
-    if (z == 0) {
-        const long top = (long)c * plane + (long)y * nx + x;
-        g_top[top] = boundary_conductance(k, 1, hz, c_top);
-        dg_top[top] = boundary_derivative(k, 1, hz, c_top);
-    }
 }
 
 /* Thomas factorisation of each z column's tridiagonal block: factor[z] (multiplier of row z-1)
@@ -295,23 +290,24 @@ __kernel void cg_direction(__global real *p, __global const real *z_vec, __globa
     p[i] = beta[b] * p[i] + z_vec[i];
 }
 
-/* Right-hand side of a unit-power light on top pixel light[b]: 4 g / (1 - F_dr) on its top cell
+/* Right-hand side of a unit-power light on top pixel light[b]: its column's source weights
  * (the buffer is zero elsewhere). One work item per right-hand side. */
 __kernel void light_sources(__global real *rhs, __global const int *channel, __global const int *light,
-                            __global const real *g_top, long n, int pixels, real f_dr, int n_batch)
+                            __global const real *source, long n, int pixels, int n_batch)
 {
     const int b = get_global_id(0);
     if (b >= n_batch) return;
-    rhs[b * n + light[b]] = 4 * g_top[channel[b] * pixels + light[b]] / (1 - f_dr);
+    const long column = (long)channel[b] * n + light[b];
+    for (long at = 0; at < n; at += pixels) rhs[b * n + light[b] + at] = source[column + at];
 }
 
-/* R'_d (mm^-2) at top pixel o of the light of right-hand side b: g phi, plus at the lit pixel
- * 1 / A - 4 g / ((1 - F_dr) A) (sssfab.diffusion, "Responses"). */
-static real emergent(__global const real *phi, __global const real *g_top, int b, int c, int o, int lit,
-                     long n, int pixels, real area, real f_dr)
+/* R'_d (mm^-2) at top pixel o of the light of right-hand side b: the detector of o (the source
+ * weights of its column) applied to phi (sssfab.diffusion, "Sources and responses"). */
+static real emergent(__global const real *phi, __global const real *source, int b, int c, int o, long n,
+                     int pixels)
 {
-    real value = g_top[c * pixels + o] * phi[b * n + o];
-    if (o == lit) value += 1 / area - 4 * g_top[c * pixels + lit] / ((1 - f_dr) * area);
+    real value = 0;
+    for (long at = o; at < n; at += pixels) value += source[c * n + at] * phi[b * n + at];
     return value;
 }
 
@@ -326,23 +322,24 @@ static int window_pixel(int lit, int k, int window, int ny, int nx)
 
 /* out[light][k][channel] = R'_d over the window (0 outside the grid). Global size ((2W+1)^2, n_batch). */
 __kernel void gather_responses(__global const real *phi, __global real *out,
-                               __global const int *channel, __global const int *light, __global const real *g_top,
-                               long n, int ny, int nx, int window, real area, real f_dr)
+                               __global const int *channel, __global const int *light, __global const real *source,
+                               long n, int ny, int nx, int window)
 {
     const int k = get_global_id(0), b = get_global_id(1);
     const int entries = (2 * window + 1) * (2 * window + 1);
     if (k >= entries) return;
     const int c = channel[b], lit = light[b];
     const int o = window_pixel(lit, k, window, ny, nx);
-    out[((long)lit * entries + k) * 3 + c] = o < 0 ? 0 : emergent(phi, g_top, b, c, o, lit, n, ny * nx, area, f_dr);
+    out[((long)lit * entries + k) * 3 + c] = o < 0 ? 0 : emergent(phi, source, b, c, o, n, ny * nx);
 }
 
-/* Over each light's window: squares[b][k] = (R' - R)^2, d_response[b][o] = dE/dR' = 2 A^2 (R' - R),
- * and the adjoint right-hand side g d_response on the top cells (both buffers zero elsewhere). */
+/* Over each light's window: squares[b][k] = (R' - R)^2, d_response[b][o] = D(o, b) = 2 A^2 (R' - R),
+ * and the adjoint right-hand side D(o, b) times the detector of o, down the column of o (both
+ * buffers zero elsewhere). */
 __kernel void window_residuals(__global const real *phi, __global const real *target,
-                               __global const int *channel, __global const int *light, __global const real *g_top,
+                               __global const int *channel, __global const int *light, __global const real *source,
                                __global real *squares, __global real *d_response, __global real *adjoint_rhs,
-                               long n, int ny, int nx, int window, real area, real f_dr)
+                               long n, int ny, int nx, int window, real area)
 {
     const int k = get_global_id(0), b = get_global_id(1);
     const int entries = (2 * window + 1) * (2 * window + 1);
@@ -353,25 +350,22 @@ __kernel void window_residuals(__global const real *phi, __global const real *ta
         squares[b * entries + k] = 0;
         return;
     }
-    const real residual = emergent(phi, g_top, b, c, o, lit, n, pixels, area, f_dr)
-                          - target[((long)lit * entries + k) * 3 + c];
+    const real residual = emergent(phi, source, b, c, o, n, pixels) - target[((long)lit * entries + k) * 3 + c];
     squares[b * entries + k] = residual * residual;
     const real d = 2 * (area * area) * residual;
     d_response[(long)b * pixels + o] = d;
-    adjoint_rhs[b * n + o] = g_top[c * pixels + o] * d;
+    for (long at = o; at < n; at += pixels) adjoint_rhs[b * n + at] = source[c * n + at] * d;
 }
 
-/* grad_kappa, grad_sigma [3][nz][ny][nx] += the contributions of the batch's lights, with
- * phi and psi the forward and adjoint fields (sssfab.diffusion, "Objective and gradient"):
- * dE/dsigma_a = -V sum psi phi; dE/dkappa = -sum over faces dC/dkappa (psi - psi')(phi - phi')
- * - sum over bottom and side faces dG/dkappa psi phi, plus on the top cells the terms of g in
- * M, in the light's source and in R'. One work item per (channel, cell). */
+/* grad_kappa, grad_sigma [3][nz][ny][nx] += the operator's part of the contributions of the batch's
+ * lights, with phi and psi the forward and adjoint fields (sssfab.diffusion, "Objective and
+ * gradient"): dE/dsigma_a = -V sum psi phi; dE/dkappa = -sum over faces dC/dkappa (psi - psi')(phi - phi')
+ * - sum over boundary faces dG/dkappa psi phi. One work item per (channel, cell). */
 __kernel void accumulate_gradient(__global const real *phi, __global const real *psi,
-                                  __global const int *channel, __global const int *light,
-                                  __global const real *d_response, __global const real *kappa,
+                                  __global const int *channel, __global const real *kappa,
                                   __global real *grad_kappa, __global real *grad_sigma, int n_batch,
                                   int nz, int ny, int nx, real hz, real hy, real hx,
-                                  real c_top, real c_bottom, real c_sides, real f_dr)
+                                  real c_top, real c_bottom, real c_sides)
 {
     const long plane = (long)ny * nx;
     const long n = nz * plane;
@@ -382,7 +376,6 @@ __kernel void accumulate_gradient(__global const real *phi, __global const real 
     const int z = (int)(v / plane);
     const int y = (int)((v / nx) % ny);
     const int x = (int)(v % nx);
-    const int pixel = (int)(v % plane);
     const real k = kappa[i];
     const real rz = hy * hx / hz, ry = hz * hx / hy, rx = hz * hy / hx;
     const real area = hy * hx;
@@ -392,12 +385,12 @@ __kernel void accumulate_gradient(__global const real *phi, __global const real 
     real d_face[6];
     for (int f = 0; f < 6; ++f) d_face[f] = inside[f] ? face_derivative(ratio[f], k, kappa[i + step[f]]) : 0;
     real d_boundary = 0;
+    if (z == 0) d_boundary += boundary_derivative(k, area, hz, c_top);
     if (z == nz - 1) d_boundary += boundary_derivative(k, area, hz, c_bottom);
     if (y == 0) d_boundary += boundary_derivative(k, hz * hx, hy, c_sides);
     if (y == ny - 1) d_boundary += boundary_derivative(k, hz * hx, hy, c_sides);
     if (x == 0) d_boundary += boundary_derivative(k, hz * hy, hx, c_sides);
     if (x == nx - 1) d_boundary += boundary_derivative(k, hz * hy, hx, c_sides);
-    const real dg = z == 0 ? boundary_derivative(k, 1, hz, c_top) : 0;
 
     real gk = 0, psi_phi = 0;
     for (int b = 0; b < n_batch; ++b) {
@@ -408,12 +401,40 @@ __kernel void accumulate_gradient(__global const real *phi, __global const real 
         for (int f = 0; f < 6; ++f)
             if (inside[f]) gk -= d_face[f] * (ps - psi[at + step[f]]) * (ph - phi[at + step[f]]);
         gk -= d_boundary * ps * ph;
-        if (z == 0) {
-            const real dr = d_response[(long)b * plane + pixel];
-            gk += dg * dr * ph - dg * area * ps * ph;
-            if (light[b] == pixel) gk += dg * 4 / (1 - f_dr) * ps - dg * 4 / ((1 - f_dr) * area) * dr;
-        }
     }
     grad_kappa[i] += gk;
     grad_sigma[i] -= (hz * hy * hx) * psi_phi;
+}
+
+/* grad_kappa, grad_sigma += the source and detector terms of the batch's lights: for column p, with
+ * U[z] = psi_b[z] (where light[b] is p) + d_response[b][p] phi_b[z], sum_z U[z] db[z]/dp of the column's
+ * cells (sssfab.diffusion, "Objective and gradient"; d_depth carries the attenuation of every weight
+ * below a cell). One work item per (channel, column), walking the column upwards. */
+__kernel void source_gradient(__global const real *phi, __global const real *psi,
+                              __global const int *channel, __global const int *light,
+                              __global const real *d_response, __global const real *source,
+                              __global const real *d_kappa, __global const real *d_sigma, __global const real *d_depth,
+                              __global real *grad_kappa, __global real *grad_sigma, int n_batch, int nz, int ny, int nx)
+{
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long i = get_global_id(0);
+    if (i >= 3 * plane) return;
+    const int c = (int)(i / plane);
+    const int column = (int)(i % plane);
+    for (int b = 0; b < n_batch; ++b) {
+        if (channel[b] != c) continue;
+        const real detected = d_response[(long)b * plane + column];
+        const bool lit = light[b] == column;
+        if (detected == 0 && !lit) continue;
+        real below = 0;
+        for (int z = nz - 1; z >= 0; --z) {
+            const long cell = (long)c * n + z * plane + column;
+            const long at = b * n + z * plane + column;
+            const real u = (lit ? psi[at] : 0) + detected * phi[at];
+            grad_kappa[cell] += u * d_kappa[cell] + d_depth[cell] * below;
+            grad_sigma[cell] += u * d_sigma[cell];
+            below += u * source[cell];
+        }
+    }
 }

@@ -1,0 +1,98 @@
+"""Lateral transport across a step: diffusion responses against Monte Carlo (tests/data/mc_step.npz).
+
+The reference (made by tests/data/make_mc_step.py with pmcxcl, 1e6 photons per light) holds the
+reflectance images, on 1 mm pixels around the lit one, of six lights on a block whose top layer
+(sigma_s' 2, sigma_a 0.02 mm^-1) is 1 mm deep for x < 0 and 3 mm for x >= 0 over a translucent
+base (sigma_s' 1, sigma_a 0.005 mm^-1) down to 10 mm, on a black backing with black sides far away.
+Diffusion (1 mm pixels, hz 0.1 mm, black sides 16 mm from the step) must match each image with
+Eq. 5 (area-weighted relative L2 over the 15 x 15 pixels) under 0.02 without the lit pixel
+(measured 0.008 for every light) and under 0.07 with it (measured 0.042 to 0.049: diffusion's lit
+pixel is 23 to 25 percent high), and reproduce how much more light emerges on the thin side.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sssfab import diffusion
+
+DATA = np.load(Path(__file__).parent / "data" / "mc_step.npz")
+WINDOW = int(DATA["window"])
+LIGHTS_X = DATA["lights_x_mm"]
+PIXELS = 32  # lateral extent of the diffusion grid (1 mm pixels), the step in the middle
+HZ = 0.1
+
+
+def step_volume():
+    """kappa, sigma_a [nz, PIXELS, PIXELS, 3] of the reference's block (grey: the channels are equal)."""
+    nz = int(round(float(DATA["thickness_mm"]) / HZ))
+    depth = (np.arange(nz) + 0.5) * HZ
+    x = np.arange(PIXELS) + 0.5 - PIXELS / 2
+    top_depth = np.where(x < 0, float(DATA["thin_mm"]), float(DATA["thick_mm"]))
+    in_top = np.broadcast_to(depth[:, None, None] < top_depth, (nz, PIXELS, PIXELS))
+    (top_a, top_s), (base_a, base_s) = DATA["top"], DATA["base"]
+    sigma_a = np.where(in_top, top_a, base_a)
+    kappa = 1.0 / (3.0 * np.where(in_top, top_a + top_s, base_a + base_s))
+    return np.repeat(kappa[..., None], 3, axis=-1), np.repeat(sigma_a[..., None], 3, axis=-1)
+
+
+@pytest.fixture(scope="module")
+def images():
+    """Diffusion's image [2W+1, 2W+1] of each light, as the reference's."""
+    kappa, sigma_a = step_volume()
+    grid = diffusion.Grid(kappa.shape[:3], (HZ, float(DATA["pixel_mm"]), float(DATA["pixel_mm"])))
+    out = []
+    for light_x in LIGHTS_X:
+        y, x = PIXELS // 2, int(np.floor(light_x + PIXELS / 2))
+        response, _ = diffusion.point_response(kappa, sigma_a, grid, (y, x))
+        out.append(response[y - WINDOW : y + WINDOW + 1, x - WINDOW : x + WINDOW + 1, 0])
+    return np.stack(out)
+
+
+def eq5(model, reference, skip_lit):
+    keep = np.ones(reference.shape, bool)
+    keep[WINDOW, WINDOW] = not skip_lit
+    return float(np.sum((model - reference)[keep] ** 2) / np.sum(reference[keep] ** 2))
+
+
+def test_the_reference_is_sharp_enough_to_judge_by():
+    """A few percent noise at most in the pixels that carry the Eq. 5 weight (those with at least 1 percent of
+    the largest squared value away from the lit pixel; measured at most 1.6 percent)."""
+    for image, error in zip(DATA["images"], DATA["images_stderr"]):
+        off = image.copy()
+        off[WINDOW, WINDOW] = 0
+        heavy = off**2 >= 0.01 * np.max(off**2)
+        assert np.max(error[heavy] / image[heavy]) < 0.03
+
+
+@pytest.mark.parametrize("light", range(len(LIGHTS_X)), ids=[f"x={x:+.1f}mm" for x in LIGHTS_X])
+def test_diffusion_matches_monte_carlo_away_from_the_lit_pixel(images, light):
+    reference = DATA["images"][light]
+    assert eq5(images[light], reference, skip_lit=True) < 0.02
+    assert eq5(images[light], reference, skip_lit=False) < 0.07
+    assert images[light].sum() == pytest.approx(reference.sum(), rel=0.01)  # measured: within 0.4 percent
+
+
+def far_asymmetry(image):
+    """(P_thin - P_thick) / (P_thin + P_thick): the power emerging 3 to W pixels from the lit column on the
+    thin (x smaller) and the thick side."""
+    columns = image.sum(axis=0)
+    thin, thick = columns[: WINDOW - 2].sum(), columns[WINDOW + 3 :].sum()
+    return (thin - thick) / (thin + thick)
+
+
+def test_more_light_emerges_on_the_thin_side_as_in_monte_carlo(images):
+    """Light reaching 3 mm and more from the lit pixel emerges more on the thin side, where the translucent
+    base comes up to 1 mm. Monte Carlo: 0.095 to 0.145 for the four lights within 1.5 mm of the step
+    (standard error 0.003), 0.010 and 0.016 for those 4.5 mm away; measured diffusion: 5 to 15 percent
+    more near the step (0.100 to 0.166), 0.013 and 0.015 away from it."""
+    reference = np.array([far_asymmetry(image) for image in DATA["images"]])
+    model = np.array([far_asymmetry(image) for image in images])
+    near = np.abs(LIGHTS_X) < 2
+    assert np.all(reference[near] > 0.05) and np.all(model[near] > 0)
+    np.testing.assert_array_less(np.abs(model[near] / reference[near] - 1), 0.2)
+    np.testing.assert_array_less(np.abs(model[~near]), 0.03)
+    for side in (LIGHTS_X < 0, LIGHTS_X > 0):  # on either side, the nearer the step the larger
+        order = np.argsort(np.abs(LIGHTS_X[side]))
+        assert np.all(np.diff(reference[side][order]) < 0) and np.all(np.diff(model[side][order]) < 0)

@@ -1,0 +1,378 @@
+"""Probing: many point lights share one diffusion solve, and the window that keeps it exact to a tolerance.
+
+Conventions, lights, responses and the objective are those of
+:mod:`sssfab.diffusion`, whose operator, sources and detector this module
+calls; only the grouping of lights into solves is new.
+
+Window. A light's response R'_d(x_i, x_o) falls off with the distance from
+x_i. The window radius W(tolerance) is the smallest W (pixels) whose square
+window [-W, W]^2 holds all but ``tolerance`` of the light's reflected energy
+(sum over pixels of R'_d times the pixel area). :func:`stack_window` measures
+it on a laterally uniform stack of one column of cells, solving for one light
+on a grid wide enough (black sides at least 2W from the light, so the
+surround takes no more than a fraction of the tail).
+
+Which column. Far from a light, the field of a stack decays laterally as
+exp(-r / l), where l follows from the smallest generalised eigenvalue mu of
+the column's tridiagonal block (without the lateral faces) against its
+lateral face conductances: 2 (cosh(1 / l) - 1) = mu (l in pixels; a plane
+wave exp(i theta x) sees 2 c (1 - cos theta) from the two faces of each
+cell). :func:`most_translucent_column` returns the column of the slowest
+decay over channels and both lateral directions, computing mu of every
+column exactly by Sturm bisection; :func:`volume_window` is the window of
+its stack. The tail of a heterogeneous volume's response decays no slower
+than that of its slowest column (the decay rate of an elliptic problem's
+Green's function is bounded below by the smallest local rate, Agmon's
+estimate), and it is the tail that fixes W at small tolerances. That is a
+bound on the rate, not a proof for every prefactor; tests check the energy
+beyond W against the tolerance on heterogeneous volumes.
+
+Probing. The lights of a pattern, a lattice of spacing s in x and y at one of
+the s^2 offsets, share one solve: the right-hand side is the sum of their
+sources (:func:`sssfab.diffusion.lights_rhs`), the solution the sum of their
+fields, and each light's window is read from the common solution
+(:func:`sssfab.diffusion._emergent`). Light i's window of radius W then also
+holds the responses of the pattern's other lights j at pixels at least
+s - W from them; with s = W + W(tolerance) + 1 those pixels lie beyond j's
+window W(tolerance), where all of j's responses together hold ``tolerance``
+of its energy, spread over the windows of j's neighbours: each window takes
+a fraction of ``tolerance`` of a light's energy from each neighbour. The
+solves run to a relative residual of ``SOLVE_FRACTION`` times the tolerance.
+
+Gradient. The probed objective E_p sums Eq. 3 over the windows read from the
+pattern fields Phi_p = M^-1 sum_{i in p} b_i. Its adjoint right-hand side is
+the sum of the lights' adjoint sources over their (disjoint) windows, and
+dE_p/dp = sum_p [sum_o D_p(o) Phi_p . db_o/dp + Psi_p . (db_p/dp - dM/dp Phi_p)]
+with the terms of :mod:`sssfab.diffusion` (face products of Phi and Psi, the
+boundary faces, and the sources and detectors of the columns). This is the
+exact gradient of E_p; it differs from that of E by the cross terms of
+different lights of a pattern (Psi_j with Phi_i, D_j with Phi_i), which meet
+only in the lights' tails.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+
+import numpy as np
+
+from . import diffusion
+from .diffusion import CHANNELS, Boundaries, Grid, Operator
+from .multigrid import Stencil
+
+LOG = logging.getLogger(__name__)
+
+TOLERANCE = 1e-3  # energy fraction of a light allowed beyond its window, and the probing error it bounds
+SOLVE_FRACTION = 0.1  # relative residual of the probed solves, as a fraction of the tolerance
+PATTERNS_PER_SOLVE = 4  # patterns whose fields are solved together
+MIN_HALF_WIDTH = 16  # smallest half width (pixels) of the grid on which a stack's window is measured
+BISECTION_STEPS = 60
+LOG_EVERY_S = 5.0
+
+
+# --------------------------------------------------------------------------- windows
+
+
+def window_radius(response: np.ndarray, pixel: tuple[int, int], tolerance: float = TOLERANCE) -> int:
+    """The smallest W such that the square [-W, W]^2 around ``pixel`` holds all but ``tolerance`` of the
+    summed ``response`` [ny, nx] (ValueError if even the whole grid does not)."""
+    if not 0 < tolerance < 1:
+        raise ValueError(f"tolerance must be in (0, 1), got {tolerance}")
+    ny, nx = response.shape
+    y, x = pixel
+    total = float(np.sum(response))
+    if not total > 0:
+        raise ValueError("the response holds no energy")
+    for w in range(max(ny, nx)):
+        inside = float(np.sum(response[max(0, y - w) : y + w + 1, max(0, x - w) : x + w + 1]))
+        if total - inside <= tolerance * total:
+            return w
+    raise ValueError(f"no window on the {ny} x {nx} grid holds all but {tolerance} of the response")
+
+
+def stack_window(kappa: np.ndarray, sigma_a: np.ndarray, spacing: tuple[float, float, float],
+                 boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE) -> int:
+    """W(tolerance) (pixels) of a laterally uniform stack of the column kappa, sigma_a [nz, 3] (mm, mm^-1)
+    with cells ``spacing`` (hz, hy, hx) mm; the largest over channels (module docstring)."""
+    nz = kappa.shape[0]
+    if kappa.shape != (nz, CHANNELS) or sigma_a.shape != (nz, CHANNELS):
+        raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be one column [nz, 3]")
+    surround = dataclasses.replace(boundaries, sides="black")
+    half = MIN_HALF_WIDTH
+    while True:
+        side = 2 * half + 1
+        grid = Grid((nz, side, side), tuple(spacing))
+        shape = (nz, side, side, CHANNELS)
+        response, _ = diffusion.point_response(np.broadcast_to(kappa[:, None, None], shape).copy(),
+                                               np.broadcast_to(sigma_a[:, None, None], shape).copy(),
+                                               grid, (half, half), surround)
+        window = max(window_radius(response[..., c], (half, half), tolerance) for c in range(CHANNELS))
+        if 2 * window <= half:
+            return window
+        half = 2 * window
+
+
+def _smallest_generalised_eigenvalue(diagonal, coupling, weight):
+    """Smallest mu of T v = mu D v per column by Sturm bisection; T symmetric tridiagonal with ``diagonal``
+    [nz, n] and off-diagonal -``coupling`` [nz - 1, n], D = diag(``weight`` [nz, n] > 0)."""
+    low = np.zeros(diagonal.shape[1])
+    high = (np.sum(diagonal, axis=0) - 2.0 * np.sum(coupling, axis=0)) / np.sum(weight, axis=0)  # at v = 1
+    tiny = np.finfo(float).tiny
+    for _ in range(BISECTION_STEPS):
+        mu = 0.5 * (low + high)
+        pivot = diagonal[0] - mu * weight[0]
+        below = pivot < 0  # an eigenvalue below mu: some pivot of the LDL^T of T - mu D is negative
+        for z in range(1, diagonal.shape[0]):
+            pivot = diagonal[z] - mu * weight[z] - coupling[z - 1] ** 2 / np.where(pivot == 0, tiny, pivot)
+            below |= pivot < 0
+        high = np.where(below, mu, high)
+        low = np.where(below, low, mu)
+    return 0.5 * (low + high)
+
+
+def decay_lengths(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid,
+                  boundaries: Boundaries = Boundaries()) -> np.ndarray:
+    """The lateral decay length l (pixels) [ny, nx, 3] of each column's stack: the longer of x and y
+    (module docstring; 0 along an axis of one column)."""
+    nz, ny, nx = grid.shape
+    lengths = np.zeros((ny, nx, CHANNELS))
+    for c in range(CHANNELS):
+        stencil = Stencil.from_matrix(Operator(kappa[..., c], sigma_a[..., c], grid, boundaries).matrix,
+                                      grid.shape)
+        column = stencil.own()
+        column[:-1] += stencil.z
+        column[1:] += stencil.z
+        for faces, axis, count in ((stencil.x, 2, nx), (stencil.y, 1, ny)):
+            if count < 2:
+                continue
+            pad = [(0, 0)] * 3
+            pad[axis] = (1, 1)
+            padded = np.pad(faces, pad)
+            before = np.take(padded, range(count), axis=axis)
+            after = np.take(padded, range(1, count + 1), axis=axis)
+            weight = (before + after) / ((before > 0).astype(float) + (after > 0))  # mean of its faces
+            mu = _smallest_generalised_eigenvalue(column.reshape(nz, -1), stencil.z.reshape(nz - 1, -1),
+                                                  weight.reshape(nz, -1))
+            lengths[..., c] = np.maximum(lengths[..., c], 1.0 / np.arccosh(1.0 + 0.5 * mu).reshape(ny, nx))
+    return lengths
+
+
+def most_translucent_column(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid,
+                            boundaries: Boundaries = Boundaries()) -> tuple[int, int]:
+    """(y, x) of the column whose stack decays most slowly laterally (module docstring)."""
+    lengths = decay_lengths(kappa, sigma_a, grid, boundaries).max(axis=-1)
+    y, x = np.unravel_index(int(np.argmax(lengths)), lengths.shape)
+    return int(y), int(x)
+
+
+def volume_window(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries = Boundaries(),
+                  tolerance: float = TOLERANCE) -> int:
+    """W(tolerance) (pixels) of a volume kappa, sigma_a [nz, ny, nx, 3]: that of its most translucent column."""
+    y, x = most_translucent_column(kappa, sigma_a, grid, boundaries)
+    return stack_window(kappa[:, y, x], sigma_a[:, y, x], grid.spacing, boundaries, tolerance)
+
+
+# --------------------------------------------------------------------------- patterns
+
+
+def patterns(shape: tuple[int, int], spacing: int) -> list[np.ndarray]:
+    """The flat pixel indices (y nx + x) of each pattern: the lattice of ``spacing`` at each offset."""
+    if spacing < 1:
+        raise ValueError(f"spacing must be at least 1, got {spacing}")
+    ny, nx = shape
+    index = np.arange(ny * nx).reshape(ny, nx)
+    return [index[oy::spacing, ox::spacing].ravel() for oy in range(min(spacing, ny)) for ox in range(min(spacing, nx))]
+
+
+def probing_spacing(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
+                    boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE) -> int:
+    """s = window + W(tolerance) + 1: the spacing at which neighbours' tails hold the probing error to the
+    tolerance (module docstring)."""
+    return window + volume_window(kappa, sigma_a, grid, boundaries, tolerance) + 1
+
+
+def _pattern_sources(sources: diffusion.ColumnSources, group: list[np.ndarray]) -> np.ndarray:
+    """Right-hand sides [n_cells, len(group)]: the sum of :func:`sssfab.diffusion.lights_rhs` over each
+    pattern's lights, which lie in distinct columns."""
+    nz, n_pixels = sources.weights.shape
+    rhs = np.zeros((nz, n_pixels, len(group)))
+    for column, lights in enumerate(group):
+        rhs[:, lights, column] = sources.weights[:, lights]
+    return rhs.reshape(nz * n_pixels, len(group))
+
+
+def _read_windows(emergent: np.ndarray, lights: np.ndarray, flat, inside) -> np.ndarray:
+    """R'_d [n_lights, 2W+1, 2W+1] over the windows of ``lights`` from their pattern's detected field [n_pixels]."""
+    return np.where(inside[lights], emergent[flat[lights]], 0.0)
+
+
+class _Progress:
+    """INFO lines on the patterns done, at most one every LOG_EVERY_S seconds."""
+
+    def __init__(self, what: str, total: int):
+        self.what, self.total, self.done = what, total, 0
+        self.start = self.last = time.perf_counter()
+        self.lock = threading.Lock()
+
+    def advance(self, count: int):
+        with self.lock:
+            self.done += count
+            now = time.perf_counter()
+            if now - self.last >= LOG_EVERY_S and self.done < self.total:
+                LOG.info("%s: %d of %d pattern solves in %.0f s", self.what, self.done, self.total,
+                         now - self.start)
+                self.last = now
+
+
+def _groups(items: list, size: int) -> list[list]:
+    return [items[start : start + size] for start in range(0, len(items), size)]
+
+
+def _for_each(task, groups: list, workers: int) -> None:
+    """task(group) for every group: the first in this thread (it builds the operator's solver), the rest
+    on ``workers`` threads (NumPy releases the interpreter lock in its loops)."""
+    task(groups[0])
+    if workers == 1:
+        for group in groups[1:]:
+            task(group)
+        return
+    with ThreadPoolExecutor(workers) as pool:
+        for _ in pool.map(task, groups[1:]):
+            pass
+
+
+def _check(kappa, sigma_a, grid, window, workers):
+    expected = tuple(grid.shape) + (CHANNELS,)
+    if kappa.shape != expected or sigma_a.shape != expected:
+        raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be [nz, ny, nx, 3] = {expected}")
+    if window < 0:
+        raise ValueError(f"window must be >= 0, got {window}")
+    if workers < 1:
+        raise ValueError(f"workers must be at least 1, got {workers}")
+
+
+def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
+              boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
+              tolerance: float = TOLERANCE, workers: int = 1) -> np.ndarray:
+    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) of :func:`sssfab.diffusion.responses`, by probing.
+
+    ``spacing``: of the lights that share a solve (default :func:`probing_spacing`);
+    ``tolerance``: the probing error it is chosen for, and the solves' accuracy (module docstring);
+    ``workers``: threads solving patterns at once.
+    """
+    _check(kappa, sigma_a, grid, window, workers)
+    if spacing is None:
+        spacing = probing_spacing(kappa, sigma_a, grid, window, boundaries, tolerance)
+    _, ny, nx = grid.shape
+    flat, inside = diffusion._window_gather(grid, window)
+    groups = _groups(patterns((ny, nx), spacing), PATTERNS_PER_SOLVE)
+    out = np.zeros((ny * nx,) + flat.shape[1:] + (CHANNELS,))
+    progress = _Progress("probed responses", CHANNELS * sum(map(len, groups)))
+    for c in range(CHANNELS):
+        operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
+        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+
+        def solve(group):
+            phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
+            emergent = diffusion._emergent(sources, phi)
+            for column, lights in enumerate(group):
+                out[lights, ..., c] = _read_windows(emergent[:, column], lights, flat, inside)
+            progress.advance(len(group))
+
+        _for_each(solve, groups, workers)
+    return out.reshape(ny, nx, *flat.shape[1:], CHANNELS)
+
+
+def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
+                           boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
+                           tolerance: float = TOLERANCE, workers: int = 1):
+    """E_p and its gradient dE_p/dkappa, dE_p/dsigma_a [nz, ny, nx, 3] by probing (module docstring), for
+    ``target`` [ny, nx, 2W+1, 2W+1, 3] as :func:`sssfab.diffusion.objective_and_gradient` (sigma_a > 0);
+    the keywords as :func:`responses`."""
+    nz, ny, nx = grid.shape
+    side = target.shape[2] if target.ndim == 5 else 0
+    if target.shape != (ny, nx, side, side, CHANNELS) or side % 2 == 0:
+        raise ValueError(f"target {target.shape} must be [ny, nx, 2W+1, 2W+1, 3] with ny, nx = {ny}, {nx}")
+    window = (side - 1) // 2
+    _check(kappa, sigma_a, grid, window, workers)
+    if np.any(sigma_a <= 0):
+        raise ValueError("sigma_a must be positive for the gradient (the source normalisation has an infinite "
+                         "slope at sigma_a = 0)")
+    if spacing is None:
+        spacing = probing_spacing(kappa, sigma_a, grid, window, boundaries, tolerance)
+    flat, inside = diffusion._window_gather(grid, window)
+    groups = _groups(patterns((ny, nx), spacing), PATTERNS_PER_SOLVE)
+    area = grid.pixel_area
+    target = target.reshape(ny * nx, side, side, CHANNELS)
+    squares = []
+    d_kappa, d_sigma = np.zeros(kappa.shape), np.zeros(sigma_a.shape)
+    progress = _Progress("probed objective and gradient", CHANNELS * sum(map(len, groups)))
+    lock = threading.Lock()
+    for c in range(CHANNELS):
+        operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
+        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+        gradient = _Gradient(operator)
+
+        def solve(group):
+            phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
+            emergent = diffusion._emergent(sources, phi)
+            d_response = np.zeros_like(emergent)  # dE_p/dR' on every pixel, per pattern
+            for column, lights in enumerate(group):
+                residual = _read_windows(emergent[:, column], lights, flat, inside)
+                residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
+                squares.append(area**2 * float(np.sum(residual**2)))
+                d_response[:, column] = np.bincount(flat[lights][inside[lights]],
+                                                    2.0 * area**2 * residual[inside[lights]], ny * nx)
+            adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape)
+            psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance)
+            with lock:
+                gradient.add(phi, psi, d_response, group)
+            progress.advance(len(group))
+
+        _for_each(solve, groups, workers)
+        d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
+    return math.fsum(squares), d_kappa, d_sigma
+
+
+class _Gradient:
+    """dE/dkappa and dE/dsigma_a per cell summed over pattern fields: the terms of
+    :func:`sssfab.diffusion.objective_and_gradient` for fields of several lights each."""
+
+    def __init__(self, operator: Operator):
+        self.operator = operator
+        nz, ny, nx = operator.grid.shape
+        self.kappa, self.sigma_a = np.zeros(nz * ny * nx), np.zeros(nz * ny * nx)
+        self.source_weight = np.zeros((nz, ny * nx))  # what multiplies each column's b (module docstring)
+
+    def add(self, phi: np.ndarray, psi: np.ndarray, d_response: np.ndarray, group: list[np.ndarray]):
+        """Fields phi, psi [n_cells, n] of the n patterns ``group`` (their lights), dE/dR' [n_pixels, n]."""
+        op = self.operator
+        k = op.kappa.ravel()
+        n = k.size
+        for a, b, ratio in op.faces:  # M's faces
+            product = np.einsum("ij,ij->i", phi[a] - phi[b], psi[a] - psi[b])
+            sum_k = k[a] + k[b]
+            self.kappa -= np.bincount(a, ratio * 2.0 * k[b] ** 2 / sum_k**2 * product, n)
+            self.kappa -= np.bincount(b, ratio * 2.0 * k[a] ** 2 / sum_k**2 * product, n)
+        for cells, area_b, length, cb in op.boundary_faces:
+            derivative = diffusion._conductance(k[cells], area_b, length, cb)[1]
+            self.kappa -= np.bincount(cells, derivative * np.einsum("ij,ij->i", psi[cells], phi[cells]), n)
+        self.sigma_a -= op.grid.cell_volume * np.einsum("ij,ij->i", psi, phi)
+        # Column c's b is the light at c (weighted by its pattern's psi) and the detector at c (weighted by
+        # every pattern's dE/dR' at c times that pattern's phi).
+        shape = self.source_weight.shape + (len(group),)
+        phi, psi = phi.reshape(shape), psi.reshape(shape)
+        self.source_weight += np.einsum("zoi,oi->zo", phi, d_response)
+        for column, lights in enumerate(group):
+            self.source_weight[:, lights] += psi[:, lights, column]
+
+    def result(self, sources: diffusion.ColumnSources):
+        """(dE/dkappa, dE/dsigma_a) [nz, ny, nx] of everything added."""
+        source_k, source_s = diffusion._source_gradient(sources, self.source_weight)
+        shape = self.operator.grid.shape
+        return (self.kappa + source_k.ravel()).reshape(shape), (self.sigma_a + source_s.ravel()).reshape(shape)
