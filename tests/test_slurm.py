@@ -23,6 +23,7 @@ an srun there cannot find a slurm.conf that is not in /etc/slurm; the test puts
 a wrapper first on PATH that gives srun the test cluster's config.
 """
 
+import json
 import os
 import re
 import shutil
@@ -258,6 +259,18 @@ def time_limit(minutes: int) -> str:
     return f"{hours}:{minutes:02d}:00" if hours else f"{minutes}:00"
 
 
+TIMING_KEYS = ("timings_s", "peak_memory_mb", "seconds")
+
+
+def without_timings(value):
+    """A JSON value without the entries that time a job or measure its memory (they differ run to run)."""
+    if isinstance(value, dict):
+        return {key: without_timings(item) for key, item in value.items() if key not in TIMING_KEYS}
+    if isinstance(value, list):
+        return [without_timings(item) for item in value]
+    return value
+
+
 def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(cluster, tmp_path):
     on_slurm = copy_workflow(tmp_path / "slurm")
     output = snakemake_on_slurm(on_slurm, cluster)
@@ -294,7 +307,8 @@ def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(clu
     for entry in slurm_index["stages"].values():
         for path in entry["outputs"].values():
             if path.endswith(".json"):
-                assert (on_slurm / path).read_text() == (local / path).read_text(), path
+                made, expected = (json.loads((run / path).read_text()) for run in (on_slurm, local))
+                assert without_timings(made) == without_timings(expected), path
             elif path.endswith(".npz"):
                 with np.load(on_slurm / path) as made, np.load(local / path) as expected:
                     assert sorted(made.files) == sorted(expected.files), path
