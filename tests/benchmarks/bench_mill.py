@@ -86,7 +86,8 @@ def main(columns: int) -> None:
     for piece in cad_report["pieces"]:
         v = piece["verification"]
         print(f"{piece['name']}: {piece['program']['lines']} lines, {piece['program']['minutes']:.0f} min milling, "
-              f"overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm")
+              f"overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm, "
+              f"made in {piece['seconds']:.1f} s")
     print("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + f", total {total:.1f}")
     print(f"archive {archive_mb:.0f} MB; peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB,"
           f" of the workers {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MB")

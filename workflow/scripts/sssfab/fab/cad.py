@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 from ..volume import LayeredVolume
@@ -37,39 +37,38 @@ def cutting_data(mill: dict, material: str) -> dict:
     return mill["cutting"]["materials"].get(material, mill["cutting"]["default"])
 
 
-def _make_solid(piece: Piece, out_dir: Path):
-    """The piece's solid, checked, written as STEP, and its STL; returns (solid, check)."""
+def _make_piece(piece: Piece, mill: dict, out_dir: Path):
+    """Solid, STEP, STL, program and its verification of one piece; returns (solid, report)."""
+    started = time.monotonic()
     files = piece_files(piece.name)
     solid = solids.piece_solid(piece)
     check = solids.check_solid(solid, piece)
     solids.require_valid(check, piece.name)
     solids.write_step(out_dir / files["step"], solid, piece.name)
     solids.write_stl(out_dir / files["stl"], piece)
-    return solid, check
-
-
-def _program_setup(piece: Piece, mill: dict):
     tools = tool_table(mill["tools"])
     params = dict(mill, cutting=cutting_data(mill, piece.material))
-    return tools, params, machining.Stock.for_piece(piece, mill["stock_allowance_mm"])
-
-
-def _make_program(piece: Piece, mill: dict, out_dir: Path) -> dict:
-    """Write the piece's G-code program; returns its statistics."""
-    tools, params, stock = _program_setup(piece, mill)
-    return gcode.write_program(out_dir / piece_files(piece.name)["gcode"], piece, stock, tools, params)
-
-
-def _verify_program(piece: Piece, mill: dict, out_dir: Path) -> dict:
-    """Read the written program back and check it by material removal; ValueError naming the piece if it fails."""
-    tools, params, stock = _program_setup(piece, mill)
-    name = piece_files(piece.name)["gcode"]
-    verification = machining.verify(piece, gcode.parse_program((out_dir / name).read_text()), tools, stock, params,
-                                    mill["verify_pitch_mm"])
+    stock = machining.Stock.for_piece(piece, mill["stock_allowance_mm"])
+    stats = gcode.write_program(out_dir / files["gcode"], piece, stock, tools, params)
+    moves = gcode.parse_program((out_dir / files["gcode"]).read_text())
+    verification = machining.verify(piece, moves, tools, stock, params, mill["verify_pitch_mm"])
     if not verification["ok"]:
-        raise ValueError(f"piece {piece.name}: its program {name} fails verification: "
-                         + "; ".join(verification["problems"][:5]))
-    return verification
+        problems = "; ".join(verification["problems"][:5])
+        raise ValueError(f"piece {piece.name}: its program {files['gcode']} fails verification: {problems}")
+    used = sorted({operation["tool"] for operation in stats["operations"]})
+    report = {
+        "name": piece.name,
+        "files": files,
+        "stock_mm": [*stock.size_mm, stock.top_mm],
+        "tools": used,
+        "solid": check,
+        "program": stats,
+        "verification": verification,
+        "seconds": time.monotonic() - started,
+    }
+    log.info("piece %s: solid, STEP, STL and program (%d lines, %.0f min at the feeds) verified in %.1f s",
+             piece.name, stats["lines"], stats["minutes"], report["seconds"])
+    return solid, report
 
 
 def mill_job(pieces: list[Piece], material_names, mill: dict, out_dir, workers: int = 1) -> dict:
@@ -78,41 +77,18 @@ def mill_job(pieces: list[Piece], material_names, mill: dict, out_dir, workers: 
     ``material_names``: the volume's materials (they fix the colours, as in
     every file of the job); ``mill``: the ``fabrication.mill`` config section.
     Raises ValueError naming the piece when a solid or a program fails its check.
-    The work is spread over ``workers`` processes: first the solids, then the
-    assembly beside the programs, each program's check as soon as it is written.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    started = time.monotonic()
+    made = {}
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-        made = {p.name: pool.submit(_make_solid, p, out_dir) for p in pieces}
-        made = {name: future.result() for name, future in made.items()}
-        log.info("%d solids made, checked and written in %.0f s", len(pieces), time.monotonic() - started)
-        assembly = pool.submit(solids.write_assembly_step, out_dir / ASSEMBLY, pieces,
-                               material_colours(material_names), {name: solid for name, (solid, _) in made.items()})
-        programs = {pool.submit(_make_program, p, mill, out_dir): p for p in pieces}
-        stats, checks = {}, {}
-        for future in as_completed(programs):
-            piece = programs[future]
-            stats[piece.name] = future.result()
-            checks[piece.name] = pool.submit(_verify_program, piece, mill, out_dir)
-        verifications = {name: future.result() for name, future in checks.items()}
-        assembly.result()
-    log.info("assembly STEP and %d verified programs written in %.0f s", len(pieces), time.monotonic() - started)
-    report = []
-    for piece in pieces:
-        program = stats[piece.name]
-        stock = machining.Stock.for_piece(piece, mill["stock_allowance_mm"])
-        report.append({
-            "name": piece.name,
-            "files": piece_files(piece.name),
-            "stock_mm": [*stock.size_mm, stock.top_mm],
-            "tools": sorted({operation["tool"] for operation in program["operations"]}),
-            "solid": made[piece.name][1],
-            "program": program,
-            "verification": verifications[piece.name],
-        })
-    return {"kind": "mill", "assembly": ASSEMBLY, "pieces": report, "seconds": time.monotonic() - started}
+        futures = {piece.name: pool.submit(_make_piece, piece, mill, out_dir) for piece in pieces}
+        for name, future in futures.items():
+            made[name] = future.result()
+    solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(material_names),
+                               solids={name: solid for name, (solid, _) in made.items()})
+    log.info("assembly STEP of %d pieces written", len(pieces))
+    return {"kind": "mill", "assembly": ASSEMBLY, "pieces": [made[piece.name][1] for piece in pieces]}
 
 
 def printer_job(volume: LayeredVolume, section: dict, out_dir) -> dict:
