@@ -1,0 +1,159 @@
+"""Speed of diffusion at the mill's grid: memory bandwidth, stencil throughput, and one probed forward
+evaluation and one gradient of a 130 x 130 x 60 volume (1 x 1 x 0.1 mm voxels).
+
+Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick] [--sets reference translucent]
+[--workers N] [--steps forward gradient] [--no-opencl]`` (prints figures; asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40
+columns of 0.3 mm cells in z, windows for 1e-2, the reference set unless ``--sets`` names others.
+
+The volume has three layers whose thicknesses vary smoothly across it (1 to 2 mm, 2 to 3 mm, the rest of
+6 mm), of one of two material sets (sigma_s' / sigma_a in mm^-1, top first, the same in every channel):
+reference 2 / 0.02, 1 / 0.005, 4 / 0.3 and translucent 0.5 / 0.002, 0.3 / 0.001, 1 / 0.05. The window
+holds all but 1e-3 of every light's energy (:func:`sssfab.probing.volume_window`); the forward evaluation is
+:func:`sssfab.probing.responses` (all lights, all channels), the gradient
+:func:`sssfab.probing.objective_and_gradient` against the forward responses perturbed by 5 %.
+Peak memory: the peak of the traced memory (tracemalloc) during each step, and the resident peak of the process.
+"""
+
+import argparse
+import os
+import platform
+import resource
+import time
+import tracemalloc
+
+import numpy as np
+
+from sssfab import diffusion, probing
+from sssfab.materials import Material
+from sssfab.volume import LayeredVolume, voxelise
+
+THICKNESS_MM = 6.0
+VOXEL_MM = (1.0, 1.0, 0.1)
+SETS = {
+    "reference": ((2.0, 0.02), (1.0, 0.005), (4.0, 0.3)),
+    "translucent": ((0.5, 0.002), (0.3, 0.001), (1.0, 0.05)),
+}
+TRIAD_ELEMENTS = 2**26  # 512 MB per array: three of them are far beyond the caches
+TRIAD_BYTES = 5 * 8  # per element: c * s reads c and writes a, then a + b reads a and b and writes a
+
+
+def bandwidth(elements: int, repeats: int = 5) -> float:
+    """Memory bandwidth (1e9 bytes/s) of a numpy triad a = b + s c, best of ``repeats``."""
+    b = np.random.default_rng(0).random(elements)
+    c = np.random.default_rng(1).random(elements)
+    a = np.empty_like(b)
+    best = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        np.multiply(c, 3.0, out=a)
+        np.add(a, b, out=a)
+        best = min(best, time.perf_counter() - start)
+    return TRIAD_BYTES * elements / best / 1e9
+
+
+def volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
+    """kappa, sigma_a [nz, n, n, 3] and the grid of the benchmark volume with ``layers`` (sigma_s', sigma_a)
+    and cells ``z_mm`` thick."""
+    materials = [Material(f"layer {i}", [a] * 3, [s] * 3) for i, (s, a) in enumerate(layers)]
+    y, x = (np.mgrid[0:columns, 0:columns] + 0.5) / columns
+    first = 1.5 + 0.5 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
+    second = first + 2.5 + 0.5 * np.cos(2 * np.pi * (x + 0.5 * y))
+    boundaries = np.stack([np.zeros_like(x), first, second, np.full_like(x, THICKNESS_MM)], axis=-1)
+    index = np.broadcast_to(np.arange(3, dtype=np.int16), (columns, columns, 3)).copy()
+    layered = LayeredVolume(tuple(m.name for m in materials), index, boundaries, VOXEL_MM[:2] + (z_mm,))
+    nz = int(round(THICKNESS_MM / z_mm))
+    kappa, sigma_a, hz = voxelise(layered, materials, nz)
+    return kappa, sigma_a, diffusion.Grid((nz, columns, columns), (hz, VOXEL_MM[1], VOXEL_MM[0]))
+
+
+def measured(step):
+    """(result, seconds, traced peak in MB) of step()."""
+    tracemalloc.reset_peak()
+    start = time.perf_counter()
+    result = step()
+    seconds = time.perf_counter() - start
+    return result, seconds, tracemalloc.get_traced_memory()[1] / 1e6
+
+
+def stencil_reference(kappa, sigma_a, grid, memory: float):
+    operator = diffusion.Operator(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
+    matrix = operator.matrix.tocsr()
+    x = np.random.default_rng(2).standard_normal(matrix.shape[0])
+    matrix @ x
+    repeats = 20
+    start = time.perf_counter()
+    for _ in range(repeats):
+        matrix @ x
+    seconds = (time.perf_counter() - start) / repeats
+    moved = matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes + 2 * x.nbytes
+    rate = moved / seconds / 1e9
+    print(f"  reference (scipy CSR matvec, float64): {seconds * 1e3:.1f} ms per apply, {rate:.1f} GB/s "
+          f"({rate / memory:.0%} of the triad's), {matrix.shape[0] / seconds / 1e6:.0f} M cells/s")
+
+
+def stencil_opencl(shape, memory: float):
+    try:
+        from sssfab import diffusion_cl
+
+        figures = diffusion_cl.stencil_throughput(shape, n_batch=6, repeats=10)
+    except Exception as error:  # no OpenCL platform or device: say so and go on
+        print(f"  opencl: not measured ({type(error).__name__}: {error})")
+        return
+    print(f"  opencl ({figures['device']}, {figures['precision']}): {figures['seconds_per_apply'] * 1e3:.1f} ms per "
+          f"batched apply of 6, {figures['gb_per_s']:.1f} GB/s ({figures['gb_per_s'] / memory:.0%} of the triad's), "
+          f"{figures['vector_applies_per_s'] * np.prod(shape) / 1e6:.0f} M cells/s")
+
+
+def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: int, steps: list[str]):
+    kappa, sigma_a, grid = volume(columns, SETS[name], z_mm)
+    print(f"{name} set, {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells, {workers} worker(s):", flush=True)
+    window, seconds, peak = measured(lambda: probing.volume_window(kappa, sigma_a, grid, tolerance=tolerance))
+    spacing = 2 * window + 1
+    solves = diffusion.CHANNELS * len(probing.patterns(grid.shape[1:], spacing))
+    print(f"  window W = {window} for {tolerance:g} (spacing {spacing}, {solves} solves per evaluation): "
+          f"{seconds:.1f} s, {peak:.0f} MB", flush=True)
+    options = dict(spacing=spacing, tolerance=tolerance, workers=workers)
+    side = 2 * window + 1
+    if "forward" in steps:
+        local, seconds, peak = measured(lambda: probing.responses(kappa, sigma_a, grid, window, **options))
+        print(f"  forward (responses [{', '.join(map(str, local.shape))}]): {seconds:.1f} s, {peak:.0f} MB "
+              f"({seconds / solves * 1e3:.0f} ms per solve)", flush=True)
+        local *= 1.0 + 0.05 * np.random.default_rng(3).standard_normal(local.shape)
+    else:  # the gradient's cost does not depend on the target's values
+        local = np.zeros(grid.shape[1:] + (side, side, diffusion.CHANNELS))
+    if "gradient" not in steps:
+        return
+    (objective, d_kappa, _), seconds, peak = measured(
+        lambda: probing.objective_and_gradient(kappa, sigma_a, grid, local, **options))
+    print(f"  gradient (E = {objective:.3e}, |dE/dkappa| = {np.linalg.norm(d_kappa):.3e}): {seconds:.1f} s, "
+          f"{peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="40 x 40 columns, 0.3 mm in z, windows for 1e-2")
+    parser.add_argument("--sets", nargs="+", choices=sorted(SETS), help="default: both, or reference if --quick")
+    parser.add_argument("--workers", type=int, default=1, help="threads solving patterns at once")
+    parser.add_argument("--steps", nargs="+", choices=("forward", "gradient"), default=["forward", "gradient"],
+                        help="the gradient alone takes a zero target")
+    parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")
+    args = parser.parse_args()
+    columns, z_mm, tolerance = (40, 0.3, 1e-2) if args.quick else (130, VOXEL_MM[2], probing.TOLERANCE)
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.1f} at the start")
+    tracemalloc.start()
+    memory = bandwidth(TRIAD_ELEMENTS // (16 if args.quick else 1))
+    print(f"memory bandwidth (numpy triad, {TRIAD_BYTES} bytes moved per element): {memory:.1f} GB/s", flush=True)
+    kappa, sigma_a, grid = volume(columns, SETS["reference"], z_mm)
+    print(f"stencil throughput on {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells:", flush=True)
+    stencil_reference(kappa, sigma_a, grid, memory)
+    if not args.no_opencl:
+        stencil_opencl(grid.shape, memory)
+    for name in args.sets or (["reference"] if args.quick else list(SETS)):
+        evaluate(name, columns, z_mm, tolerance, args.workers, args.steps)
+    print(f"load average {os.getloadavg()[0]:.1f} at the end; "
+          f"resident peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+
+
+if __name__ == "__main__":
+    main()
