@@ -16,7 +16,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from sssfab.fab import package
+from sssfab.fab import package, split
 from sssfab.fab.colours import material_colours
 from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.tools import tool_table
@@ -32,6 +32,7 @@ MATERIALS = ("marble", "jade", "wax")
 HASH = "0123456789ab"
 VERSIONS = {"sssfab": "0.1.0", "trimesh": trimesh.__version__}
 BOTTOM_FIRST = ["layer2", "layer1-lower", "layer1-upper", "layer0"]
+TILED_THICKNESS = 4.0
 
 
 def boundary(mean, amplitude, phase) -> Heightfield:
@@ -88,7 +89,7 @@ def mill_manifest(pieces, hardware, stock_z=4.0):
                         {"number": 4, "kind": "ball", "diameter_mm": 1.0, "flute_length_mm": 8.0}])
     return package.build_manifest(
         "mill", hardware, pieces,
-        stock_sizes={p.name: (hardware.volume_mm[0] + 1.0, hardware.volume_mm[1] + 1.0, stock_z) for p in pieces},
+        stock_sizes={p.name: (p.extent_mm[0] + 1.0, p.extent_mm[1] + 1.0, stock_z) for p in pieces},
         tools={p.name: [tools[1], tools[4]] for p in pieces},
         materials=MATERIALS,
         files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step"},
@@ -96,10 +97,23 @@ def mill_manifest(pieces, hardware, stock_z=4.0):
     )
 
 
-@pytest.fixture(scope="module")
-def job(tmp_path_factory):
-    directory = tmp_path_factory.mktemp("job")
-    pieces, volume, hardware = make_job()
+def make_tiled_job():
+    """A 3-layer stack of 8 x 6 columns whose middle layer's sides overlap in depth, split by the splitter."""
+    j, i = np.mgrid[0:7, 0:9]
+    top = 0.5 + 1.4 * np.exp(-((i - 1.0) ** 2 + (j - 2.0) ** 2) / 3.0)  # dips to 1.9 mm near x = 1
+    bottom = 3.2 - 1.6 * np.exp(-((i - 7.0) ** 2 + (j - 4.0) ** 2) / 3.0)  # rises to 1.6 mm near x = 7
+    surfaces = [Heightfield(nodes, PITCH) for nodes in (0.0 * top, top, bottom, 0.0 * top + TILED_THICKNESS)]
+    depths = np.stack([surface.cell_means() for surface in surfaces], axis=-1)
+    ny, nx = depths.shape[:2]
+    materials = np.broadcast_to(np.arange(3, dtype=np.int16), (ny, nx, 3)).copy()
+    volume = LayeredVolume(MATERIALS, materials, depths, (PITCH[0], PITCH[1], 0.1))
+    hardware = Hardware("test-mill", "mill", 3, 0.1, (PITCH[0], PITCH[1], 0.1),
+                        (nx * PITCH[0], ny * PITCH[1], TILED_THICKNESS))
+    return split.split_layers(volume, surfaces, 0.4), volume, hardware
+
+
+def packaged(directory, pieces, volume, hardware):
+    """The job's files, manifest, setup sheet and archive written into ``directory``."""
     files = write_job_files(directory, pieces, volume)
     manifest = mill_manifest(pieces, hardware)
     sheet = directory / "setup.html"
@@ -108,6 +122,16 @@ def job(tmp_path_factory):
     package.write_package(archive, manifest, files, sheet)
     return {"dir": directory, "pieces": pieces, "volume": volume, "hardware": hardware, "files": files,
             "manifest": manifest, "sheet": sheet, "archive": archive}
+
+
+@pytest.fixture(scope="module")
+def job(tmp_path_factory):
+    return packaged(tmp_path_factory.mktemp("job"), *make_job())
+
+
+@pytest.fixture(scope="module")
+def tiled_job(tmp_path_factory):
+    return packaged(tmp_path_factory.mktemp("tiled"), *make_tiled_job())
 
 
 def repackage(job, manifest, name):
@@ -275,6 +299,59 @@ def test_a_piece_of_the_wrong_material_fails_reassembly(job):
     report = package.reassemble(repackage(job, manifest, "wrong-material.zip"))
     assert report.failures == [f"piece layer0: the volume holds 'marble' at {report.pieces[0].sample_point}, "
                                "the piece is 'wax'"]
+
+
+def test_tiled_pieces_reassemble_into_the_block_exactly(tiled_job):
+    pieces, manifest = tiled_job["pieces"], tiled_job["manifest"]
+    tiled = [p for p in pieces if "-t" in p.name]
+    assert len(tiled) >= 4 and any(p.origin_mm != (0.0, 0.0) for p in tiled)
+    for entry, piece in zip(manifest["pieces"], pieces):
+        assert entry["origin_mm"] == list(piece.origin_mm)
+        np.testing.assert_array_equal(np.array(entry["to_stack"]), piece.to_stack())
+    report = package.reassemble(tiled_job["archive"])
+    assert report.ok, report.failures
+    size = 8 * PITCH[0], 6 * PITCH[1], TILED_THICKNESS
+    block = float(np.prod(size))
+    assert abs(report.pieces_volume_mm3 - block) <= 1e-9 * block
+    assert abs(report.union_volume_mm3 - block) <= 1e-9 * block
+    assert report.uncovered_volume_mm3 <= 1e-9 * block and abs(report.overlap_mm3) <= 1e-9 * block
+    np.testing.assert_allclose(report.union_bounds, [0, 0, -size[2], size[0], size[1], 0], atol=1e-12)
+    for check, piece in zip(report.pieces, pieces):
+        assert check.material_at_sample == piece.material
+        x, y, z = check.sample_point
+        (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
+        assert ox < x < ox + ex and oy < y < oy + ey
+        depth = piece.surface.at(x - ox, y - oy)
+        assert min(depth, piece.flat_depth_mm) < -z < max(depth, piece.flat_depth_mm)  # inside the piece
+    text = tiled_job["sheet"].read_text()
+    for piece in pieces:
+        assert f"from x = {piece.origin_mm[0]:g}, y = {piece.origin_mm[1]:g} mm (its place in the stack)" in text
+
+
+def test_a_wrong_origin_fails_reassembly(tiled_job):
+    manifest = copy.deepcopy(tiled_job["manifest"])
+    entry = next(p for p in manifest["pieces"] if p["origin_mm"][0] > 0)
+    entry["origin_mm"] = [entry["origin_mm"][0] - PITCH[0], entry["origin_mm"][1]]
+    report = package.reassemble(repackage(tiled_job, manifest, "wrong-origin.zip"))
+    assert len(report.failures) == 1  # the pieces themselves still tile the block
+    assert re.fullmatch(rf"piece {entry['name']}: its STL placed by to_stack starts at \[.*\] mm, "
+                        rf"the manifest's origin_mm is \[{entry['origin_mm'][0]}, {entry['origin_mm'][1]}\] mm",
+                        report.failures[0])
+    # Moved with its origin, the piece overlaps its neighbour and leaves its own place uncovered.
+    entry["to_stack"][0][3] -= PITCH[0]
+    report = package.reassemble(repackage(tiled_job, manifest, "moved.zip"))
+    assert not report.ok and report.overlap_mm3 > 0.01 and report.uncovered_volume_mm3 > 0.01
+    assert all(entry["name"] in pair for pair in report.overlapping_pairs_mm3)
+
+
+def test_a_piece_outside_the_block_is_rejected(tiled_job):
+    pieces = list(tiled_job["pieces"])
+    piece = next(p for p in pieces if p.origin_mm[0] > 0)
+    moved = Piece(piece.name, piece.layer, piece.material, piece.flat, piece.flat_depth_mm, piece.surface,
+                  (piece.origin_mm[0] + PITCH[0], piece.origin_mm[1]))
+    pieces[pieces.index(piece)] = moved
+    with pytest.raises(ValueError, match=rf"piece {piece.name}: its footprint from .* leaves the block's"):
+        mill_manifest(pieces, tiled_job["hardware"])
 
 
 def embedded_images(text):

@@ -1,11 +1,16 @@
 """Tool-feasible layer boundaries (sssfab.fab.boundaries) and the split of layers into pieces (sssfab.fab.split)."""
 
+import re
+
 import numpy as np
 import pytest
 import scipy.ndimage
 
+from PIL import Image
+
+from sssfab import render
 from sssfab.fab import boundaries, split
-from sssfab.fab.heightfield import Heightfield
+from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.tools import Tool
 from sssfab.io import InputError
 from sssfab.volume import LayeredVolume
@@ -20,6 +25,7 @@ TOLERANCE = 0.02
 MAX_SHIFT = 2.0
 MIN_LAYER = 1.0
 MIN_PIECE = 1.0
+TILED_MIN_PIECE = 0.8  # the overlapping layer's pieces; its top layer is 0.8 mm thick where it is thinnest
 
 
 def layered(boundaries_mm) -> LayeredVolume:
@@ -37,6 +43,47 @@ def stepped_volume(seed=0) -> LayeredVolume:
     upper = np.round((2.0 + 0.1 * x + patches) * 10) / 10
     lower = 8.0 + rng.integers(0, 3, size=(NY, NX))
     return layered([upper, lower])
+
+
+def volume_of(surfaces) -> LayeredVolume:
+    """The 3-layer volume whose boundaries are the square means of the 4 boundary surfaces."""
+    depths = np.stack([surface.cell_means() for surface in surfaces], axis=-1)
+    layers = np.broadcast_to(np.arange(3, dtype=np.int16), (NY, NX, 3)).copy()
+    return LayeredVolume(NAMES, layers, depths, VOXEL)
+
+
+def bump(centre, radius) -> np.ndarray:
+    """At the nodes: 1 at node centre (x, y), falling as cos^2 to 0 at ``radius`` squares, 0 beyond."""
+    j, i = np.mgrid[0 : NY + 1, 0 : NX + 1]
+    distance = np.hypot(i - centre[0], j - centre[1]) / radius
+    return np.cos(0.5 * np.pi * np.minimum(distance, 1.0)) ** 2
+
+
+def boundary_surfaces(top, bottom) -> list[Heightfield]:
+    """The 4 boundaries of a 3-layer stack: the flat face, the middle layer's top and bottom, the flat back."""
+    flat = np.zeros((NY + 1, NX + 1))
+    return [Heightfield(nodes, VOXEL[:2]) for nodes in (flat, top, bottom, flat + THICKNESS)]
+
+
+def overlapping_surfaces() -> list[Heightfield]:
+    """A middle layer whose top dips to 3.5 mm on one side and whose bottom rises to 3 mm on the other."""
+    top = 0.8 + 2.7 * np.maximum(bump((2, 3), 3.5), bump((9, 2), 3.0))
+    bottom = 7.5 - 4.5 * bump((9, 7), 4.0)
+    return boundary_surfaces(top, bottom)
+
+
+@pytest.fixture(scope="module")
+def tiled():
+    """(surfaces, pieces) of the stack whose middle layer's sides overlap in depth."""
+    surfaces = overlapping_surfaces()
+    return surfaces, split.split_layers(volume_of(surfaces), surfaces, TILED_MIN_PIECE)
+
+
+def squares_of(piece) -> tuple[slice, slice]:
+    """The rows and columns of grid squares under a piece's footprint, from its origin and extent."""
+    (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
+    return (slice(round(oy / VOXEL[1]), round((oy + ey) / VOXEL[1])),
+            slice(round(ox / VOXEL[0]), round((ox + ex) / VOXEL[0])))
 
 
 @pytest.fixture(scope="module", params=[BALL, FLAT], ids=["ball", "flat"])
@@ -239,6 +286,100 @@ def test_pieces_file_round_trip(made, tmp_path):
     assert [p.name for p in tmp_path.iterdir()] == ["pieces.npz"]
 
 
+def test_overlapping_sides_are_tiled_with_a_plane_per_tile(tiled):
+    surfaces, pieces = tiled
+    top, bottom = surfaces[1].nodes, surfaces[2].nodes
+    assert top.max() == pytest.approx(3.5) and bottom.min() == pytest.approx(3.0)  # no one plane fits
+    assert (bottom - top).min() >= 2 * TILED_MIN_PIECE
+    first, *middle, last = pieces
+    assert (first.name, last.name) == ("layer0", "layer2")
+    n_tiles = len(middle) // 2
+    assert n_tiles >= 2
+    assert [p.name for p in middle] == [f"layer1-t{k}-{side}" for k in range(n_tiles) for side in ("upper", "lower")]
+    covered = np.zeros((NY, NX), int)
+    for upper, lower in zip(middle[::2], middle[1::2]):
+        assert upper.origin_mm == lower.origin_mm and upper.extent_mm == lower.extent_mm
+        assert (upper.flat, lower.flat) == ("bottom", "top") and upper.flat_depth_mm == lower.flat_depth_mm
+        rows, columns = squares_of(upper)
+        nodes = slice(rows.start, rows.stop + 1), slice(columns.start, columns.stop + 1)
+        # The pieces hold the layer's own surfaces over the tile, and the tile's plane fits between them.
+        assert np.array_equal(upper.surface.nodes, top[nodes]) and np.array_equal(lower.surface.nodes, bottom[nodes])
+        cut = upper.flat_depth_mm
+        assert top[nodes].max() + TILED_MIN_PIECE <= cut + 1e-12
+        assert cut <= bottom[nodes].min() - TILED_MIN_PIECE + 1e-12
+        covered[rows, columns] += 1
+    assert np.all(covered == 1)
+    origins = [p.origin_mm for p in middle[::2]]
+    assert origins == sorted(origins, key=lambda origin: (origin[1], origin[0]))
+    for piece in pieces:
+        assert piece.thickness().nodes.min() >= TILED_MIN_PIECE - 1e-9
+
+
+def test_tiled_pieces_partition_the_block(tiled):
+    surfaces, pieces = tiled
+    rng = np.random.default_rng(11)
+    points = rng.uniform(0.0, 1.0, size=(20000, 3)) * [NX * VOXEL[0], NY * VOXEL[1], THICKNESS]
+    x, y, depth = points.T
+    inside = []
+    for piece in pieces:
+        (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
+        over = (ox <= x) & (x <= ox + ex) & (oy <= y) & (y <= oy + ey)
+        shaped = piece.surface.at(np.clip(x - ox, 0, ex), np.clip(y - oy, 0, ey))
+        low, high = np.minimum(shaped, piece.flat_depth_mm), np.maximum(shaped, piece.flat_depth_mm)
+        inside.append(over & (low <= depth) & (depth <= high))
+    inside = np.array(inside)
+    assert np.all(inside.sum(axis=0) == 1)
+    level = np.array([s.at(x, y) for s in surfaces])
+    layer = np.sum(depth[None, :] >= level[1:-1], axis=0)
+    assert np.array_equal(np.array([pieces[k].layer for k in np.argmax(inside, axis=0)]), layer)
+    block = NX * VOXEL[0] * NY * VOXEL[1] * THICKNESS
+    assert sum(p.volume_mm3() for p in pieces) == pytest.approx(block, rel=1e-9)
+
+
+def test_to_stack_places_an_offset_turned_over_piece_on_its_surface(tiled):
+    _, pieces = tiled
+    rng = np.random.default_rng(5)
+    for flat in ("top", "bottom"):
+        piece = max((p for p in pieces if p.flat == flat and "-t" in p.name), key=lambda p: sum(p.origin_mm))
+        (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
+        assert ox > 0 and oy > 0
+        vertices, _ = piece.mesh()
+        stack = vertices @ piece.to_stack()[:3, :3].T + piece.to_stack()[:3, 3]
+        assert np.all((stack[:, 0] >= ox - 1e-12) & (stack[:, 0] <= ox + ex + 1e-12))
+        assert np.all((stack[:, 1] >= oy - 1e-12) & (stack[:, 1] <= oy + ey + 1e-12))
+        on_table = vertices[:, 2] == 0.0  # the flat side; the shaped side is at least a piece's thickness up
+        shaped = stack[~on_table]
+        np.testing.assert_allclose(-shaped[:, 2], piece.surface.at(shaped[:, 0] - ox, shaped[:, 1] - oy), atol=1e-12)
+        np.testing.assert_allclose(-stack[on_table, 2], piece.flat_depth_mm, atol=1e-12)
+        # Points of the shaped side between the nodes, milled (machine frame) and placed.
+        machine_xy = rng.uniform(0.0, 1.0, size=(500, 2)) * [ex, ey]
+        heights = piece.machining_heights().at(machine_xy[:, 0], machine_xy[:, 1])
+        milled = np.column_stack([machine_xy, heights, np.ones(500)])
+        placed = (piece.to_stack() @ milled.T).T
+        np.testing.assert_allclose(-placed[:, 2], piece.surface.at(placed[:, 0] - ox, placed[:, 1] - oy), atol=1e-12)
+
+
+def test_piece_origin_must_be_two_finite_numbers():
+    surface = Heightfield(np.full((3, 3), 1.0), (1.0, 1.0))
+    assert Piece("p", 0, "m", "bottom", 2.0, surface).origin_mm == (0.0, 0.0)
+    assert Piece("p", 0, "m", "bottom", 2.0, surface, [1, 2.5]).origin_mm == (1.0, 2.5)
+    for origin in ((np.nan, 0.0), (1.0,), "12", (1.0, "2"), None):
+        with pytest.raises(ValueError, match="piece p: origin_mm must be two finite numbers"):
+            Piece("p", 0, "m", "bottom", 2.0, surface, origin)
+
+
+def test_tiled_pieces_file_round_trip(tiled, tmp_path):
+    _, pieces = tiled
+    path = tmp_path / "tiled.npz"
+    split.save_pieces(path, pieces, {})
+    loaded, _ = split.load_pieces(path)
+    assert [(p.name, p.origin_mm, p.flat_depth_mm) for p in loaded] == [
+        (p.name, p.origin_mm, p.flat_depth_mm) for p in pieces
+    ]
+    assert all(np.array_equal(a.surface.nodes, b.surface.nodes) for a, b in zip(loaded, pieces))
+    assert any(p.origin_mm != (0.0, 0.0) for p in loaded)
+
+
 def test_too_large_shift_names_the_boundary():
     with pytest.raises(ValueError, match=r"boundary 1 .*column \(y=\d+, x=\d+\).*max_shift_mm = 0.05"):
         boundaries.make_feasible(stepped_volume(), BALL, 0.05, TOLERANCE, MIN_LAYER)
@@ -253,19 +394,46 @@ def test_too_thin_layer_is_refused():
     boundaries.make_feasible(volume, BALL, MAX_SHIFT, TOLERANCE, 1.0)
 
 
-def test_middle_layer_too_thin_for_two_pieces():
+SQUARE_REFUSED = (r"layer 1: both its sides are shaped, and no plane cuts it into two pieces of at least "
+                  r"min_piece_mm = 1.0 mm even square by square: its square at column \(y=(\d+), x=(\d+)\) has "
+                  r"(-?\d+\.\d+) mm .* \(thinnest at a node: (-?\d+\.\d+) mm\), two pieces need 2.0 mm")
+
+
+def refused_square(surfaces, min_piece_mm):
+    """(y, x) of the square named by the refusal, checked against the square's own nodes."""
+    with pytest.raises(ValueError, match=SQUARE_REFUSED) as refusal:
+        split.split_layers(volume_of(surfaces), surfaces, min_piece_mm)
+    y, x, gap, thinnest = re.search(SQUARE_REFUSED, str(refusal.value)).groups()
+    y, x = int(y), int(x)
+    top, bottom = surfaces[1].nodes[y : y + 2, x : x + 2], surfaces[2].nodes[y : y + 2, x : x + 2]
+    assert float(gap) == pytest.approx(bottom.min() - top.max(), abs=1e-4) and float(gap) < 2 * min_piece_mm
+    assert float(thinnest) == pytest.approx((bottom - top).min(), abs=1e-4)
+    return y, x
+
+
+def test_square_too_thin_for_two_pieces_is_refused():
+    """A layer shaped on both sides, 3 mm thick but for one node of 1.5 mm: a square of that node is named."""
+    j, i = np.mgrid[0 : NY + 1, 0 : NX + 1]
+    top = 1.5 + 0.3 * np.sin(0.9 * i) * np.cos(0.7 * j)
+    bottom = top + 3.0
+    bottom[4, 5] = top[4, 5] + 1.5
+    assert refused_square(boundary_surfaces(top, bottom), MIN_PIECE) in [(3, 4), (3, 5), (4, 4), (4, 5)]
+
+
+def test_layer_whose_sides_slope_together_is_refused():
+    """2.5 mm thick everywhere, but its sides slope together: some square has under 2 mm between them."""
     volume = stepped_volume()
     thin = volume.boundaries.copy()
     thin[..., 2] = thin[..., 1] + 2.5
-    surfaces, as_made, _ = boundaries.make_feasible(
+    surfaces, _, _ = boundaries.make_feasible(
         LayeredVolume(NAMES, volume.materials, thin, VOXEL), BALL, MAX_SHIFT, TOLERANCE, MIN_LAYER
     )
-    with pytest.raises(ValueError, match=r"layer 1: both its sides are shaped.*need 2.0 mm.*it has"):
-        split.split_layers(as_made, surfaces, MIN_PIECE)
+    assert (surfaces[2].nodes - surfaces[1].nodes).min() >= 2 * MIN_PIECE
+    refused_square(surfaces, MIN_PIECE)
     # A one-piece layer thinner than a piece may be: the top layer, at least 2 mm thick, against 3 mm.
     thinnest = surfaces[1].nodes.min()
     with pytest.raises(ValueError, match=rf"layer 0: piece layer0 needs min_piece_mm = 3.0 mm.*{thinnest:.4f} mm"):
-        split.split_layers(as_made, surfaces, 3.0)
+        split.split_layers(volume_of(surfaces), surfaces, 3.0)
 
 
 def test_partly_absent_or_mixed_layer_is_refused():
@@ -294,9 +462,19 @@ def test_bad_pieces_file(tmp_path):
         split.load_pieces(garbage)
     wrong = tmp_path / "wrong.npz"
     np.savez(wrong, header=np.array('{"pieces": [{"name": "a"}], "report": {}}'), surface_0=np.zeros((3, 3)))
-    with pytest.raises(InputError, match=r"wrong.npz: pieces\[0\] must be an object with the keys"):
+    with pytest.raises(InputError, match=r"wrong.npz: pieces\[0\]: missing key\(s\) \['layer', .*'origin_mm'\]"):
         split.load_pieces(wrong)
-    entry = '{"name": "a", "layer": 0, "material": "m", "flat": "sideways", "flat_depth_mm": 1.0, "pitch_mm": [1, 1]}'
+    entry = ('{"name": "a", "layer": 0, "material": "m", "flat": "sideways", "flat_depth_mm": 1.0, '
+             '"pitch_mm": [1, 1], "origin_mm": [0, 0]}')
+    without_origin = tmp_path / "without-origin.npz"
+    header = '{"pieces": [%s], "report": {}}' % entry.replace("sideways", "top").replace(', "origin_mm": [0, 0]', "")
+    np.savez(without_origin, header=np.array(header), surface_0=np.zeros((3, 3)))
+    with pytest.raises(InputError, match=r"without-origin.npz: pieces\[0\]: missing key\(s\) \['origin_mm'\]"):
+        split.load_pieces(without_origin)
+    bad_origin = tmp_path / "bad-origin.npz"
+    np.savez(bad_origin, header=np.array(header.replace("}]", ', "origin_mm": [0]}]')), surface_0=np.zeros((3, 3)))
+    with pytest.raises(InputError, match=r"bad-origin.npz: pieces\[0\]: .*origin_mm must be two finite numbers"):
+        split.load_pieces(bad_origin)
     sideways = tmp_path / "sideways.npz"
     np.savez(sideways, header=np.array('{"pieces": [%s], "report": {}}' % entry), surface_0=np.zeros((3, 3)))
     with pytest.raises(InputError, match=r"sideways.npz: pieces\[0\]: .*flat must be"):
@@ -305,3 +483,12 @@ def test_bad_pieces_file(tmp_path):
     np.savez(short, header=np.array('{"pieces": [%s], "report": {}}' % entry.replace("sideways", "top")))
     with pytest.raises(InputError, match="short.npz: arrays"):
         split.load_pieces(short)
+
+
+def test_split_plot_of_tiled_pieces(tiled, tmp_path):
+    surfaces, pieces = tiled
+    volume = volume_of(surfaces)
+    path = tmp_path / "pieces.png"
+    render.plot_split(volume, volume, pieces, path)
+    image = np.asarray(Image.open(path).convert("RGB"))
+    assert len(np.unique(image.reshape(-1, 3), axis=0)) > 100  # maps drawn, not an empty figure

@@ -120,8 +120,8 @@ properties:
     items:
       type: object
       additionalProperties: false
-      required: [name, layer, material, flat, flat_depth_mm, stock_mm, max_height_mm, volume_mm3, tools,
-                 files, to_stack]
+      required: [name, layer, material, flat, flat_depth_mm, origin_mm, stock_mm, max_height_mm, volume_mm3,
+                 tools, files, to_stack]
       properties:
         name: {$ref: "#/$defs/name"}
         layer: {type: integer, minimum: 0}
@@ -130,6 +130,15 @@ properties:
           description: "The side that is flat: bottom (milled as it lies) or top (turned over about x)."
           enum: [top, bottom]
         flat_depth_mm: {type: number, minimum: 0}
+        origin_mm:
+          description: >
+            The piece's place in the stack: the stack-frame corner (x, y mm) of its
+            footprint, inside the block's (a layer tiled laterally has pieces smaller
+            than the block); to_stack moves the machine frame's footprint there.
+          type: array
+          items: {type: number}
+          minItems: 2
+          maxItems: 2
         stock_mm:
           description: Size of the stock block (x, y, z mm).
           $ref: "#/$defs/xyz"

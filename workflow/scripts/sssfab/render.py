@@ -8,7 +8,9 @@ One function per plot; the helpers below hold the shared styling.
 from __future__ import annotations
 
 import math
+import re
 
+import matplotlib.patches
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
@@ -160,25 +162,39 @@ def plot_gamut_map(gamut_map, materials, path) -> None:
 
 
 def plot_split(volume, volume_as_made, pieces, path) -> None:
-    """Maps of how far each inner boundary moved to be cuttable (mm), and of each piece's thickness (mm).
+    """Maps of how far each inner boundary moved to be cuttable (mm), and of the pieces' thickness (mm).
 
     ``volume`` and ``volume_as_made``: :class:`sssfab.volume.LayeredVolume`
     before and after; ``pieces``: :class:`sssfab.fab.heightfield.Piece` list.
+    Each piece is drawn at its place in the block; the tiles of a tiled layer
+    (pieces ``layerN-tK-upper`` and so on) share one panel, outlined.
     """
+    panels: dict[str, list] = {}
+    for piece in pieces:
+        panels.setdefault(re.sub(r"-t\d+", "", piece.name), []).append(piece)
     n_boundaries = volume.boundaries.shape[-1] - 2
-    figure, axes = _figure(n_boundaries + len(pieces), columns=3)
-    extent = (0.0, volume.materials.shape[1] * volume.voxel_mm[0], volume.materials.shape[0] * volume.voxel_mm[1], 0.0)
+    figure, axes = _figure(n_boundaries + len(panels), columns=3)
+    width, height = volume.materials.shape[1] * volume.voxel_mm[0], volume.materials.shape[0] * volume.voxel_mm[1]
     for boundary, ax in zip(range(1, n_boundaries + 1), axes):
         shift = volume_as_made.boundaries[..., boundary] - volume.boundaries[..., boundary]
         limit = max(float(np.abs(shift).max()), 1e-6)
-        image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=extent)
+        image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=(0.0, width, height, 0.0))
         figure.colorbar(image, ax=ax, label="shift (mm, + deeper)")
         ax.set_title(f"boundary {boundary}: max |shift| {float(np.abs(shift).max()):.3f} mm")
-    for piece, ax in zip(pieces, axes[n_boundaries:]):
-        ex, ey = piece.extent_mm
-        image = ax.imshow(piece.thickness().nodes, cmap="viridis", extent=(0.0, ex, ey, 0.0))
+    for (name, group), ax in zip(panels.items(), axes[n_boundaries:]):
+        thickness = [piece.thickness().nodes for piece in group]
+        low, high = min(float(t.min()) for t in thickness), max(float(t.max()) for t in thickness)
+        for piece, nodes in zip(group, thickness):
+            (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
+            image = ax.imshow(nodes, cmap="viridis", vmin=low, vmax=max(high, low + 1e-9),
+                              extent=(ox, ox + ex, oy + ey, oy))
+            if len(group) > 1:
+                ax.add_patch(matplotlib.patches.Rectangle((ox, oy), ex, ey, fill=False, edgecolor="white"))
+        ax.set_xlim(0.0, width)
+        ax.set_ylim(height, 0.0)
         figure.colorbar(image, ax=ax, label="thickness (mm)")
-        ax.set_title(f"{piece.name} ({piece.material}), flat {piece.flat}")
+        layout = f"{len(group)} tiles" if len(group) > 1 else f"flat {group[0].flat}"
+        ax.set_title(f"{name} ({group[0].material}), {layout}")
     for ax in axes:
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")

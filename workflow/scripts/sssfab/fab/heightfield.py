@@ -9,19 +9,26 @@ and the mean over a square is exactly the mean of its four corners.
 
 A :class:`Piece` is one millable part in the stack frame: x, y in mm from the
 block's corner, depth z in mm downward from the viewed surface (as in
-:mod:`sssfab.volume`). Between its flat side (a plane at ``flat_depth_mm``) and
-its shaped side (``surface``, depths) it is solid. ``flat`` says which side is
-flat: "bottom" (the shaped side faces the viewer and is milled from above as
-it lies) or "top" (the piece is turned over about the x axis for milling).
+:mod:`sssfab.volume`). Its footprint is the rectangle [origin, origin + extent]
+(``origin_mm``, the stack-frame corner; ``surface.extent_mm``), with vertical
+side walls; its ``surface`` is given in coordinates from that corner, so the
+depth of its shaped side at a stack point (x, y) is ``surface.at(x - ox,
+y - oy)``. Between its flat side (a plane at ``flat_depth_mm``) and its shaped
+side (``surface``, depths) it is solid. ``flat`` says which side is flat:
+"bottom" (the shaped side faces the viewer and is milled from above as it
+lies) or "top" (the piece is turned over about the x axis for milling).
 
-The machine frame of a piece: x, y on the table, Z up, the flat side on the
+The machine frame of a piece is its own, whatever its origin: x, y on the
+table from its corner (footprint [0, extent]), Z up, the flat side on the
 table at Z = 0, the shaped side at Z = :meth:`Piece.machining_heights`.
 :meth:`Piece.to_stack` maps machine points to the stack's right-handed frame
-(x, y, Z = -depth).
+(x, y, Z = -depth): for a turned-over piece y is mirrored about the piece's
+own extent, then the piece is moved to its origin.
 """
 
 from __future__ import annotations
 
+import numbers
 from dataclasses import dataclass
 
 import numpy as np
@@ -139,7 +146,10 @@ def _box(x: float, y: float, z: float) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class Piece:
-    """One millable piece: a flat side and a shaped side (see the module docstring)."""
+    """One millable piece: a flat side and a shaped side over the footprint at ``origin_mm`` (x, y in mm).
+
+    See the module docstring; the default origin is the block's corner.
+    """
 
     name: str
     layer: int
@@ -147,16 +157,23 @@ class Piece:
     flat: str
     flat_depth_mm: float
     surface: Heightfield
+    origin_mm: tuple[float, float] = (0.0, 0.0)
 
     def __post_init__(self):
         if self.flat not in ("top", "bottom"):
             raise ValueError(f"piece {self.name}: flat must be 'top' or 'bottom', got {self.flat!r}")
+        origin = self.origin_mm
+        if not (isinstance(origin, (tuple, list, np.ndarray)) and len(origin) == 2
+                and all(isinstance(v, numbers.Real) and np.isfinite(v) for v in origin)):
+            raise ValueError(f"piece {self.name}: origin_mm must be two finite numbers (x, y in mm), got {origin!r}")
+        object.__setattr__(self, "origin_mm", (float(origin[0]), float(origin[1])))
         heights = self.machining_heights().nodes
         if heights.min() < -1e-9:
             raise ValueError(f"piece {self.name}: its shaped side crosses its flat side")
 
     @property
     def extent_mm(self) -> tuple[float, float]:
+        """Size (x, y) of the footprint in mm."""
         return self.surface.extent_mm
 
     def machining_heights(self) -> Heightfield:
@@ -166,14 +183,17 @@ class Piece:
         return Heightfield(self.surface.nodes[::-1] - self.flat_depth_mm, self.surface.pitch_mm)
 
     def to_stack(self) -> np.ndarray:
-        """4 x 4 rigid transform: machine frame (x, y, Z up) -> stack frame (x, y, Z = -depth)."""
+        """4 x 4 rigid transform: machine frame (x, y, Z up) -> stack frame (x, y, Z = -depth).
+
+        A flat-top piece is turned over about the x axis (y -> extent_y - y,
+        Z -> -Z), then every piece is moved to its origin and flat depth.
+        """
         transform = np.eye(4)
-        if self.flat == "bottom":
-            transform[2, 3] = -self.flat_depth_mm
-        else:  # turned over about the x axis
+        x, y = self.origin_mm
+        if self.flat == "top":  # turned over about the x axis
             transform[1, 1], transform[2, 2] = -1.0, -1.0
-            transform[1, 3] = self.extent_mm[1]
-            transform[2, 3] = -self.flat_depth_mm
+            y += self.extent_mm[1]
+        transform[:3, 3] = (x, y, -self.flat_depth_mm)
         return transform
 
     def thickness(self) -> Heightfield:

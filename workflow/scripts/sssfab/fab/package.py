@@ -11,14 +11,17 @@ same bytes.
 Frames as in :mod:`sssfab.fab.heightfield`: a piece's files are in its
 machine frame; the manifest's ``to_stack`` (4 x 4, row-major) maps them to
 the stack frame (x, y, Z = -depth), where the block spans
-[0, X] x [0, Y] x [-T, 0] (mm). Pieces are glued bottom piece first with
-UV-sensitive glass glue (paper Sec. 5).
+[0, X] x [0, Y] x [-T, 0] (mm), and its ``origin_mm`` is the stack-frame
+corner (x, y) of the piece's footprint, which lies inside the block's (a
+layer tiled laterally has pieces smaller than the block). Pieces are glued
+bottom piece first with UV-sensitive glass glue (paper Sec. 5).
 
 :func:`reassemble` re-builds the block from the archive alone: each piece's
-STL placed by its transform must tile the block (volumes add up to the
-block's, no two pieces overlap, the union covers the block and its bounds are
-the block's), and a point inside each piece must hold the piece's material in
-the archive's layered volume. The check is as exact as the STL's coordinates:
+STL placed by its transform must start at its recorded origin and the pieces
+must tile the block (volumes add up to the block's, no two pieces overlap,
+the union covers the block and its bounds are the block's), and a point
+inside each piece must hold the piece's material in the archive's layered
+volume. The check is as exact as the STL's coordinates:
 ASCII STL as trimesh writes it keeps them in double precision; binary STL
 rounds them to single precision (about 1e-7 relative), and then ``rel_tol``
 must be raised to match.
@@ -71,8 +74,9 @@ SAMPLE_OFFSET = (0.6180, 0.5772)
 PICTURE_PX = 240
 GLUE_NOTE = (
     "Glue the pieces in the order below with UV-sensitive glass glue (paper Sec. 5): a thin, even film on "
-    "the upper face of the part already placed, the next piece laid on it with its corner x = 0, y = 0 on "
-    "the block's corner, pressed out and cured under UV light before the next piece."
+    "the upper face of the part already placed, the next piece laid on it at its place in the stack (its "
+    "corner at its origin, measured from the block's corner x = 0, y = 0), pressed out and cured under UV light "
+    "before the next piece."
 )
 
 
@@ -197,22 +201,24 @@ def _tool_entry(tool: Tool) -> dict:
 
 def _piece_entry(piece: Piece, hardware: Hardware, stock, tools, files) -> dict:
     block_x, block_y, thickness = hardware.volume_mm
-    if not np.allclose(piece.extent_mm, (block_x, block_y), rtol=1e-9, atol=0):
-        raise ValueError(f"piece {piece.name}: extent {piece.extent_mm} mm differs from the block's "
-                         f"({block_x}, {block_y}) mm")
+    slack = 1e-9 * max(block_x, block_y)
+    origin, extent = np.array(piece.origin_mm), np.array(piece.extent_mm)
+    if np.any(origin < -slack) or np.any(origin + extent > np.array([block_x, block_y]) + slack):
+        raise ValueError(f"piece {piece.name}: its footprint from {piece.origin_mm} mm over {piece.extent_mm} mm "
+                         f"leaves the block's [0, {block_x}] x [0, {block_y}] mm")
     if not 0 <= piece.flat_depth_mm <= thickness:
         raise ValueError(f"piece {piece.name}: flat_depth_mm {piece.flat_depth_mm} outside the block [0, {thickness}]")
     max_height = float(piece.machining_heights().nodes.max())
     stock = [float(v) for v in stock]
-    needed = (block_x, block_y, max_height)
+    needed = (*piece.extent_mm, max_height)
     if len(stock) != 3 or any(s < n * (1 - 1e-9) for s, n in zip(stock, needed)):
         raise ValueError(f"stock_sizes[{piece.name!r}] = {stock}: expected (x, y, z) mm of at least {needed}")
     if not tools:
         raise ValueError(f"tools[{piece.name!r}]: expected the tools of the piece's program, got none")
     return {
         "name": piece.name, "layer": int(piece.layer), "material": piece.material, "flat": piece.flat,
-        "flat_depth_mm": float(piece.flat_depth_mm), "stock_mm": stock, "max_height_mm": max_height,
-        "volume_mm3": piece.volume_mm3(), "tools": [tool.number for tool in tools],
+        "flat_depth_mm": float(piece.flat_depth_mm), "origin_mm": list(piece.origin_mm), "stock_mm": stock,
+        "max_height_mm": max_height, "volume_mm3": piece.volume_mm3(), "tools": [tool.number for tool in tools],
         "files": dict(files), "to_stack": piece.to_stack().tolist(),
     }
 
@@ -313,8 +319,9 @@ def _piece_picture(piece: Piece) -> str:
 
 
 def _stack_picture(manifest: dict, pieces: dict, colours: dict) -> str:
-    """Section of the stack at y = Y / 2: assembled and exploded, coloured by material."""
+    """Section of the stack at y = Y / 2 through the pieces whose footprint it crosses: assembled and exploded."""
     size_x, size_y, thickness = manifest["block"]["size_mm"]
+    section_y = 0.5 * size_y
     x = np.linspace(0.0, size_x, 8 * PICTURE_PX + 1)
     figure = Figure(figsize=(9, 3.8), layout="constrained")
     assembled, exploded = figure.subplots(1, 2, sharey=False)
@@ -322,17 +329,23 @@ def _stack_picture(manifest: dict, pieces: dict, colours: dict) -> str:
     label_heights, labels = [], []
     for step, name in enumerate(manifest["assembly_order"]):
         piece = pieces[name]
-        surface = piece.surface.at(x, np.full_like(x, 0.5 * size_y))
+        (origin_x, origin_y), (extent_x, extent_y) = piece.origin_mm, piece.extent_mm
+        if not origin_y <= section_y < origin_y + extent_y:
+            continue
+        inner = x[(x > origin_x) & (x < origin_x + extent_x)]
+        along = np.concatenate([[origin_x], inner, [origin_x + extent_x]])
+        surface = piece.surface.at(along - origin_x, np.full_like(along, section_y - origin_y))
         top, bottom = -np.minimum(surface, piece.flat_depth_mm), -np.maximum(surface, piece.flat_depth_mm)
         style = {"facecolor": colours[piece.material], "edgecolor": "black", "linewidth": 0.4}
-        assembled.fill_between(x, bottom, top, **style)
-        lift = step * gap
-        exploded.fill_between(x, bottom + lift, top + lift, **style)
+        assembled.fill_between(along, bottom, top, **style)
+        lift = len(labels) * gap
+        exploded.fill_between(along, bottom + lift, top + lift, **style)
         label_heights.append(0.5 * float(np.mean(top + bottom)) + lift)
         labels.append(f"{step + 1}. {name}")
-    assembled.set(xlabel="x (mm)", ylabel="Z = -depth (mm)", title=f"section at y = {0.5 * size_y:g} mm",
-                  ylim=(-thickness, 0))
-    exploded.set(xlabel="x (mm)", title="exploded, glued bottom first", yticks=label_heights, yticklabels=labels)
+    assembled.set(xlabel="x (mm)", ylabel="Z = -depth (mm)", title=f"section at y = {section_y:g} mm",
+                  xlim=(0, size_x), ylim=(-thickness, 0))
+    exploded.set(xlabel="x (mm)", title="exploded, glued bottom first", xlim=(0, size_x), yticks=label_heights,
+                 yticklabels=labels)
     exploded.yaxis.tick_right()
     _material_legend(figure, {piece.material for piece in pieces.values()}, colours)
     return _png_data_uri(figure)
@@ -386,14 +399,16 @@ def _mm(values) -> str:
     return " x ".join(f"{v:g}" for v in values) + " mm"
 
 
-def _placing(piece: dict, size_y: float) -> tuple[str, str]:
+def _placing(piece: dict) -> tuple[str, str]:
     """(how it is milled, how it goes into the stack) for a manifest piece."""
     milled = (f"flat side down on the table (Z = 0 at the table face), shaped side up to "
               f"{piece['max_height_mm']:.3f} mm; the piece's corner x = 0, y = 0 at the program's origin")
+    origin_x, origin_y = piece["origin_mm"]
     if piece["flat"] == "bottom":
-        return milled, "as milled: shaped side up, the milled x = 0, y = 0 corner on the block's corner"
+        return milled, (f"as milled: shaped side up, the milled x = 0, y = 0 corner at x = {origin_x:g}, "
+                        f"y = {origin_y:g} mm from the block's corner")
     return milled, (f"turned over about the x axis: flat side up, shaped side down; the milled edge y = 0 "
-                    f"goes to y = {size_y:g} mm, the corner x = 0 stays at x = 0")
+                    f"goes to y = {piece['to_stack'][1][3]:g} mm, the milled edge x = 0 to x = {origin_x:g} mm")
 
 
 def write_setup_sheet(path, manifest: dict, pieces, colours: dict, volume: LayeredVolume | None = None) -> None:
@@ -439,13 +454,15 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
                                                      f"flute length {t['flute_length_mm']:g} mm")
                                            for n, t in tools.items()])]
     entries = {piece["name"]: piece for piece in manifest["pieces"]}
-    size_y = manifest["block"]["size_mm"][1]
     for step, name in enumerate(manifest["assembly_order"], start=1):
         piece = entries[name]
-        milled, placed = _placing(piece, size_y)
+        milled, placed = _placing(piece)
+        origin_x, origin_y = piece["origin_mm"]
+        footprint = (f"{_mm(pieces[name].extent_mm)} from x = {origin_x:g}, y = {origin_y:g} mm "
+                     "(its place in the stack)")
         sections.append(f"<h2>Piece {step}: {html.escape(name)}</h2>" + _table([
             ("material", html.escape(piece["material"])), ("layer", piece["layer"]),
-            ("stock", _mm(piece["stock_mm"])),
+            ("footprint", footprint), ("stock", _mm(piece["stock_mm"])),
             ("program", html.escape(piece["files"]["gcode"])),
             ("tools", ", ".join(describe(n) for n in piece["tools"])),
             ("flat side", piece["flat"]), ("milling", milled), ("placing", placed),
@@ -617,12 +634,25 @@ def _piece_solid(data: bytes, file_type: str, transform: np.ndarray, where: str)
     return solid
 
 
+def _sampled(low_mm: float, high_mm: float, voxel_mm: float, offset: float, count: int) -> np.ndarray:
+    """At most SAMPLE_COLUMNS indices of the columns in [0, count) whose probe line lies in [low, high] (mm)."""
+    first = max(0, int(np.ceil(low_mm / voxel_mm - offset)))
+    last = min(count - 1, int(np.floor(high_mm / voxel_mm - offset)))
+    if last < first:
+        return np.zeros(0, int)
+    return np.unique(np.linspace(first, last, min(last - first + 1, SAMPLE_COLUMNS)).round().astype(int))
+
+
 def _inside_point(solid: manifold3d.Manifold, volume: LayeredVolume, thickness: float):
-    """(point, (row, column)) in the middle of the solid's thickest sampled vertical run, or None."""
+    """(point, (row, column)) in the middle of the solid's thickest vertical run, or None.
+
+    Probed in at most SAMPLE_COLUMNS x SAMPLE_COLUMNS volume columns within the solid's footprint.
+    """
     ny, nx, _ = volume.materials.shape
     vx, vy, _ = volume.voxel_mm
-    rows = np.unique(np.linspace(0, ny - 1, min(ny, SAMPLE_COLUMNS)).round().astype(int))
-    columns = np.unique(np.linspace(0, nx - 1, min(nx, SAMPLE_COLUMNS)).round().astype(int))
+    x_min, y_min, _, x_max, y_max, _ = solid.bounding_box()
+    rows = _sampled(y_min, y_max, vy, SAMPLE_OFFSET[1], ny)
+    columns = _sampled(x_min, x_max, vx, SAMPLE_OFFSET[0], nx)
     best, best_run = None, 0.0
     for j, i in itertools.product(rows, columns):
         x, y = (i + SAMPLE_OFFSET[0]) * vx, (j + SAMPLE_OFFSET[1]) * vy
@@ -677,6 +707,10 @@ def reassemble(package_path, rel_tol: float = 1e-9) -> ReassemblyReport:
             solid = _piece_solid(_read_member(archive, stl, package_path), Path(stl).suffix.lstrip("."),
                                  np.array(piece["to_stack"], float), f"{package_path}: member {stl}")
             solids[piece["name"]] = solid
+            corner = list(solid.bounding_box()[:2])
+            if not np.allclose(corner, piece["origin_mm"], rtol=0, atol=length_tol):
+                failures.append(f"piece {piece['name']}: its STL placed by to_stack starts at {corner} mm, "
+                                f"the manifest's origin_mm is {piece['origin_mm']} mm")
             sample = _inside_point(solid, volume, float(size[2]))
             found = _material_at(volume, sample[1], -sample[0][2]) if sample else None
             checks.append(PieceCheck(piece["name"], piece["material"], solid.volume(), piece["volume_mm3"],
