@@ -185,3 +185,33 @@ def test_the_probed_gradient_approaches_the_exact_one():
     assert probed[0] == pytest.approx(reference[0], rel=1e-2)
     for mine, theirs in zip(probed[1:], reference[1:]):
         assert np.linalg.norm(mine - theirs) <= 1e-2 * np.linalg.norm(theirs)
+
+
+def test_grey_channels_share_their_solves_and_keep_their_own_targets():
+    """Channels of equal kappa and sigma_a are solved once; each channel's result equals that of the same
+    channel computed alone (as channel 0 of a volume whose other channels differ)."""
+    rng = np.random.default_rng(5)
+    kappa, sigma_a, grid = heterogeneous(6, (4, 9, 10))
+    grey_kappa = np.repeat(kappa[..., :1], 3, axis=-1)
+    grey_sigma = np.repeat(sigma_a[..., :1], 3, axis=-1)
+    assert probing.channel_groups(grey_kappa, grey_sigma) == [[0, 1, 2]]
+    assert probing.channel_groups(kappa, sigma_a) == [[0], [1], [2]]
+    mixed_kappa, mixed_sigma = grey_kappa.copy(), grey_sigma.copy()
+    mixed_kappa[..., 1:] *= [1.2, 0.9]
+    assert probing.channel_groups(mixed_kappa, mixed_sigma) == [[0], [1], [2]]
+    responses = probing.responses(grey_kappa, grey_sigma, grid, 2, spacing=5)
+    alone = probing.responses(mixed_kappa, mixed_sigma, grid, 2, spacing=5)[..., 0]
+    for c in range(3):
+        assert np.array_equal(responses[..., c], alone)
+    target = responses * (1 + 0.1 * rng.standard_normal(responses.shape))
+    energy, d_kappa, d_sigma = probing.objective_and_gradient(grey_kappa, grey_sigma, grid, target, spacing=5)
+    energies = []
+    for c in range(3):
+        own = target.copy()
+        own[..., 0] = target[..., c]
+        own[..., 1:] = alone[..., None]  # channels 1 and 2 of the mixed volume: any target will do
+        single, k_single, s_single = probing.objective_and_gradient(mixed_kappa, mixed_sigma, grid, own, spacing=5)
+        np.testing.assert_allclose(d_kappa[..., c], k_single[..., 0], rtol=1e-9, atol=1e-14)
+        np.testing.assert_allclose(d_sigma[..., c], s_single[..., 0], rtol=1e-9, atol=1e-14)
+        energies.append(np.sum((responses[..., c] - target[..., c]) ** 2))
+    assert energy == pytest.approx(np.sum(energies) * grid.pixel_area**2, rel=1e-9)

@@ -109,7 +109,7 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
     print(f"{name} set, {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells, {workers} worker(s):", flush=True)
     window, seconds, peak = measured(lambda: probing.volume_window(kappa, sigma_a, grid, tolerance=tolerance))
     spacing = 2 * window + 1
-    solves = diffusion.CHANNELS * len(probing.patterns(grid.shape[1:], spacing))
+    solves = len(probing.channel_groups(kappa, sigma_a)) * len(probing.patterns(grid.shape[1:], spacing))
     print(f"  window W = {window} for {tolerance:g} (spacing {spacing}, {solves} solves per evaluation): "
           f"{seconds:.1f} s, {peak:.0f} MB", flush=True)
     options = dict(spacing=spacing, tolerance=tolerance, workers=workers)
@@ -129,6 +129,32 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
           f"{peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
 
 
+def z_accuracy(name: str, columns: int, spacings_mm: list[float]):
+    """Eq. 5 error of the responses on coarser z grids against the finest of ``spacings_mm``: 16 lights on a
+    4 x 4 lattice of the benchmark volume at ``columns`` x ``columns``, every light's whole response."""
+    finest = min(spacings_mm)
+    lights = np.array([(y * columns + x) for y in range(columns // 8, columns, columns // 4)
+                       for x in range(columns // 8, columns, columns // 4)])
+    fields = {}
+    for z_mm in sorted(spacings_mm):
+        kappa, sigma_a, grid = volume(columns, SETS[name], z_mm)
+        start = time.perf_counter()
+        out = np.zeros((columns * columns, len(lights), diffusion.CHANNELS))
+        for c in probing.channel_groups(kappa, sigma_a):
+            operator = diffusion.Operator(kappa[..., c[0]], sigma_a[..., c[0]], grid, diffusion.Boundaries())
+            sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, operator.boundaries)
+            emergent = diffusion._emergent(sources, operator.solve(diffusion.lights_rhs(sources, lights), 1e-8))
+            out[..., c] = emergent[..., None]
+        fields[z_mm] = out
+        seconds = time.perf_counter() - start
+        reference = fields[finest]
+        error = np.sum((out - reference) ** 2, axis=0) / np.sum(reference**2, axis=0)
+        total = np.sum(out, axis=0) / np.sum(reference, axis=0) - 1.0
+        print(f"  {name} set, hz = {z_mm:g} mm ({grid.shape[0]} cells deep): Eq. 5 against hz = {finest:g} mm "
+              f"mean {error.mean():.2e}, max {error.max():.2e}; totals {total.min():+.2%} to {total.max():+.2%}; "
+              f"{seconds:.1f} s for {len(lights)} lights", flush=True)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="40 x 40 columns, 0.3 mm in z, windows for 1e-2")
@@ -137,7 +163,14 @@ def main():
     parser.add_argument("--steps", nargs="+", choices=("forward", "gradient"), default=["forward", "gradient"],
                         help="the gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")
+    parser.add_argument("--z-accuracy", nargs="+", type=float, metavar="HZ_MM",
+                        help="instead of the timings: Eq. 5 of responses on these z spacings (mm) against the finest, "
+                             "on 40 x 40 columns")
     args = parser.parse_args()
+    if args.z_accuracy:
+        for name in args.sets or list(SETS):
+            z_accuracy(name, 40, args.z_accuracy)
+        return
     columns, z_mm, tolerance = (40, 0.3, 1e-2) if args.quick else (130, VOXEL_MM[2], probing.TOLERANCE)
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")

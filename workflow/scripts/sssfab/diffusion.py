@@ -122,7 +122,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from .optics import boundary_coefficient, diffuse_fresnel_reflectance, dipole_total_reflectance
+from .optics import boundary_coefficient, dipole_total_reflectance
 
 CHANNELS = 3
 DIRECT_SOLVE_CELLS = 20_000  # above this, conjugate gradients (a sparse LU fills in badly in 3D)
@@ -219,8 +219,6 @@ class Operator:
             (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(k.size, k.size)
         )
         self.top_cells = index[0].ravel()
-        self.g_top, self.dg_top = _conductance(k[self.top_cells], 1.0, hz, c_top)  # per unit area
-        self.f_dr = diffuse_fresnel_reflectance(boundaries.eta)
 
     def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE) -> np.ndarray:
         """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else conjugate gradients

@@ -39,6 +39,12 @@ of its energy, spread over the windows of j's neighbours: each window takes
 a fraction of ``tolerance`` of a light's energy from each neighbour. The
 solves run to a relative residual of ``SOLVE_FRACTION`` times the tolerance.
 
+Channels. Channels whose kappa and sigma_a are equal everywhere (grey
+materials) have the same operator and sources: their lights' fields are
+solved once (:func:`channel_groups`), and only the adjoint fields, whose
+sources hold each channel's own target, are solved per channel (together,
+as one batch of right-hand sides).
+
 Gradient. The probed objective E_p sums Eq. 3 over the windows read from the
 pattern fields Phi_p = M^-1 sum_{i in p} b_i. Its adjoint right-hand side is
 the sum of the lights' adjoint sources over their (disjoint) windows, and
@@ -246,6 +252,21 @@ def _for_each(task, groups: list, workers: int) -> None:
             pass
 
 
+def channel_groups(kappa: np.ndarray, sigma_a: np.ndarray) -> list[list[int]]:
+    """The channels [0, 3) grouped by equal kappa and sigma_a [..., 3] (each group's first channel stands
+    for its operator), in channel order."""
+    groups: list[list[int]] = []
+    for c in range(CHANNELS):
+        for group in groups:
+            first = group[0]
+            if np.array_equal(kappa[..., c], kappa[..., first]) and np.array_equal(sigma_a[..., c], sigma_a[..., first]):
+                group.append(c)
+                break
+        else:
+            groups.append([c])
+    return groups
+
+
 def _check(kappa, sigma_a, grid, window, workers):
     expected = tuple(grid.shape) + (CHANNELS,)
     if kappa.shape != expected or sigma_a.shape != expected:
@@ -272,8 +293,10 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
     flat, inside = diffusion._window_gather(grid, window)
     groups = _groups(patterns((ny, nx), spacing), PATTERNS_PER_SOLVE)
     out = np.zeros((ny * nx,) + flat.shape[1:] + (CHANNELS,))
-    progress = _Progress("probed responses", CHANNELS * sum(map(len, groups)))
-    for c in range(CHANNELS):
+    channels = channel_groups(kappa, sigma_a)
+    progress = _Progress("probed responses", len(channels) * sum(map(len, groups)))
+    for same in channels:
+        c = same[0]
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
 
@@ -285,6 +308,8 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
             progress.advance(len(group))
 
         _for_each(solve, groups, workers)
+        for other in same[1:]:
+            out[..., other] = out[..., c]
     return out.reshape(ny, nx, *flat.shape[1:], CHANNELS)
 
 
@@ -311,31 +336,37 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     target = target.reshape(ny * nx, side, side, CHANNELS)
     squares = []
     d_kappa, d_sigma = np.zeros(kappa.shape), np.zeros(sigma_a.shape)
-    progress = _Progress("probed objective and gradient", CHANNELS * sum(map(len, groups)))
+    channels = channel_groups(kappa, sigma_a)
+    progress = _Progress("probed objective and gradient", len(channels) * sum(map(len, groups)))
     lock = threading.Lock()
-    for c in range(CHANNELS):
-        operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
+    for same in channels:
+        operator = Operator(kappa[..., same[0]], sigma_a[..., same[0]], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
-        gradient = _Gradient(operator)
+        gradients = [_Gradient(operator) for _ in same]
 
         def solve(group):
+            n = len(group)
             phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
             emergent = diffusion._emergent(sources, phi)
-            d_response = np.zeros_like(emergent)  # dE_p/dR' on every pixel, per pattern
-            for column, lights in enumerate(group):
-                residual = _read_windows(emergent[:, column], lights, flat, inside)
-                residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
-                squares.append(area**2 * float(np.sum(residual**2)))
-                d_response[:, column] = np.bincount(flat[lights][inside[lights]],
-                                                    2.0 * area**2 * residual[inside[lights]], ny * nx)
-            adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape)
+            d_response = np.zeros((ny * nx, n * len(same)))  # dE_p/dR' on every pixel, per pattern and channel
+            for k, c in enumerate(same):
+                for column, lights in enumerate(group):
+                    residual = _read_windows(emergent[:, column], lights, flat, inside)
+                    residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
+                    squares.append(area**2 * float(np.sum(residual**2)))
+                    d_response[:, k * n + column] = np.bincount(flat[lights][inside[lights]],
+                                                                2.0 * area**2 * residual[inside[lights]], ny * nx)
+            adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape[0], -1)
             psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance)
             with lock:
-                gradient.add(phi, psi, d_response, group)
-            progress.advance(len(group))
+                for k, gradient in enumerate(gradients):
+                    part = slice(k * n, (k + 1) * n)
+                    gradient.add(phi, psi[:, part], d_response[:, part], group)
+            progress.advance(n)
 
         _for_each(solve, groups, workers)
-        d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
+        for c, gradient in zip(same, gradients):
+            d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
     return math.fsum(squares), d_kappa, d_sigma
 
 
