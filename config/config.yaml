@@ -47,3 +47,11 @@ target:
 mapping:
   n_probe: 4
   n_starts: 3
+
+diffusion:
+  implementation: reference    # or opencl
+  device: null                 # "platform:device"; null: SSSFAB_OPENCL_DEVICE, PYOPENCL_CTX, first GPU, first CPU
+  precision: auto
+  simulation_z_mm: null        # null: the hardware's z voxel
+  tolerance: 1.0e-3
+  workers: 2

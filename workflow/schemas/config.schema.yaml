@@ -281,6 +281,59 @@ properties:
         minimum: 1
         default: 3
 
+  diffusion:
+    description: >
+      The diffusion engine of the heterogeneous stages
+      (sssfab.engine.Engine.from_config): which implementation solves,
+      where, and how finely.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      implementation:
+        description: >
+          reference (float64 NumPy/SciPy, multigrid-preconditioned conjugate
+          gradients, lights probed in patterns) or opencl (pyopencl kernels,
+          on a GPU where there is one).
+        enum: [reference, opencl]
+        default: reference
+      device:
+        description: >
+          OpenCL device as "platform:device" indices of pyopencl; null takes
+          SSSFAB_OPENCL_DEVICE, then PYOPENCL_CTX, then the first GPU, then
+          the first CPU device.
+        type: [string, "null"]
+        pattern: "^[0-9]+:[0-9]+$"
+        default: null
+      precision:
+        description: OpenCL arithmetic; auto is double where the device has it.
+        enum: [auto, double, single]
+        default: auto
+      simulation_z_mm:
+        description: >
+          Cell depth of the simulation grid (mm); null is the hardware's z
+          voxel. Coarser cells cost accuracy: on the benchmark volume
+          against 0.05 mm cells, 0.1 mm gives Eq. 5 errors below 1e-5 and
+          totals within 0.3 percent, 0.2 mm 1.6e-4 and 1.5 percent, 0.3 mm
+          6e-4 and 3.4 percent (tests/benchmarks/bench_diffusion.py
+          --z-accuracy).
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: null
+      tolerance:
+        description: >
+          Energy fraction of a light allowed outside its window, and the
+          probing error it bounds.
+        type: number
+        exclusiveMinimum: 0
+        maximum: 0.1
+        default: 0.001
+      workers:
+        description: Threads solving probing patterns at once (reference).
+        type: integer
+        minimum: 1
+        default: 2
+
   fabrication:
     description: >
       Making the volume (paper Sec. 5): the mill's pieces and programs, the

@@ -1,0 +1,90 @@
+"""The diffusion engine of the config: its section in the schema, the simulation grid, and the implementations."""
+
+from pathlib import Path
+
+import jsonschema
+import numpy as np
+import pytest
+import yaml
+
+from sssfab import diffusion
+from sssfab.engine import Engine
+from sssfab.materials import Material
+from sssfab.volume import LayeredVolume
+
+SCHEMA = Path(__file__).parents[1] / "workflow" / "schemas" / "config.schema.yaml"
+MATERIALS = [Material("a", [0.05, 0.08, 0.1], [2.0, 1.6, 1.2]), Material("b", [0.3, 0.2, 0.4], [3.0, 2.5, 2.0])]
+
+
+@pytest.fixture(scope="module")
+def section_schema():
+    return yaml.safe_load(SCHEMA.read_text())["properties"]["diffusion"]
+
+
+def defaults(schema) -> dict:
+    return {key: value["default"] for key, value in schema["properties"].items()}
+
+
+def test_the_schema_defaults_are_the_engine_defaults(section_schema):
+    assert Engine.from_config(defaults(section_schema)) == Engine()
+    assert Engine.from_config({}) == Engine()
+
+
+@pytest.mark.parametrize("key, value", [("implementation", "cuda"), ("device", "first"), ("precision", "half"),
+                                        ("simulation_z_mm", 0), ("tolerance", 0.5), ("workers", 0), ("speed", 1)])
+def test_the_schema_and_the_engine_refuse_bad_settings_naming_the_key(section_schema, key, value):
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({key: value}, section_schema)
+    with pytest.raises(ValueError, match=key):
+        Engine.from_config({key: value})
+
+
+def two_layers(voxel_z=0.1) -> LayeredVolume:
+    y, x = np.mgrid[0:6, 0:7]
+    first = 0.6 + 0.1 * x
+    boundaries = np.stack([np.zeros((6, 7)), first, np.full((6, 7), 2.0)], axis=-1)
+    materials = np.broadcast_to(np.array([0, 1], dtype=np.int16), (6, 7, 2)).copy()
+    return LayeredVolume(("a", "b"), materials, boundaries, (1.0, 0.8, voxel_z))
+
+
+@pytest.mark.parametrize("simulation_z_mm, nz", [(None, 20), (0.25, 8), (0.3, 7)])
+def test_the_simulation_grid_has_the_chosen_cell_depth(simulation_z_mm, nz):
+    kappa, sigma_a, grid = Engine(simulation_z_mm=simulation_z_mm).voxelise(two_layers(), MATERIALS)
+    assert grid.shape == (nz, 6, 7) and kappa.shape == sigma_a.shape == (nz, 6, 7, 3)
+    assert grid.spacing == pytest.approx((2.0 / nz, 0.8, 1.0))
+    # The cells hold each material by its depth share: the column means are the layers' thickness-weighted ones.
+    column = sigma_a[:, 0, 3]
+    first = 0.6 + 0.1 * 3
+    expected = (first * MATERIALS[0].sigma_a + (2.0 - first) * MATERIALS[1].sigma_a) / 2.0
+    np.testing.assert_allclose(column.mean(axis=0), expected, rtol=1e-12)
+
+
+def test_the_reference_engine_probes_to_its_tolerance():
+    kappa, sigma_a, grid = Engine().voxelise(two_layers(0.2), MATERIALS)
+    engine = Engine(tolerance=1e-2, workers=1)
+    window = engine.window(kappa, sigma_a, grid)
+    probed = engine.responses(kappa, sigma_a, grid, window)
+    exact = diffusion.responses(kappa, sigma_a, grid, window)
+    energy = exact.sum(axis=(2, 3))
+    assert np.all(np.abs(probed - exact).sum(axis=(2, 3)) <= 1e-2 * energy)
+
+
+def test_the_opencl_engine_agrees_with_the_reference():
+    pytest.importorskip("pyopencl")
+    from sssfab import diffusion_cl
+
+    try:
+        device = diffusion_cl.opencl_device()
+    except RuntimeError as error:
+        pytest.skip(str(error))
+    if not diffusion_cl.supports_double(device):
+        pytest.skip(f"{device.name} lacks cl_khr_fp64")
+    kappa, sigma_a, grid = Engine().voxelise(two_layers(0.25), MATERIALS)
+    target = diffusion.responses(kappa, sigma_a, grid, 2) * 1.05
+    reference = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
+    opencl = Engine(implementation="opencl", precision="double")
+    np.testing.assert_allclose(opencl.responses(kappa, sigma_a, grid, 2), target / 1.05, rtol=1e-4)
+    value, d_kappa, d_sigma = opencl.objective_and_gradient(kappa, sigma_a, grid, target)
+    assert value == pytest.approx(reference[0], rel=1e-4)
+    np.testing.assert_allclose(d_kappa, reference[1], rtol=1e-4, atol=1e-4 * np.abs(reference[1]).max())
+    np.testing.assert_allclose(d_sigma, reference[2], rtol=1e-4, atol=1e-4 * np.abs(reference[2]).max())
