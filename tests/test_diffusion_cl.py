@@ -6,7 +6,7 @@ import pytest
 import scipy.sparse
 import scipy.sparse.linalg
 
-from sssfab import diffusion, diffusion_cl
+from sssfab import diffusion, diffusion_cl, probing
 
 
 def _has_platform() -> bool:
@@ -96,7 +96,7 @@ def test_responses_agree_with_the_reference(double, boundaries):
     reference = diffusion.responses(kappa, sigma_a, grid, 2, boundaries)
     local = diffusion_cl.responses(kappa, sigma_a, grid, 2, boundaries, precision=double)
     assert np.all(local[reference == 0] == 0)  # the window entries outside the grid
-    assert max_relative(local, reference) < 1e-4  # measured: 6e-9
+    assert max_relative(local, reference) < 1e-4  # measured: 4.8e-9
 
 
 def test_responses_are_reciprocal(double):
@@ -121,21 +121,22 @@ def test_objective_and_gradient_agree_with_the_reference(double):
     total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision=double)
     reference_total, reference_kappa, reference_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
     assert total == pytest.approx(reference_total, rel=1e-4)
-    np.testing.assert_allclose(d_kappa, reference_kappa, rtol=1e-4)  # measured: 1.5e-7 per entry
-    np.testing.assert_allclose(d_sigma, reference_sigma, rtol=1e-4)
+    np.testing.assert_allclose(d_kappa, reference_kappa, rtol=1e-4)  # measured: 4.8e-9 per entry
+    np.testing.assert_allclose(d_sigma, reference_sigma, rtol=1e-4)  # measured: 2.4e-8 per entry
 
 
-def test_lights_split_over_many_batches_give_the_same_results(double, monkeypatch):
+@pytest.mark.parametrize("spacing", [None, 2])
+def test_patterns_split_over_many_batches_give_the_same_results(double, monkeypatch, spacing):
     rng, grid, kappa, sigma_a = heterogeneous(5, shape=(4, 5, 6))
     target = noisy_target(rng, kappa, sigma_a, grid, 1)
     whole = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
-    assert whole._lights_per_batch(5, 30) == 30
-    one_batch = whole.responses(1), whole.objective_and_gradient(target)
-    monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one light (of each channel) per batch
+    assert whole._patterns_per_batch(5, 30) == 30
+    one_batch = whole.responses(1, spacing), whole.objective_and_gradient(target, spacing)
+    monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one pattern (of each channel) per batch
     split = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
-    assert split._lights_per_batch(5, 30) == 1
-    np.testing.assert_allclose(split.responses(1), one_batch[0], rtol=1e-12)
-    total, d_kappa, d_sigma = split.objective_and_gradient(target)
+    assert split._patterns_per_batch(5, 30) == 1
+    np.testing.assert_allclose(split.responses(1, spacing), one_batch[0], rtol=1e-12)
+    total, d_kappa, d_sigma = split.objective_and_gradient(target, spacing)
     assert total == pytest.approx(one_batch[1][0], rel=1e-12)
     np.testing.assert_allclose(d_kappa, one_batch[1][1], rtol=1e-9)
     np.testing.assert_allclose(d_sigma, one_batch[1][2], rtol=1e-9)
@@ -146,12 +147,79 @@ def test_single_precision_agrees_to_about_1e_3():
     target = noisy_target(rng, kappa, sigma_a, grid, 2)
     reference = diffusion.responses(kappa, sigma_a, grid, 2)
     local = diffusion_cl.responses(kappa, sigma_a, grid, 2, precision="single")
-    assert max_relative(local, reference) < 2e-3  # measured: 9e-4
+    assert max_relative(local, reference) < 2e-3  # measured: 5.5e-5
     total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision="single")
     reference_total, reference_kappa, reference_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
-    assert total == pytest.approx(reference_total, rel=1e-4)  # measured: 1.5e-6
+    assert total == pytest.approx(reference_total, rel=1e-4)  # measured: 7e-8
     for value, exact in ((d_kappa, reference_kappa), (d_sigma, reference_sigma)):
-        assert np.max(np.abs(value - exact)) < 1e-3 * np.max(np.abs(exact))  # measured: 1.1e-5
+        assert np.max(np.abs(value - exact)) < 1e-3 * np.max(np.abs(exact))  # measured: at most 3.1e-6
+
+
+def max_gradient_error(value, exact):
+    """Largest |value - exact| as a fraction of the largest |exact|."""
+    return float(np.max(np.abs(value - exact)) / np.max(np.abs(exact)))
+
+
+# Window 2: windows of a pattern's lights are disjoint at spacing 5 and overlap at spacing 3.
+@pytest.mark.parametrize("spacing", [3, 5])
+@pytest.mark.parametrize("boundaries", BOUNDARIES)
+def test_probed_responses_agree_with_the_probing_reference(double, boundaries, spacing):
+    _, grid, kappa, sigma_a = heterogeneous(8)
+    reference = probing.responses(kappa, sigma_a, grid, 2, boundaries, spacing=spacing)
+    local = diffusion_cl.responses(kappa, sigma_a, grid, 2, boundaries, spacing=spacing, precision=double)
+    assert np.all(local[reference == 0] == 0)
+    assert max_relative(local, reference) < 1e-6  # measured: at most 4.9e-9
+    # The probed responses hold the pattern's other lights: far from those of one light per solve.
+    assert max_relative(diffusion.responses(kappa, sigma_a, grid, 2, boundaries), reference) > 0.1
+
+
+@pytest.mark.parametrize("spacing", [3, 5])
+def test_probed_objective_and_gradient_agree_with_the_probing_reference(double, spacing):
+    rng, grid, kappa, sigma_a = heterogeneous(9)
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, spacing=spacing,
+                                                                  precision=double)
+    reference = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=spacing)
+    assert total == pytest.approx(reference[0], rel=1e-6)  # measured: at most 2.6e-11
+    assert max_gradient_error(d_kappa, reference[1]) < 1e-5  # measured: 1.8e-10
+    assert max_gradient_error(d_sigma, reference[2]) < 1e-5  # measured: 1.6e-10
+
+
+def test_equal_channels_share_forward_solves_and_keep_the_probed_gradient(double):
+    rng, grid, kappa, sigma_a = heterogeneous(10)
+    kappa[..., 1], sigma_a[..., 1] = kappa[..., 0], sigma_a[..., 0]
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    assert solver.channel_groups == [[0, 1], [2]]  # channel 1's fields are copied from channel 0's
+    reference = probing.responses(kappa, sigma_a, grid, 2, spacing=3)
+    assert max_relative(solver.responses(2, spacing=3), reference) < 1e-6
+    total, d_kappa, d_sigma = solver.objective_and_gradient(target, spacing=3)
+    expected = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=3)
+    assert total == pytest.approx(expected[0], rel=1e-6)  # measured: 2e-12
+    assert max_gradient_error(d_kappa, expected[1]) < 1e-5  # measured: 2.3e-10
+    assert max_gradient_error(d_sigma, expected[2]) < 1e-5
+
+
+@pytest.mark.parametrize("spacing", [3, 5])
+def test_probed_single_precision_agrees_to_about_1e_3(spacing):
+    rng, grid, kappa, sigma_a = heterogeneous(9)
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    reference = probing.responses(kappa, sigma_a, grid, 2, spacing=spacing)
+    local = diffusion_cl.responses(kappa, sigma_a, grid, 2, spacing=spacing, precision="single")
+    assert max_relative(local, reference) < 1e-3  # measured: at most 6.8e-5
+    total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, spacing=spacing,
+                                                                  precision="single")
+    expected = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=spacing)
+    assert total == pytest.approx(expected[0], rel=1e-3)  # measured: at most 8.6e-7
+    assert max_gradient_error(d_kappa, expected[1]) < 1e-3  # measured: 6.5e-6
+    assert max_gradient_error(d_sigma, expected[2]) < 1e-3  # measured: 4.7e-6
+
+
+@pytest.mark.parametrize("spacing", [0, 2.5, True])
+def test_a_bad_spacing_is_named_in_the_error(spacing):
+    _, grid, kappa, sigma_a = heterogeneous(7, shape=(2, 2, 2))
+    with pytest.raises(ValueError, match="spacing"):
+        diffusion_cl.responses(kappa, sigma_a, grid, 1, spacing=spacing)
 
 
 def test_precision_must_be_double_or_single():

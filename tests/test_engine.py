@@ -80,11 +80,13 @@ def test_the_opencl_engine_agrees_with_the_reference():
     if not diffusion_cl.supports_double(device):
         pytest.skip(f"{device.name} lacks cl_khr_fp64")
     kappa, sigma_a, grid = Engine().voxelise(two_layers(0.25), MATERIALS)
-    target = diffusion.responses(kappa, sigma_a, grid, 2) * 1.05
-    reference = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
-    opencl = Engine(implementation="opencl", precision="double")
-    np.testing.assert_allclose(opencl.responses(kappa, sigma_a, grid, 2), target / 1.05, rtol=1e-4)
+    reference, opencl = Engine(), Engine(implementation="opencl", precision="double")
+    window = reference.window(kappa, sigma_a, grid)
+    expected = reference.responses(kappa, sigma_a, grid, window)
+    np.testing.assert_allclose(opencl.responses(kappa, sigma_a, grid, window), expected, rtol=1e-4)
+    target = expected * 1.05
     value, d_kappa, d_sigma = opencl.objective_and_gradient(kappa, sigma_a, grid, target)
-    assert value == pytest.approx(reference[0], rel=1e-4)
-    np.testing.assert_allclose(d_kappa, reference[1], rtol=1e-4, atol=1e-4 * np.abs(reference[1]).max())
-    np.testing.assert_allclose(d_sigma, reference[2], rtol=1e-4, atol=1e-4 * np.abs(reference[2]).max())
+    exact = reference.objective_and_gradient(kappa, sigma_a, grid, target)
+    assert value == pytest.approx(exact[0], rel=1e-4)
+    np.testing.assert_allclose(d_kappa, exact[1], rtol=1e-4, atol=1e-4 * np.abs(exact[1]).max())
+    np.testing.assert_allclose(d_sigma, exact[2], rtol=1e-4, atol=1e-4 * np.abs(exact[2]).max())

@@ -8,8 +8,8 @@ with the same public functions :func:`responses` and
 
 * the operator M is applied matrix-free (7-point stencil with per-face
   conductances, boundary conductances and sigma_a V on the diagonal) to a batch
-  of vectors [n_batch, nz, ny, nx]; a batch holds lights of all 3 channels, each
-  right-hand side tagged with its channel;
+  of vectors [n_batch, nz, ny, nx]; a batch holds right-hand sides of all 3
+  channels, each tagged with its channel;
 * every solve is preconditioned conjugate gradients batched over the right-hand
   sides, with the reference's preconditioner (each z column's tridiagonal block
   solved exactly, one work item per right-hand side and column) and its
@@ -21,7 +21,20 @@ with the same public functions :func:`responses` and
   derivatives come from :func:`sssfab.diffusion.column_sources` (on the host,
   once per solver), and the host only sums the squared residuals (in float64).
 
-Lights are processed in batches sized to a quarter of the device's memory.
+Probing (:mod:`sssfab.probing`). A right-hand side is a pattern of lights of one
+channel: with ``spacing`` an int, the lattices of :func:`sssfab.probing.patterns`
+(spacing^2 x 3 right-hand sides instead of ny nx x 3); with ``spacing=None`` one light
+each (the one-pixel patterns of a spacing of max(ny, nx), the reference
+:mod:`sssfab.diffusion`). A per right-hand side map of its lit pixels drives the
+kernels: each (right-hand side, top pixel) work item detects the pattern's field
+at its pixel once and serves every light whose window holds it, so the probed
+objective E_p and its adjoint source (the sum over the lights' windows, which may
+overlap when spacing < 2W + 1) are formed without write races; the gradient is
+then that of :func:`sssfab.probing.objective_and_gradient`, exactly. Channels of
+equal kappa and sigma_a (:func:`sssfab.probing.channel_groups`) share the forward
+solves; the adjoint ones are per channel.
+
+Patterns are processed in batches sized to a quarter of the device's memory.
 
 Precision. ``precision="double"`` (float64, needs ``cl_khr_fp64``: PoCL's CPU
 device and NVIDIA GPUs have it) or ``"single"`` (float32, stopping at
@@ -43,6 +56,7 @@ import functools
 import logging
 import os
 import time
+from dataclasses import dataclass
 from importlib import resources
 
 import numpy as np
@@ -51,6 +65,7 @@ import pyopencl.array as cla
 
 from .diffusion import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
 from .optics import boundary_coefficient
+from .probing import channel_groups, patterns
 
 LOG = logging.getLogger(__name__)
 
@@ -206,6 +221,14 @@ class DiffusionSolver:
             self.compute.to_device(np.stack([getattr(channel, field) for channel in sources]))
             for field in ("weights", "d_kappa", "d_sigma_a", "d_depth"))
         self.positive_absorption = bool(np.all(sigma_a > 0))
+        # Channels of equal kappa and sigma_a share forward solves: a batch's right-hand sides are blocks of
+        # one channel each, the first channel of every group first (those are solved), then the others
+        # (copied from their group's first block).
+        self.channel_groups = channel_groups(kappa, sigma_a)
+        self._channel_order = [group[0] for group in self.channel_groups] + [
+            c for group in self.channel_groups for c in group[1:]]
+        self._channel_copies = [(self._channel_order.index(c), self._channel_order.index(group[0]))
+                                for group in self.channel_groups for c in group[1:]]
         self.compute.run("column_factors", (CHANNELS * ny * nx,), self.diagonal.data, self.cz.data,
                          self.factor.data, self.pivot.data, *self._shape_args)
 
@@ -285,29 +308,43 @@ class DiffusionSolver:
                                    f"{running} of {n_batch} right-hand sides")
         return iterations.get()
 
-    def _lights_per_batch(self, vectors: int, n_lights: int) -> int:
-        """Lights per channel in one batch when each right-hand side needs ``vectors`` device vectors."""
+    def _patterns_per_batch(self, vectors: int, n_patterns: int) -> int:
+        """Patterns in one batch (each with a right-hand side per channel) when each right-hand side needs
+        ``vectors`` device vectors."""
         device = self.compute.device
         per_rhs = self.n_cells * self.compute.dtype.itemsize
         by_memory = int(MEMORY_FRACTION * device.global_mem_size) // (CHANNELS * vectors * per_rhs)
         by_allocation = device.max_mem_alloc_size // (CHANNELS * per_rhs)
-        return max(1, min(n_lights, by_memory, by_allocation))
+        return max(1, min(n_patterns, by_memory, by_allocation))
 
-    def _light_batches(self, vectors: int):
-        """Per batch: (lights, channel tags, light tags) with the batch's lights of every channel."""
-        n_lights = self.grid.shape[1] * self.grid.shape[2]
-        size = self._lights_per_batch(vectors, n_lights)
-        for start in range(0, n_lights, size):
-            lights = np.arange(start, min(start + size, n_lights))
-            channel = np.repeat(np.arange(CHANNELS), len(lights))
-            yield lights, self.compute.integers(channel), self.compute.integers(np.tile(lights, CHANNELS))
+    def _batches(self, spacing: int | None, vectors: int):
+        """The patterns of lights of ``spacing`` (None: one light each) in batches (:class:`_Batch`)."""
+        _, ny, nx = self.grid.shape
+        every = patterns((ny, nx), max(ny, nx) if spacing is None else spacing)
+        size = self._patterns_per_batch(vectors, len(every))
+        forward = len(self.channel_groups)
+        for start in range(0, len(every), size):
+            group = every[start : start + size]
+            lit = np.zeros((len(group), ny * nx), np.int32)
+            for row, lights in enumerate(group):
+                lit[row, lights] = 1
+            channels = np.repeat(self._channel_order, len(group))
+            yield _Batch(len(group), sum(map(len, group)), self.compute.integers(channels),
+                         self.compute.integers(channels[: forward * len(group)]),
+                         self.compute.integers(np.tile(lit, (CHANNELS, 1))))
 
-    def _solve_lights(self, channel: cla.Array, light: cla.Array, phi, r, p, w):
-        r.fill(0)
-        self.compute.run("light_sources", (channel.size,), r.data, channel.data, light.data, self.source.data,
-                         np.int64(self.n_cells), np.int32(self.grid.shape[1] * self.grid.shape[2]),
-                         np.int32(channel.size))
-        return self._pcg(phi, r, p, w, channel)
+    def _solve_patterns(self, batch: _Batch, phi, r, p, w):
+        """phi = the fields of the batch's pattern sources: solved for the first channel of each group of
+        equal channels, copied to the others."""
+        c = self.compute
+        pixels = self.grid.shape[1] * self.grid.shape[2]
+        c.run("light_sources", (pixels, batch.forward_channel.size), r.data, batch.channel.data, batch.lit.data,
+              self.source.data, np.int64(self.n_cells), np.int32(pixels))
+        self._pcg(phi, r, p, w, batch.forward_channel)
+        block = batch.patterns * self.n_cells * c.dtype.itemsize
+        for copy, origin in self._channel_copies:
+            cl.enqueue_copy(c.queue, phi.data, phi.data, byte_count=block, src_offset=origin * block,
+                            dst_offset=copy * block)
 
     def _vectors(self, n_batch: int, count: int):
         return [self.compute.zeros(n_batch * self.n_cells) for _ in range(count)]
@@ -330,63 +367,87 @@ class DiffusionSolver:
         iterations = self._pcg(x, r, p, w, self.compute.integers(channels))
         return x.get().astype(np.float64), iterations
 
-    def responses(self, window: int) -> np.ndarray:
-        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses`."""
+    def responses(self, window: int, spacing: int | None = None) -> np.ndarray:
+        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses` for
+        ``spacing`` None (one light per solve), as :func:`sssfab.probing.responses` for an int spacing
+        (the lights of each pattern :func:`sssfab.probing.patterns` share a solve)."""
         if window < 0:
             raise ValueError(f"window must be >= 0, got {window}")
+        _check_spacing(spacing)
         _, ny, nx = self.grid.shape
         side = 2 * window + 1
         out = self.compute.zeros(ny * nx * side * side * CHANNELS)
         progress = _Progress("responses", ny * nx)
-        for lights, channel, light in self._light_batches(vectors=4):
-            phi, r, p, w = self._vectors(channel.size, 4)
-            self._solve_lights(channel, light, phi, r, p, w)
-            self.compute.run("gather_responses", (side * side, channel.size), phi.data, out.data, channel.data,
-                             light.data, self.source.data, np.int64(self.n_cells), np.int32(ny), np.int32(nx),
-                             np.int32(window))
-            progress.advance(len(lights))
+        for batch in self._batches(spacing, vectors=4):
+            phi, r, p, w = self._vectors(batch.channel.size, 4)
+            self._solve_patterns(batch, phi, r, p, w)
+            self.compute.run("gather_responses", (ny * nx, batch.channel.size), phi.data, out.data,
+                             batch.channel.data, batch.lit.data, self.source.data, np.int64(self.n_cells),
+                             np.int32(ny), np.int32(nx), np.int32(window))
+            progress.advance(batch.lights)
         return out.get().astype(np.float64).reshape(ny, nx, side, side, CHANNELS)
 
-    def objective_and_gradient(self, target: np.ndarray):
-        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`."""
+    def objective_and_gradient(self, target: np.ndarray, spacing: int | None = None):
+        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`
+        for ``spacing`` None, and the probed E_p and its exact gradient, as
+        :func:`sssfab.probing.objective_and_gradient`, for an int spacing (windows may overlap)."""
         nz, ny, nx = self.grid.shape
         side = target.shape[2] if target.ndim == 5 else 0
         if target.shape != (ny, nx, side, side, CHANNELS) or side % 2 == 0:
             raise ValueError(f"target {target.shape} must be [ny, nx, 2W+1, 2W+1, 3] with ny, nx = {ny}, {nx}")
         if not self.positive_absorption:
             raise ValueError(POSITIVE_ABSORPTION)
+        _check_spacing(spacing)
         c = self.compute
         window = (side - 1) // 2
+        pixels = ny * nx
         area = self.grid.pixel_area
         target_device = c.to_device(target)
         grad_kappa, grad_sigma = c.zeros(CHANNELS * self.n_cells), c.zeros(CHANNELS * self.n_cells)
         total = 0.0
-        progress = _Progress("objective and gradient", ny * nx)
-        for lights, channel, light in self._light_batches(vectors=5):
-            n_batch = channel.size
+        progress = _Progress("objective and gradient", pixels)
+        for batch in self._batches(spacing, vectors=5):
+            n_batch = batch.channel.size
             phi, psi, r, p, w = self._vectors(n_batch, 5)
-            self._solve_lights(channel, light, phi, r, p, w)
-            squares = c.zeros(n_batch * side * side)
-            d_response = c.zeros(n_batch * ny * nx)
-            r.fill(0)
-            c.run("window_residuals", (side * side, n_batch), phi.data, target_device.data, channel.data, light.data,
-                  self.source.data, squares.data, d_response.data, r.data, np.int64(self.n_cells), np.int32(ny),
-                  np.int32(nx), np.int32(window), c.real(area))
+            self._solve_patterns(batch, phi, r, p, w)
+            squares, d_response = c.zeros(n_batch * pixels), c.zeros(n_batch * pixels)
+            c.run("window_residuals", (pixels, n_batch), phi.data, target_device.data, batch.channel.data,
+                  batch.lit.data, self.source.data, squares.data, d_response.data, r.data, np.int64(self.n_cells),
+                  np.int32(ny), np.int32(nx), np.int32(window), c.real(area))
             total += area**2 * float(np.sum(squares.get().astype(np.float64)))
-            self._pcg(psi, r, p, w, channel)
-            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, channel.data,
+            self._pcg(psi, r, p, w, batch.channel)
+            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, batch.channel.data,
                   self.kappa.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch),
                   *self._shape_args, *self._spacing_args, *self._boundary_args)
-            c.run("source_gradient", (CHANNELS * ny * nx,), phi.data, psi.data, channel.data, light.data,
+            c.run("source_gradient", (CHANNELS * pixels,), phi.data, psi.data, batch.channel.data, batch.lit.data,
                   d_response.data, self.source.data, self.source_d_kappa.data, self.source_d_sigma.data,
                   self.source_d_depth.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch), *self._shape_args)
-            progress.advance(len(lights))
+            progress.advance(batch.lights)
         shape = (CHANNELS,) + tuple(self.grid.shape)
 
         def to_host(gradient):
             return np.moveaxis(gradient.get().astype(np.float64).reshape(shape), 0, -1)
 
         return total, to_host(grad_kappa), to_host(grad_sigma)
+
+
+def _check_spacing(spacing):
+    if spacing is not None and (isinstance(spacing, bool) or not isinstance(spacing, (int, np.integer))
+                                or spacing < 1):
+        raise ValueError(f"spacing must be None (one light per solve) or an int >= 1, got {spacing!r}")
+
+
+@dataclass(frozen=True)
+class _Batch:
+    """Right-hand sides of ``patterns`` patterns holding ``lights`` lights, a block of them per channel:
+    ``channel`` [n_rhs] (device int), ``forward_channel`` its prefix of the blocks that are solved (the first
+    channel of each group of equal channels) and ``lit`` [n_rhs, ny nx] (device int, 1 on the pattern's lights)."""
+
+    patterns: int
+    lights: int
+    channel: cla.Array
+    forward_channel: cla.Array
+    lit: cla.Array
 
 
 class _Progress:
@@ -408,18 +469,22 @@ class _Progress:
 
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
-              boundaries: Boundaries = Boundaries(), *, device: cl.Device | cl.Context | str | None = None,
-              precision: str | None = None) -> np.ndarray:
-    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses`, on a device."""
-    return DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision).responses(window)
+              boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
+              device: cl.Device | cl.Context | str | None = None, precision: str | None = None) -> np.ndarray:
+    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) on a device: as :func:`sssfab.diffusion.responses`
+    (``spacing`` None) or probed as :func:`sssfab.probing.responses` (:meth:`DiffusionSolver.responses`)."""
+    solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision)
+    return solver.responses(window, spacing)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                           boundaries: Boundaries = Boundaries(), *,
+                           boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
                            device: cl.Device | cl.Context | str | None = None, precision: str | None = None):
-    """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`."""
+    """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3] on a device: as
+    :func:`sssfab.diffusion.objective_and_gradient` (``spacing`` None) or the probed E_p of
+    :func:`sssfab.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`)."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision)
-    return solver.objective_and_gradient(target)
+    return solver.objective_and_gradient(target, spacing)
 
 
 def stencil_throughput(shape: tuple[int, int, int], n_batch: int, repeats: int, *,

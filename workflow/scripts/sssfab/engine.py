@@ -8,8 +8,8 @@ becomes an :class:`Engine`. Its methods have the interface of
   :mod:`sssfab.diffusion`, lights probed in patterns (:mod:`sssfab.probing`) at
   ``tolerance``, ``workers`` threads;
 * ``implementation: opencl``: :mod:`sssfab.diffusion_cl` on ``device`` (or the
-  device its selection rule finds) in ``precision``; every light is its own
-  right-hand side, solved to the implementation's fixed tolerance.
+  device its selection rule finds) in ``precision``, with the same probing
+  patterns, solved to the implementation's fixed tolerance.
 
 ``simulation_z_mm`` sets the depth of the simulation's cells (:meth:`Engine.voxelise`);
 the accuracy it costs is stated in the schema.
@@ -76,8 +76,10 @@ class Engine:
         """The window radius W (pixels) that holds all but ``tolerance`` of every light's energy."""
         return probing.volume_window(kappa, sigma_a, grid, boundaries, self.tolerance)
 
-    def _opencl_options(self) -> dict:
-        return {"device": self.device, "precision": None if self.precision == "auto" else self.precision}
+    def _opencl_options(self, kappa, sigma_a, grid, window, boundaries) -> dict:
+        spacing = probing.probing_spacing(kappa, sigma_a, grid, window, boundaries, self.tolerance)
+        return {"device": self.device, "precision": None if self.precision == "auto" else self.precision,
+                "spacing": spacing}
 
     def responses(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
                   boundaries: Boundaries = Boundaries()) -> np.ndarray:
@@ -85,7 +87,8 @@ class Engine:
         if self.implementation == "opencl":
             from . import diffusion_cl
 
-            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, **self._opencl_options())
+            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries,
+                                          **self._opencl_options(kappa, sigma_a, grid, window, boundaries))
         return probing.responses(kappa, sigma_a, grid, window, boundaries, tolerance=self.tolerance,
                                  workers=self.workers)
 
@@ -95,7 +98,8 @@ class Engine:
         if self.implementation == "opencl":
             from . import diffusion_cl
 
-            return diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, boundaries,
-                                                       **self._opencl_options())
+            window = (target.shape[2] - 1) // 2
+            return diffusion_cl.objective_and_gradient(
+                kappa, sigma_a, grid, target, boundaries, **self._opencl_options(kappa, sigma_a, grid, window, boundaries))
         return probing.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, tolerance=self.tolerance,
                                               workers=self.workers)

@@ -8,7 +8,9 @@
  * Layouts (all contiguous, x fastest): a batch of vectors is [n_batch][nz][ny][nx];
  * per-channel coefficients and column source weights are [3][nz][ny][nx]; top-face
  * fields [n_batch][ny][nx] (per right-hand side). Right-hand side b
- * belongs to channel[b]; only those with active[b] != 0 are updated.
+ * belongs to channel[b]; only those with active[b] != 0 are updated. A right-hand side is a pattern
+ * of lights of one channel (sssfab.probing), in distinct columns: lit[b][ny][nx] is 1 on the top
+ * pixels of its lights, 0 elsewhere.
  * Lengths in mm, kappa in mm, sigma_a in mm^-1. Built with DOUBLE_PRECISION 0 or 1.
  */
 #if DOUBLE_PRECISION
@@ -290,18 +292,18 @@ __kernel void cg_direction(__global real *p, __global const real *z_vec, __globa
     p[i] = beta[b] * p[i] + z_vec[i];
 }
 
-/* Right-hand side of a unit-power light on top pixel light[b]: its column's source weights
- * (the buffer is zero elsewhere). One work item per right-hand side. */
-__kernel void light_sources(__global real *rhs, __global const int *channel, __global const int *light,
-                            __global const real *source, long n, int pixels, int n_batch)
+/* Right-hand sides of patterns of lights: column p of right-hand side b holds its channel's source weights
+ * where lit[b][p] (a light of b's pattern), else 0. Global size (ny nx, n_batch). */
+__kernel void light_sources(__global real *rhs, __global const int *channel, __global const int *lit,
+                            __global const real *source, long n, int pixels)
 {
-    const int b = get_global_id(0);
-    if (b >= n_batch) return;
-    const long column = (long)channel[b] * n + light[b];
-    for (long at = 0; at < n; at += pixels) rhs[b * n + light[b] + at] = source[column + at];
+    const int p = get_global_id(0), b = get_global_id(1);
+    const bool on = lit[(long)b * pixels + p] != 0;
+    const long column = channel[b] * n + p;
+    for (long at = 0; at < n; at += pixels) rhs[b * n + p + at] = on ? source[column + at] : 0;
 }
 
-/* R'_d (mm^-2) at top pixel o of the light of right-hand side b: the detector of o (the source
+/* R'_d (mm^-2) at top pixel o of the lights of right-hand side b: the detector of o (the source
  * weights of its column) applied to phi (sssfab.diffusion, "Sources and responses"). */
 static real emergent(__global const real *phi, __global const real *source, int b, int c, int o, long n,
                      int pixels)
@@ -311,54 +313,62 @@ static real emergent(__global const real *phi, __global const real *source, int 
     return value;
 }
 
-/* The top pixel of window entry k = (dy + W) (2W + 1) + (dx + W) around pixel lit, or -1 outside. */
-static int window_pixel(int lit, int k, int window, int ny, int nx)
+/* The light pixel whose window entry k = (dy + W) (2W + 1) + (dx + W) is top pixel o (o minus the
+ * entry's offset), or -1 outside the grid. */
+static int window_light(int o, int k, int window, int ny, int nx)
 {
     const int side = 2 * window + 1;
-    const int y = lit / nx + k / side - window;
-    const int x = lit % nx + k % side - window;
+    const int y = o / nx - (k / side - window);
+    const int x = o % nx - (k % side - window);
     return (y >= 0 && y < ny && x >= 0 && x < nx) ? y * nx + x : -1;
 }
 
-/* out[light][k][channel] = R'_d over the window (0 outside the grid). Global size ((2W+1)^2, n_batch). */
+/* out[light][k][channel] = R'_d over the windows of the lights of every right-hand side. Work item
+ * (o, b) detects b's field at o once and writes it to each window entry of a light of b that is o
+ * (a light and channel belong to one right-hand side, so no entry is written twice; entries outside
+ * the grid keep the buffer's 0). Global size (ny nx, n_batch). */
 __kernel void gather_responses(__global const real *phi, __global real *out,
-                               __global const int *channel, __global const int *light, __global const real *source,
+                               __global const int *channel, __global const int *lit, __global const real *source,
                                long n, int ny, int nx, int window)
 {
-    const int k = get_global_id(0), b = get_global_id(1);
-    const int entries = (2 * window + 1) * (2 * window + 1);
-    if (k >= entries) return;
-    const int c = channel[b], lit = light[b];
-    const int o = window_pixel(lit, k, window, ny, nx);
-    out[((long)lit * entries + k) * 3 + c] = o < 0 ? 0 : emergent(phi, source, b, c, o, n, ny * nx);
+    const int o = get_global_id(0), b = get_global_id(1);
+    const int entries = (2 * window + 1) * (2 * window + 1), pixels = ny * nx, c = channel[b];
+    const real value = emergent(phi, source, b, c, o, n, pixels);
+    for (int k = 0; k < entries; ++k) {
+        const int q = window_light(o, k, window, ny, nx);
+        if (q >= 0 && lit[(long)b * pixels + q]) out[((long)q * entries + k) * 3 + c] = value;
+    }
 }
 
-/* Over each light's window: squares[b][k] = (R' - R)^2, d_response[b][o] = D(o, b) = 2 A^2 (R' - R),
- * and the adjoint right-hand side D(o, b) times the detector of o, down the column of o (both
- * buffers zero elsewhere). */
+/* The residuals R' - R of the windows of the lights of right-hand side b that hold top pixel o, R'
+ * read from b's field (the probed objective; sssfab.probing): squares[b][o] = sum of (R' - R)^2,
+ * d_response[b][o] = D(o, b) = sum of 2 A^2 (R' - R) (the sum over the lights' windows, which may
+ * overlap), and the adjoint right-hand side D(o, b) times the detector of o, down the column of o.
+ * Work item (o, b) writes only its own pixel: every buffer is written whole. Global size (ny nx, n_batch). */
 __kernel void window_residuals(__global const real *phi, __global const real *target,
-                               __global const int *channel, __global const int *light, __global const real *source,
+                               __global const int *channel, __global const int *lit, __global const real *source,
                                __global real *squares, __global real *d_response, __global real *adjoint_rhs,
                                long n, int ny, int nx, int window, real area)
 {
-    const int k = get_global_id(0), b = get_global_id(1);
-    const int entries = (2 * window + 1) * (2 * window + 1);
-    if (k >= entries) return;
-    const int c = channel[b], lit = light[b], pixels = ny * nx;
-    const int o = window_pixel(lit, k, window, ny, nx);
-    if (o < 0) {
-        squares[b * entries + k] = 0;
-        return;
+    const int o = get_global_id(0), b = get_global_id(1);
+    const int entries = (2 * window + 1) * (2 * window + 1), pixels = ny * nx, c = channel[b];
+    const real value = emergent(phi, source, b, c, o, n, pixels);
+    real square = 0, d = 0;
+    for (int k = 0; k < entries; ++k) {
+        const int q = window_light(o, k, window, ny, nx);
+        if (q < 0 || !lit[(long)b * pixels + q]) continue;
+        const real residual = value - target[((long)q * entries + k) * 3 + c];
+        square += residual * residual;
+        d += 2 * (area * area) * residual;
     }
-    const real residual = emergent(phi, source, b, c, o, n, pixels) - target[((long)lit * entries + k) * 3 + c];
-    squares[b * entries + k] = residual * residual;
-    const real d = 2 * (area * area) * residual;
-    d_response[(long)b * pixels + o] = d;
+    const long at_pixel = (long)b * pixels + o;
+    squares[at_pixel] = square;
+    d_response[at_pixel] = d;
     for (long at = o; at < n; at += pixels) adjoint_rhs[b * n + at] = source[c * n + at] * d;
 }
 
 /* grad_kappa, grad_sigma [3][nz][ny][nx] += the operator's part of the contributions of the batch's
- * lights, with phi and psi the forward and adjoint fields (sssfab.diffusion, "Objective and
+ * right-hand sides, with phi and psi the forward and adjoint fields (sssfab.diffusion, "Objective and
  * gradient"): dE/dsigma_a = -V sum psi phi; dE/dkappa = -sum over faces dC/dkappa (psi - psi')(phi - phi')
  * - sum over boundary faces dG/dkappa psi phi. One work item per (channel, cell). */
 __kernel void accumulate_gradient(__global const real *phi, __global const real *psi,
@@ -406,12 +416,12 @@ __kernel void accumulate_gradient(__global const real *phi, __global const real 
     grad_sigma[i] -= (hz * hy * hx) * psi_phi;
 }
 
-/* grad_kappa, grad_sigma += the source and detector terms of the batch's lights: for column p, with
- * U[z] = psi_b[z] (where light[b] is p) + d_response[b][p] phi_b[z], sum_z U[z] db[z]/dp of the column's
+/* grad_kappa, grad_sigma += the source and detector terms of the batch's right-hand sides: for column p, with
+ * U[z] = psi_b[z] (where lit[b][p]) + d_response[b][p] phi_b[z], sum_z U[z] db[z]/dp of the column's
  * cells (sssfab.diffusion, "Objective and gradient"; d_depth carries the attenuation of every weight
  * below a cell). One work item per (channel, column), walking the column upwards. */
 __kernel void source_gradient(__global const real *phi, __global const real *psi,
-                              __global const int *channel, __global const int *light,
+                              __global const int *channel, __global const int *lit,
                               __global const real *d_response, __global const real *source,
                               __global const real *d_kappa, __global const real *d_sigma, __global const real *d_depth,
                               __global real *grad_kappa, __global real *grad_sigma, int n_batch, int nz, int ny, int nx)
@@ -425,13 +435,13 @@ __kernel void source_gradient(__global const real *phi, __global const real *psi
     for (int b = 0; b < n_batch; ++b) {
         if (channel[b] != c) continue;
         const real detected = d_response[(long)b * plane + column];
-        const bool lit = light[b] == column;
-        if (detected == 0 && !lit) continue;
+        const bool lit_here = lit[(long)b * plane + column] != 0;
+        if (detected == 0 && !lit_here) continue;
         real below = 0;
         for (int z = nz - 1; z >= 0; --z) {
             const long cell = (long)c * n + z * plane + column;
             const long at = b * n + z * plane + column;
-            const real u = (lit ? psi[at] : 0) + detected * phi[at];
+            const real u = (lit_here ? psi[at] : 0) + detected * phi[at];
             grad_kappa[cell] += u * d_kappa[cell] + d_depth[cell] * below;
             grad_sigma[cell] += u * d_sigma[cell];
             below += u * source[cell];
