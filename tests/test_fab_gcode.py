@@ -315,6 +315,27 @@ def test_flat_top_piece_verifies(tmp_path):
     assert report["ok"], report["problems"]
 
 
+def test_a_slab_is_faced_with_the_flat_end_mill_instead_of_finished(tmp_path):
+    """A flat shaped side: roughing, then one facing zig-zag of the flat roughing tool at the surface, no ball
+    finishing; the simulated part has neither overcut nor undercut beyond the verification's tolerances."""
+    piece = Piece("slab", 2, "marble", "bottom", 5.0, Heightfield(np.full((13, 17), 1.5), (1.0, 1.0)))
+    stock = Stock.for_piece(piece, 0.5)
+    operations = toolpath.plan(piece, stock, TOOLS, PARAMS)
+    assert [op.name for op in operations] == ["roughing", "facing"]
+    facing = operations[-1]
+    assert facing.tool.number == PARAMS["roughing_tool"] and facing.tool.kind == "flat"
+    points = facing.cuts[0].points
+    assert np.all(points[:, 2] == 3.5)  # the surface's height above the flat side
+    rows = np.unique(points[:, 1])
+    assert rows[0] == 0.0 and rows[-1] == 12.0
+    assert np.max(np.diff(rows)) <= PARAMS["roughing_stepover"] * facing.tool.diameter_mm + 1e-12
+    path = tmp_path / "slab.ngc"
+    gcode.write_program(path, piece, stock, TOOLS, PARAMS)
+    report = machining.verify(piece, gcode.parse_program(path.read_text()), TOOLS, stock, PARAMS, 0.05)
+    assert report["ok"], report["problems"]
+    assert report["undercut_mm"]["max"] < 1e-6
+
+
 # --- Broken programs -------------------------------------------------------------------------------
 
 def _first_line(lines, start, pattern):

@@ -33,7 +33,10 @@ stock top down, rest machining with smaller tools where the earlier ones left
 material, both leaving the finish allowance above their drop-cutter surface;
 then finishing rasters along x and along y on the finishing tool's
 drop-cutter surface, sampled at a spacing proven to keep every straight move
-within the chord tolerance of it (:func:`_finishing_spacing`). Cuts are
+within the chord tolerance of it (:func:`_finishing_spacing`). A flat shaped
+side (a slab) is instead faced: one zig-zag of the flat roughing tool at the
+surface's height, rows at most the roughing stepover apart from edge to edge,
+which cuts the plane exactly (a flat end mill leaves no scallop). Cuts are
 separated by retracts to the safe height; the lines of one raster are joined
 by feed moves along the footprint's edge that follow the same surfaces.
 """
@@ -253,7 +256,7 @@ class Cut:
 
 @dataclass(frozen=True)
 class Operation:
-    """The cuts of one tool: ``name`` is "roughing", "rest" or "finishing"."""
+    """The cuts of one tool: ``name`` is "roughing", "rest", "finishing" or "facing"."""
 
     name: str
     tool: Tool
@@ -646,6 +649,19 @@ def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation
     return Operation("finishing", tool, cuts)
 
 
+def _facing(height_mm: float, tool: Tool, size_mm, stepover: float, material_top_mm: float) -> Operation:
+    """One zig-zag of a flat end mill at ``height_mm`` over the footprint [0, X] x [0, Y] (mm): rows along
+    x from y = 0 to y = Y at most ``stepover`` tool diameters apart, so the disks cover the footprint."""
+    width, depth = (float(v) for v in size_mm)
+    n_rows = max(2, math.ceil(depth / (stepover * tool.diameter_mm)) + 1)
+    points = []
+    for row, y in enumerate(np.linspace(0.0, depth, n_rows)):
+        xs = (0.0, width) if row % 2 == 0 else (width, 0.0)
+        points += [(xs[0], y, height_mm), (xs[1], y, height_mm)]
+    log.info("facing with tool %d at %.4f mm: %d rows", tool.number, height_mm, n_rows)
+    return Operation("facing", tool, [Cut(np.array(points), material_top_mm)])
+
+
 def _drop_collinear(points: np.ndarray) -> np.ndarray:
     """The points of a cut without those inside straight runs.
 
@@ -672,7 +688,8 @@ def _drop_collinear(points: np.ndarray) -> np.ndarray:
 
 
 def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> list[Operation]:
-    """The operations that mill ``piece`` from ``stock``: roughing, rest machining with each rest tool, finishing.
+    """The operations that mill ``piece`` from ``stock``: roughing, rest machining with each rest tool, and
+    finishing, or facing where the shaped side is flat (module docstring).
 
     ``params``: see :func:`check_params` (keys in ``REQUIRED_PARAMS``).
     Roughing and rest passes run over the nodes of a planning grid at most
@@ -710,6 +727,10 @@ def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> li
         if operation is not None:
             operations.append(operation)
             _lower_remaining(remaining, grid, rows, z_rows, tools[number])
-    operations.append(_finishing(surface, tools[params["finishing_tool"]], grid, remaining,
-                                 params["finishing_stepover_mm"], params["chord_tolerance_mm"]))
+    if np.all(surface.nodes == surface.nodes[0, 0]):
+        operations.append(_facing(float(surface.nodes[0, 0]), roughing_tool, stock.size_mm,
+                                  params["roughing_stepover"], float(remaining.max())))
+    else:
+        operations.append(_finishing(surface, tools[params["finishing_tool"]], grid, remaining,
+                                     params["finishing_stepover_mm"], params["chord_tolerance_mm"]))
     return operations
