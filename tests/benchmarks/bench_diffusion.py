@@ -2,8 +2,11 @@
 evaluation and one gradient of a 130 x 130 x 60 volume (1 x 1 x 0.1 mm voxels).
 
 Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick] [--sets reference translucent]
-[--workers N] [--steps forward gradient] [--no-opencl]`` (prints figures; asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40
-columns of 0.3 mm cells in z, windows for 1e-2, the reference set unless ``--sets`` names others.
+[--workers N] [--steps forward gradient] [--no-opencl] [--z-mm HZ] [--z-accuracy HZ ...]`` (prints figures;
+asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in z, windows for
+1e-2, the reference set unless ``--sets`` names others. ``--z-mm``: a coarser simulation grid over the same
+volume. ``--z-accuracy 0.05 0.1 0.2``: what coarser cells cost, as Eq. 5 against the finest (no timings).
+Channels of equal coefficients (both sets are grey) share their forward solves.
 
 The volume has three layers whose thicknesses vary smoothly across it (1 to 2 mm, 2 to 3 mm, the rest of
 6 mm), of one of two material sets (sigma_s' / sigma_a in mm^-1, top first, the same in every channel):
@@ -163,6 +166,7 @@ def main():
     parser.add_argument("--steps", nargs="+", choices=("forward", "gradient"), default=["forward", "gradient"],
                         help="the gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")
+    parser.add_argument("--z-mm", type=float, help="cell depth of the simulation grid (default 0.1 mm, 0.3 if --quick)")
     parser.add_argument("--z-accuracy", nargs="+", type=float, metavar="HZ_MM",
                         help="instead of the timings: Eq. 5 of responses on these z spacings (mm) against the finest, "
                              "on 40 x 40 columns")
@@ -172,6 +176,7 @@ def main():
             z_accuracy(name, 40, args.z_accuracy)
         return
     columns, z_mm, tolerance = (40, 0.3, 1e-2) if args.quick else (130, VOXEL_MM[2], probing.TOLERANCE)
+    z_mm = args.z_mm or z_mm
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
     tracemalloc.start()

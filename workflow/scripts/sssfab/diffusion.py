@@ -186,10 +186,8 @@ class Operator:
         # Interior faces along z, y, x: (cell, neighbour, area / length).
         self.faces = []
         for axis, (area, length) in enumerate(((hy * hx, hz), (hz * hx, hy), (hz * hy, hx))):
-            first = [slice(None)] * 3
-            second = [slice(None)] * 3
-            first[axis], second[axis] = slice(0, -1), slice(1, None)
-            self.faces.append((index[tuple(first)].ravel(), index[tuple(second)].ravel(), area / length))
+            lower, upper = _face_slices(axis)
+            self.faces.append((index[lower].ravel(), index[upper].ravel(), area / length))
         # Boundary faces: (cells, area, length to the face times 2, c); the first entry is the top.
         c_top = boundary_coefficient(boundaries.eta)
         c_bottom, c_sides = boundaries.coefficient(boundaries.bottom), boundaries.coefficient(boundaries.sides)
@@ -327,6 +325,65 @@ def _source_gradient(sources: ColumnSources, weight: np.ndarray):
     return weight * sources.d_kappa + sources.d_depth * below, weight * sources.d_sigma_a
 
 
+class GradientSum:
+    """dE/dkappa and dE/dsigma_a of one channel's operator, summed over pairs of fields (module docstring,
+    "Objective and gradient"); a field may hold the lights of several columns (a probing pattern).
+
+    :meth:`add` takes the forward and adjoint fields phi, psi [n_cells, n], dE/dR' [n_pixels, n] at
+    every detector pixel, and the lit columns of each of the n fields; :meth:`result` adds the
+    source and detector terms and returns the sums [nz, ny, nx].
+    """
+
+    def __init__(self, operator: Operator):
+        self.operator = operator
+        shape = operator.grid.shape
+        k = operator.kappa
+        self.kappa, self.sigma_a = np.zeros(shape), np.zeros(shape)
+        self.source_weight = np.zeros((shape[0], shape[1] * shape[2]))  # what multiplies each column's b
+        # Per axis, dC/dkappa of each face for its lower and its upper cell: C = r 2 k k' / (k + k').
+        self.face_derivatives = []
+        for axis, (_, _, ratio) in enumerate(operator.faces):
+            lower, upper = _face_slices(axis)
+            k_lower, k_upper = k[lower], k[upper]
+            scale = 2.0 * ratio / (k_lower + k_upper) ** 2
+            self.face_derivatives.append((lower, upper, scale * k_upper**2, scale * k_lower**2))
+
+    def add(self, phi: np.ndarray, psi: np.ndarray, d_response: np.ndarray, lit: list[np.ndarray]) -> None:
+        op = self.operator
+        shape = op.grid.shape + (phi.shape[1],)
+        grid_phi, grid_psi = phi.reshape(shape), psi.reshape(shape)
+        for lower, upper, d_lower, d_upper in self.face_derivatives:  # M's faces
+            product = np.einsum("...j,...j->...", grid_phi[upper] - grid_phi[lower], grid_psi[upper] - grid_psi[lower])
+            self.kappa[lower] -= d_lower * product
+            self.kappa[upper] -= d_upper * product
+        k = op.kappa.ravel()
+        flat_kappa = self.kappa.reshape(-1)
+        for cells, area_b, length, cb in op.boundary_faces:  # the cells of one face are distinct
+            derivative = _conductance(k[cells], area_b, length, cb)[1]
+            flat_kappa[cells] -= derivative * np.einsum("ij,ij->i", psi[cells], phi[cells])
+        self.sigma_a -= op.grid.cell_volume * np.einsum("ij,ij->i", psi, phi).reshape(op.grid.shape)
+        # Column c's b is the light at c (weighted by its field's psi) and the detector at c (weighted by
+        # every field's dE/dR' at c times that field's phi).
+        columns = self.source_weight.shape + (phi.shape[1],)
+        phi, psi = phi.reshape(columns), psi.reshape(columns)
+        self.source_weight += np.einsum("zoi,oi->zo", phi, d_response)
+        for field, lights in enumerate(lit):
+            self.source_weight[:, lights] += psi[:, lights, field]
+
+    def result(self, sources: "ColumnSources") -> tuple[np.ndarray, np.ndarray]:
+        """(dE/dkappa, dE/dsigma_a) [nz, ny, nx] of everything added."""
+        source_k, source_s = _source_gradient(sources, self.source_weight)
+        shape = self.operator.grid.shape
+        return self.kappa + source_k.reshape(shape), self.sigma_a + source_s.reshape(shape)
+
+
+def _face_slices(axis: int) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
+    """Index tuples of the lower and the upper cell of every interior face along ``axis`` of [nz, ny, nx]."""
+    lower, upper = [slice(None)] * 3, [slice(None)] * 3
+    lower[axis], upper[axis] = slice(0, -1), slice(1, None)
+    return tuple(lower), tuple(upper)
+
+
 def window_offsets(window: int) -> tuple[np.ndarray, np.ndarray]:
     dy, dx = np.mgrid[-window : window + 1, -window : window + 1]
     return dy, dx
@@ -369,7 +426,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     """
     if np.any(sigma_a <= 0):
         raise ValueError(POSITIVE_ABSORPTION)
-    nz, ny, nx = grid.shape
+    _, ny, nx = grid.shape
     window = (target.shape[2] - 1) // 2
     flat, inside = _window_gather(grid, window)
     area = grid.pixel_area
@@ -389,25 +446,9 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
         d_response = np.zeros_like(emergent)
         np.add.at(d_response, (flat[inside], np.broadcast_to(columns, flat.shape)[inside]), 2.0 * area**2 * residual[inside])
         psi = op.solve((sources.weights[:, :, None] * d_response[None]).reshape(phi.shape))
-        grad_k = np.zeros(kappa[..., c].size)
-        k = op.kappa.ravel()
-        for a, b, ratio in op.faces:
-            d_phi = phi[a] - phi[b]
-            d_psi = psi[a] - psi[b]
-            product = np.sum(d_phi * d_psi, axis=1)
-            sum_k = k[a] + k[b]
-            grad_k -= np.bincount(a, ratio * 2.0 * k[b] ** 2 / sum_k**2 * product, k.size)
-            grad_k -= np.bincount(b, ratio * 2.0 * k[a] ** 2 / sum_k**2 * product, k.size)
-        for cells, area_b, length, cb in op.boundary_faces:
-            derivative = _conductance(k[cells], area_b, length, cb)[1]
-            grad_k -= np.bincount(cells, derivative * np.sum(psi[cells] * phi[cells], axis=1), k.size)
-        grad_s = -grid.cell_volume * np.sum(psi * phi, axis=1)
-        # Column c's b is the light at c (weighted by psi_c) and the detector at c (by sum_i D(c, i) phi_i).
-        field_shape = (nz, ny * nx, len(lights))
-        weight = psi.reshape(field_shape)[:, lights, lights] + np.einsum("zoi,oi->zo", phi.reshape(field_shape), d_response)
-        source_k, source_s = _source_gradient(sources, weight)
-        d_kappa[..., c] = (grad_k + source_k.ravel()).reshape(grid.shape)
-        d_sigma[..., c] = (grad_s + source_s.ravel()).reshape(grid.shape)
+        gradient = GradientSum(op)
+        gradient.add(phi, psi, d_response, [np.array([light]) for light in lights])
+        d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
     return total, d_kappa, d_sigma
 
 

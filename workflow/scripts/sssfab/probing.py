@@ -342,7 +342,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     for same in channels:
         operator = Operator(kappa[..., same[0]], sigma_a[..., same[0]], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
-        gradients = [_Gradient(operator) for _ in same]
+        gradients = [diffusion.GradientSum(operator) for _ in same]
 
         def solve(group):
             n = len(group)
@@ -368,42 +368,3 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
         for c, gradient in zip(same, gradients):
             d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
     return math.fsum(squares), d_kappa, d_sigma
-
-
-class _Gradient:
-    """dE/dkappa and dE/dsigma_a per cell summed over pattern fields: the terms of
-    :func:`sssfab.diffusion.objective_and_gradient` for fields of several lights each."""
-
-    def __init__(self, operator: Operator):
-        self.operator = operator
-        nz, ny, nx = operator.grid.shape
-        self.kappa, self.sigma_a = np.zeros(nz * ny * nx), np.zeros(nz * ny * nx)
-        self.source_weight = np.zeros((nz, ny * nx))  # what multiplies each column's b (module docstring)
-
-    def add(self, phi: np.ndarray, psi: np.ndarray, d_response: np.ndarray, group: list[np.ndarray]):
-        """Fields phi, psi [n_cells, n] of the n patterns ``group`` (their lights), dE/dR' [n_pixels, n]."""
-        op = self.operator
-        k = op.kappa.ravel()
-        n = k.size
-        for a, b, ratio in op.faces:  # M's faces
-            product = np.einsum("ij,ij->i", phi[a] - phi[b], psi[a] - psi[b])
-            sum_k = k[a] + k[b]
-            self.kappa -= np.bincount(a, ratio * 2.0 * k[b] ** 2 / sum_k**2 * product, n)
-            self.kappa -= np.bincount(b, ratio * 2.0 * k[a] ** 2 / sum_k**2 * product, n)
-        for cells, area_b, length, cb in op.boundary_faces:
-            derivative = diffusion._conductance(k[cells], area_b, length, cb)[1]
-            self.kappa -= np.bincount(cells, derivative * np.einsum("ij,ij->i", psi[cells], phi[cells]), n)
-        self.sigma_a -= op.grid.cell_volume * np.einsum("ij,ij->i", psi, phi)
-        # Column c's b is the light at c (weighted by its pattern's psi) and the detector at c (weighted by
-        # every pattern's dE/dR' at c times that pattern's phi).
-        shape = self.source_weight.shape + (len(group),)
-        phi, psi = phi.reshape(shape), psi.reshape(shape)
-        self.source_weight += np.einsum("zoi,oi->zo", phi, d_response)
-        for column, lights in enumerate(group):
-            self.source_weight[:, lights] += psi[:, lights, column]
-
-    def result(self, sources: diffusion.ColumnSources):
-        """(dE/dkappa, dE/dsigma_a) [nz, ny, nx] of everything added."""
-        source_k, source_s = diffusion._source_gradient(sources, self.source_weight)
-        shape = self.operator.grid.shape
-        return (self.kappa + source_k.ravel()).reshape(shape), (self.sigma_a + source_s.ravel()).reshape(shape)
