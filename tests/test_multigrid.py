@@ -25,7 +25,7 @@ def operator(shape, spacing=(0.1, 1.0, 1.0), seed=None, boundaries=diffusion.Bou
 def top_lights(op, count, seed=0):
     """Right-hand sides [n_cells, count] of lights on random top pixels."""
     rng = np.random.default_rng(seed)
-    return diffusion.lights_rhs(op, rng.choice(op.top_cells.size, count, replace=False))
+    return diffusion.lights_rhs(op, rng.choice(op.grid.shape[1] * op.grid.shape[2], count, replace=False))
 
 
 @pytest.mark.parametrize("shape", [(5, 7, 6), (4, 1, 9), (1, 6, 5)])

@@ -216,7 +216,6 @@ class Operator:
         self.matrix = scipy.sparse.csc_matrix(
             (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(k.size, k.size)
         )
-        self.top_cells = index[0].ravel()
 
     def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE) -> np.ndarray:
         """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else conjugate gradients

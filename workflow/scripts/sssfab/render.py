@@ -8,7 +8,6 @@ One function per plot; the helpers below hold the shared styling.
 from __future__ import annotations
 
 import math
-import re
 
 import matplotlib.patches
 import numpy as np
@@ -166,12 +165,12 @@ def plot_split(volume, volume_as_made, pieces, path) -> None:
 
     ``volume`` and ``volume_as_made``: :class:`sssfab.volume.LayeredVolume`
     before and after; ``pieces``: :class:`sssfab.fab.heightfield.Piece` list.
-    Each piece is drawn at its place in the block; the tiles of a tiled layer
-    (pieces ``layerN-tK-upper`` and so on) share one panel, outlined.
+    Each piece is drawn at its place in the block; the pieces of one layer with
+    the same flat side (the tiles of a tiled layer) share one panel, outlined.
     """
-    panels: dict[str, list] = {}
+    panels: dict[tuple[int, str], list] = {}
     for piece in pieces:
-        panels.setdefault(re.sub(r"-t\d+", "", piece.name), []).append(piece)
+        panels.setdefault((piece.layer, piece.flat), []).append(piece)
     n_boundaries = volume.boundaries.shape[-1] - 2
     figure, axes = _figure(n_boundaries + len(panels), columns=3)
     width, height = volume.materials.shape[1] * volume.voxel_mm[0], volume.materials.shape[0] * volume.voxel_mm[1]
@@ -181,7 +180,7 @@ def plot_split(volume, volume_as_made, pieces, path) -> None:
         image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=(0.0, width, height, 0.0))
         figure.colorbar(image, ax=ax, label="shift (mm, + deeper)")
         ax.set_title(f"boundary {boundary}: max |shift| {float(np.abs(shift).max()):.3f} mm")
-    for (name, group), ax in zip(panels.items(), axes[n_boundaries:]):
+    for ((layer, flat), group), ax in zip(panels.items(), axes[n_boundaries:]):
         thickness = [piece.thickness().nodes for piece in group]
         low, high = min(float(t.min()) for t in thickness), max(float(t.max()) for t in thickness)
         for piece, nodes in zip(group, thickness):
@@ -193,8 +192,8 @@ def plot_split(volume, volume_as_made, pieces, path) -> None:
         ax.set_xlim(0.0, width)
         ax.set_ylim(height, 0.0)
         figure.colorbar(image, ax=ax, label="thickness (mm)")
-        layout = f"{len(group)} tiles" if len(group) > 1 else f"flat {group[0].flat}"
-        ax.set_title(f"{name} ({group[0].material}), {layout}")
+        name = group[0].name if len(group) == 1 else f"layer{layer}, {len(group)} tiles"
+        ax.set_title(f"{name} ({group[0].material})\nflat {flat}")
     for ax in axes:
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")

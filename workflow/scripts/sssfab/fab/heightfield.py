@@ -125,6 +125,10 @@ class Heightfield:
         )
         return np.vstack([corners, centres]), faces
 
+    def is_flat(self) -> bool:
+        """Whether every node has the same value (a plane parallel to the grid)."""
+        return bool(np.all(self.nodes == self.nodes.flat[0]))
+
     def flipped_y(self) -> "Heightfield":
         """The same surface seen with y mirrored (y -> extent_y - y)."""
         return Heightfield(self.nodes[::-1].copy(), self.pitch_mm)
@@ -210,7 +214,7 @@ class Piece:
         A piece whose shaped side is flat too (a slab) is its box: 8 vertices, 12 faces.
         """
         heights = self.machining_heights()
-        if np.all(heights.nodes == heights.nodes[0, 0]):
+        if heights.is_flat():
             return _box(*heights.extent_mm, float(heights.nodes[0, 0]))
         top_vertices, top_faces = heights.triangles()
         n = len(top_vertices)

@@ -45,10 +45,6 @@ log = logging.getLogger(__name__)
 _PIECE_KEYS = ("name", "layer", "material", "flat", "flat_depth_mm", "pitch_mm", "origin_mm")
 
 
-def _is_flat(surface: Heightfield) -> bool:
-    return bool(np.all(surface.nodes == surface.nodes.flat[0]))
-
-
 def _layer_material(volume: LayeredVolume, layer: int) -> str | None:
     """The one material of a layer, None where it is absent everywhere; ValueError otherwise."""
     materials = volume.materials[..., layer]
@@ -223,10 +219,10 @@ def split_layers(volume_as_made: LayeredVolume, surfaces: list[Heightfield], min
             continue
         top, bottom = surfaces[layer], surfaces[layer + 1]
         name = f"layer{layer}"
-        if _is_flat(bottom):
+        if bottom.is_flat():
             piece = Piece(name, layer, material, "bottom", float(bottom.nodes.flat[0]), top)
             pieces.append(_checked(piece, min_piece_mm))
-        elif _is_flat(top):
+        elif top.is_flat():
             piece = Piece(name, layer, material, "top", float(top.nodes.flat[0]), bottom)
             pieces.append(_checked(piece, min_piece_mm))
         elif _admits_plane(_gap(top.nodes, bottom.nodes), min_piece_mm):

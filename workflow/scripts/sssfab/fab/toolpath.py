@@ -727,7 +727,7 @@ def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> li
         if operation is not None:
             operations.append(operation)
             _lower_remaining(remaining, grid, rows, z_rows, tools[number])
-    if np.all(surface.nodes == surface.nodes[0, 0]):
+    if surface.is_flat():
         operations.append(_facing(float(surface.nodes[0, 0]), roughing_tool, stock.size_mm,
                                   params["roughing_stepover"], float(remaining.max())))
     else:
