@@ -256,3 +256,17 @@ def test_stencil_throughput_reports_consistent_rates():
     assert result["bytes_per_apply"] == itemsize * 120 * (2 * n_batch + 4 * n_batch)
     assert result["gb_per_s"] == pytest.approx(result["bytes_per_apply"] / result["seconds_per_apply"] / 1e9)
     assert result["vector_applies_per_s"] == pytest.approx(n_batch * result["applies_per_s"])
+
+
+def test_tied_channels_sum_their_adjoints_as_the_probing_reference(double):
+    rng, grid, kappa, sigma_a = heterogeneous(11)
+    kappa[..., 2], sigma_a[..., 2] = kappa[..., 0], sigma_a[..., 0]
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    assert solver.channel_groups == [[0, 2], [1]]
+    total, d_kappa, d_sigma = solver.objective_and_gradient(target, spacing=3, tied=True)
+    expected = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=3, tied=True)
+    assert d_kappa.shape == d_sigma.shape == kappa.shape[:-1] + (2,)
+    assert total == pytest.approx(expected[0], rel=1e-6)
+    assert max_gradient_error(d_kappa, expected[1]) < 1e-5
+    assert max_gradient_error(d_sigma, expected[2]) < 1e-5

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 import yaml
 
-from sssfab import diffusion
+from sssfab import diffusion, probing
 from sssfab.engine import Engine
 from sssfab.materials import Material
-from sssfab.volume import LayeredVolume
+from sssfab.volume import LayeredVolume, boundary_gradient
 
 SCHEMA = Path(__file__).parents[1] / "workflow" / "schemas" / "config.schema.yaml"
 MATERIALS = [Material("a", [0.05, 0.08, 0.1], [2.0, 1.6, 1.2]), Material("b", [0.3, 0.2, 0.4], [3.0, 2.5, 2.0])]
@@ -69,7 +69,9 @@ def test_the_reference_engine_probes_to_its_tolerance():
     assert np.all(np.abs(probed - exact).sum(axis=(2, 3)) <= 1e-2 * energy)
 
 
-def test_the_opencl_engine_agrees_with_the_reference():
+@pytest.fixture(scope="module")
+def double_device():
+    """Skips where no OpenCL device with double precision is found."""
     pytest.importorskip("pyopencl")
     from sssfab import diffusion_cl
 
@@ -79,6 +81,10 @@ def test_the_opencl_engine_agrees_with_the_reference():
         pytest.skip(str(error))
     if not diffusion_cl.supports_double(device):
         pytest.skip(f"{device.name} lacks cl_khr_fp64")
+    return device
+
+
+def test_the_opencl_engine_agrees_with_the_reference(double_device):
     kappa, sigma_a, grid = Engine().voxelise(two_layers(0.25), MATERIALS)
     reference, opencl = Engine(), Engine(implementation="opencl", precision="double")
     window = reference.window(kappa, sigma_a, grid)
@@ -90,3 +96,84 @@ def test_the_opencl_engine_agrees_with_the_reference():
     assert value == pytest.approx(exact[0], rel=1e-4)
     np.testing.assert_allclose(d_kappa, exact[1], rtol=1e-4, atol=1e-4 * np.abs(exact[1]).max())
     np.testing.assert_allclose(d_sigma, exact[2], rtol=1e-4, atol=1e-4 * np.abs(exact[2]).max())
+
+
+GREY = [Material("a", [0.05] * 3, [2.0] * 3), Material("b", [0.3] * 3, [3.0] * 3)]
+
+
+def off_faces(volume: LayeredVolume, rng) -> LayeredVolume:
+    """The volume with its inner boundaries moved off the cell faces (where the blend has a kink)."""
+    boundaries = volume.boundaries.copy()
+    boundaries[..., 1:-1] += rng.uniform(0.02, 0.08, boundaries[..., 1:-1].shape)
+    return LayeredVolume(volume.material_names, volume.materials, boundaries, volume.voxel_mm)
+
+
+@pytest.mark.parametrize("materials, adjoints", [(MATERIALS, 3), (GREY, 1)])
+def test_the_depth_gradient_matches_finite_differences(materials, adjoints, monkeypatch):
+    """Eq. 11 and 12 through the engine; grey materials tie the channels (one adjoint for all three),
+    which must give the per-channel result."""
+    rng = np.random.default_rng(8)
+    volume = off_faces(two_layers(0.25), rng)
+    engine = Engine(tolerance=1e-2, workers=1)
+    kappa, sigma_a, grid = engine.voxelise(volume, materials)
+    target = engine.responses(kappa, sigma_a, grid, engine.window(kappa, sigma_a, grid))
+    target *= 1 + 0.1 * rng.standard_normal(target.shape)
+    gradients = []  # what the probed gradient returns: one entry per adjoint field of a pattern
+    original = probing.objective_and_gradient
+
+    def counted(*args, **keywords):
+        result = original(*args, **keywords)
+        gradients.append(result[1].shape[-1])
+        return result
+
+    monkeypatch.setattr(probing, "objective_and_gradient", counted)
+    value, gradient = engine.objective_and_depth_gradient(volume, materials, target)
+    assert gradients == [adjoints]
+    _, d_kappa, d_sigma = engine.objective_and_gradient(kappa, sigma_a, grid, target)
+    np.testing.assert_allclose(gradient, boundary_gradient(volume, materials, grid.spacing[0], d_kappa, d_sigma),
+                               rtol=1e-9, atol=1e-12 * np.abs(gradient).max())
+
+    def error(boundaries):
+        moved = LayeredVolume(volume.material_names, volume.materials, boundaries, volume.voxel_mm)
+        return engine.objective_and_gradient(*engine.voxelise(moved, materials), target)[0]
+
+    assert value == pytest.approx(error(volume.boundaries), rel=1e-12)
+    for _ in range(4):
+        direction = np.zeros(volume.boundaries.shape)
+        direction[..., 1:-1] = rng.standard_normal(direction[..., 1:-1].shape)
+        step = 1e-6
+        numeric = (error(volume.boundaries + step * direction) - error(volume.boundaries - step * direction)) / (2 * step)
+        assert np.sum(gradient * direction) == pytest.approx(numeric, rel=1e-4)
+
+
+def test_tied_channels_need_equal_coefficients_in_every_material():
+    volume = two_layers(0.25)
+    kappa, sigma_a, grid = Engine().voxelise(volume, MATERIALS)
+    gradient = np.zeros(kappa.shape[:-1] + (1,))
+    with pytest.raises(ValueError, match=r"channels \[0, 1, 2\] are tied"):
+        boundary_gradient(volume, MATERIALS, grid.spacing[0], gradient, gradient, [[0, 1, 2]])
+
+
+def test_the_window_is_computed_once_per_volume(monkeypatch):
+    kappa, sigma_a, grid = Engine().voxelise(two_layers(0.25), MATERIALS)
+    engine = Engine(tolerance=1e-2)
+    calls = []
+    original = probing.volume_window
+    monkeypatch.setattr(probing, "volume_window", lambda *a: calls.append(1) or original(*a))
+    window = engine.window(kappa, sigma_a, grid)
+    engine.responses(kappa, sigma_a, grid, window)
+    assert len(calls) == 1
+    engine.window(kappa, 1.1 * sigma_a, grid)
+    assert len(calls) == 2
+
+
+@pytest.mark.parametrize("materials", [MATERIALS, GREY])
+def test_the_opencl_depth_gradient_agrees_with_the_reference(materials, double_device):
+    volume = off_faces(two_layers(0.25), np.random.default_rng(9))
+    reference, opencl = Engine(), Engine(implementation="opencl", precision="double")
+    kappa, sigma_a, grid = reference.voxelise(volume, materials)
+    target = 1.05 * reference.responses(kappa, sigma_a, grid, reference.window(kappa, sigma_a, grid))
+    value, gradient = opencl.objective_and_depth_gradient(volume, materials, target)
+    expected_value, expected = reference.objective_and_depth_gradient(volume, materials, target)
+    assert value == pytest.approx(expected_value, rel=1e-4)
+    np.testing.assert_allclose(gradient, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())

@@ -215,3 +215,20 @@ def test_grey_channels_share_their_solves_and_keep_their_own_targets():
         np.testing.assert_allclose(d_sigma[..., c], s_single[..., 0], rtol=1e-9, atol=1e-14)
         energies.append(np.sum((responses[..., c] - target[..., c]) ** 2))
     assert energy == pytest.approx(np.sum(energies) * grid.pixel_area**2, rel=1e-9)
+
+
+def test_tied_channels_get_the_sum_of_their_gradients_from_one_adjoint():
+    """Channels 1 and 2 equal, channel 0 not: the tied gradient [..., 2] is channel 0's and the sum of 1 and 2."""
+    rng = np.random.default_rng(6)
+    kappa, sigma_a, grid = heterogeneous(7, (4, 9, 10))
+    kappa[..., 2], sigma_a[..., 2] = kappa[..., 1], sigma_a[..., 1]
+    assert probing.channel_groups(kappa, sigma_a) == [[0], [1, 2]]
+    target = probing.responses(kappa, sigma_a, grid, 2, spacing=5)
+    target *= 1 + 0.1 * rng.standard_normal(target.shape)
+    energy, d_kappa, d_sigma = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=5)
+    tied = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=5, tied=True, workers=2)
+    assert tied[0] == pytest.approx(energy, rel=1e-12)
+    for mine, channels in zip(tied[1:], (d_kappa, d_sigma)):
+        assert mine.shape == kappa.shape[:-1] + (2,)
+        expected = np.stack([channels[..., 0], channels[..., 1] + channels[..., 2]], axis=-1)
+        np.testing.assert_allclose(mine, expected, rtol=1e-6, atol=1e-9 * np.abs(expected).max())

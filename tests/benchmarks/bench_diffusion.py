@@ -2,18 +2,20 @@
 evaluation and one gradient of a 130 x 130 x 60 volume (1 x 1 x 0.1 mm voxels).
 
 Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick] [--sets reference translucent]
-[--workers N] [--steps forward gradient] [--no-opencl] [--z-mm HZ] [--z-accuracy HZ ...]`` (prints figures;
+[--workers N] [--steps forward gradient channel-gradient] [--no-opencl] [--z-mm HZ] [--z-accuracy HZ ...]`` (prints figures;
 asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in z, windows for
 1e-2, the reference set unless ``--sets`` names others. ``--z-mm``: a coarser simulation grid over the same
 volume. ``--z-accuracy 0.05 0.1 0.2``: what coarser cells cost, as Eq. 5 against the finest (no timings).
-Channels of equal coefficients (both sets are grey) share their forward solves.
+Channels of equal coefficients (both sets are grey) share their forward solves, and for the gradient with
+respect to the boundary depths (what an optimiser needs) also their adjoint solves (tied channels).
 
 The volume has three layers whose thicknesses vary smoothly across it (1 to 2 mm, 2 to 3 mm, the rest of
 6 mm), of one of two material sets (sigma_s' / sigma_a in mm^-1, top first, the same in every channel):
 reference 2 / 0.02, 1 / 0.005, 4 / 0.3 and translucent 0.5 / 0.002, 0.3 / 0.001, 1 / 0.05. The window
 holds all but 1e-3 of every light's energy (:func:`sssfab.probing.volume_window`); the forward evaluation is
 :func:`sssfab.probing.responses` (all lights, all channels), the gradient
-:func:`sssfab.probing.objective_and_gradient` against the forward responses perturbed by 5 %.
+:func:`sssfab.probing.objective_and_gradient` against the forward responses perturbed by 5 %: tied and
+chained to the depths (:func:`sssfab.volume.boundary_gradient`), or per channel.
 Peak memory: the peak of the traced memory (tracemalloc) during each step, and the resident peak of the process.
 """
 
@@ -28,7 +30,7 @@ import numpy as np
 
 from sssfab import diffusion, probing
 from sssfab.materials import Material
-from sssfab.volume import LayeredVolume, voxelise
+from sssfab.volume import LayeredVolume, boundary_gradient, voxelise
 
 THICKNESS_MM = 6.0
 VOXEL_MM = (1.0, 1.0, 0.1)
@@ -54,16 +56,21 @@ def bandwidth(elements: int, repeats: int = 5) -> float:
     return TRIAD_BYTES * elements / best / 1e9
 
 
-def volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
-    """kappa, sigma_a [nz, n, n, 3] and the grid of the benchmark volume with ``layers`` (sigma_s', sigma_a)
-    and cells ``z_mm`` thick."""
+def layered_volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
+    """The benchmark's LayeredVolume with ``layers`` (sigma_s', sigma_a) and voxels ``z_mm`` deep, and its materials."""
     materials = [Material(f"layer {i}", [a] * 3, [s] * 3) for i, (s, a) in enumerate(layers)]
     y, x = (np.mgrid[0:columns, 0:columns] + 0.5) / columns
     first = 1.5 + 0.5 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
     second = first + 2.5 + 0.5 * np.cos(2 * np.pi * (x + 0.5 * y))
     boundaries = np.stack([np.zeros_like(x), first, second, np.full_like(x, THICKNESS_MM)], axis=-1)
     index = np.broadcast_to(np.arange(3, dtype=np.int16), (columns, columns, 3)).copy()
-    layered = LayeredVolume(tuple(m.name for m in materials), index, boundaries, VOXEL_MM[:2] + (z_mm,))
+    return LayeredVolume(tuple(m.name for m in materials), index, boundaries, VOXEL_MM[:2] + (z_mm,)), materials
+
+
+def volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
+    """kappa, sigma_a [nz, n, n, 3] and the grid of the benchmark volume with ``layers`` (sigma_s', sigma_a)
+    and cells ``z_mm`` thick."""
+    layered, materials = layered_volume(columns, layers, z_mm)
     nz = int(round(THICKNESS_MM / z_mm))
     kappa, sigma_a, hz = voxelise(layered, materials, nz)
     return kappa, sigma_a, diffusion.Grid((nz, columns, columns), (hz, VOXEL_MM[1], VOXEL_MM[0]))
@@ -111,7 +118,7 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
     kappa, sigma_a, grid = volume(columns, SETS[name], z_mm)
     print(f"{name} set, {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells, {workers} worker(s):", flush=True)
     window, seconds, peak = measured(lambda: probing.volume_window(kappa, sigma_a, grid, tolerance=tolerance))
-    spacing = 2 * window + 1
+    spacing = probing.spacing_of(window, window)
     solves = len(probing.channel_groups(kappa, sigma_a)) * len(probing.patterns(grid.shape[1:], spacing))
     print(f"  window W = {window} for {tolerance:g} (spacing {spacing}, {solves} solves per evaluation): "
           f"{seconds:.1f} s, {peak:.0f} MB", flush=True)
@@ -124,12 +131,24 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
         local *= 1.0 + 0.05 * np.random.default_rng(3).standard_normal(local.shape)
     else:  # the gradient's cost does not depend on the target's values
         local = np.zeros(grid.shape[1:] + (side, side, diffusion.CHANNELS))
-    if "gradient" not in steps:
-        return
-    (objective, d_kappa, _), seconds, peak = measured(
-        lambda: probing.objective_and_gradient(kappa, sigma_a, grid, local, **options))
-    print(f"  gradient (E = {objective:.3e}, |dE/dkappa| = {np.linalg.norm(d_kappa):.3e}): {seconds:.1f} s, "
-          f"{peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
+    if "gradient" in steps:
+        layered, materials = layered_volume(columns, SETS[name], z_mm)
+
+        def depth_gradient():
+            value, d_kappa, d_sigma = probing.objective_and_gradient(kappa, sigma_a, grid, local, tied=True,
+                                                                     **options)
+            groups = probing.channel_groups(kappa, sigma_a)
+            return value, boundary_gradient(layered, materials, grid.spacing[0], d_kappa, d_sigma, groups)
+
+        (objective, gradient), seconds, peak = measured(depth_gradient)
+        print(f"  depth gradient, channels tied (E = {objective:.3e}, |dE/dh| = {np.linalg.norm(gradient):.3e}): "
+              f"{seconds:.1f} s, {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
+    if "channel-gradient" in steps:
+        (objective, d_kappa, _), seconds, peak = measured(
+            lambda: probing.objective_and_gradient(kappa, sigma_a, grid, local, **options))
+        print(f"  gradient per channel (E = {objective:.3e}, |dE/dkappa| = {np.linalg.norm(d_kappa):.3e}): "
+              f"{seconds:.1f} s, {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per forward and 3 adjoint solves)",
+              flush=True)
 
 
 def z_accuracy(name: str, columns: int, spacings_mm: list[float]):
@@ -163,8 +182,11 @@ def main():
     parser.add_argument("--quick", action="store_true", help="40 x 40 columns, 0.3 mm in z, windows for 1e-2")
     parser.add_argument("--sets", nargs="+", choices=sorted(SETS), help="default: both, or reference if --quick")
     parser.add_argument("--workers", type=int, default=1, help="threads solving patterns at once")
-    parser.add_argument("--steps", nargs="+", choices=("forward", "gradient"), default=["forward", "gradient"],
-                        help="the gradient alone takes a zero target")
+    parser.add_argument("--steps", nargs="+", choices=("forward", "gradient", "channel-gradient"),
+                        default=["forward", "gradient"],
+                        help="gradient: with respect to the boundary depths, the grey channels tied (one adjoint "
+                             "solve per pattern); channel-gradient: dE/dkappa, dE/dsigma_a per channel (three); "
+                             "a gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")
     parser.add_argument("--z-mm", type=float, help="cell depth of the simulation grid (default 0.1 mm, 0.3 if --quick)")
     parser.add_argument("--z-accuracy", nargs="+", type=float, metavar="HZ_MM",

@@ -32,7 +32,9 @@ objective E_p and its adjoint source (the sum over the lights' windows, which ma
 overlap when spacing < 2W + 1) are formed without write races; the gradient is
 then that of :func:`sssfab.probing.objective_and_gradient`, exactly. Channels of
 equal kappa and sigma_a (:func:`sssfab.probing.channel_groups`) share the forward
-solves; the adjoint ones are per channel.
+solves; the adjoint ones are per channel, or per group where the channels are tied
+(``tied=True``: the group's adjoint sources and detector weights summed into its
+first channel's block, :mod:`sssfab.probing`, "Tied channels").
 
 Patterns are processed in batches sized to a quarter of the device's memory.
 
@@ -387,10 +389,11 @@ class DiffusionSolver:
             progress.advance(batch.lights)
         return out.get().astype(np.float64).reshape(ny, nx, side, side, CHANNELS)
 
-    def objective_and_gradient(self, target: np.ndarray, spacing: int | None = None):
+    def objective_and_gradient(self, target: np.ndarray, spacing: int | None = None, tied: bool = False):
         """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`
         for ``spacing`` None, and the probed E_p and its exact gradient, as
-        :func:`sssfab.probing.objective_and_gradient`, for an int spacing (windows may overlap)."""
+        :func:`sssfab.probing.objective_and_gradient`, for an int spacing (windows may overlap);
+        ``tied``: [nz, ny, nx, G], per group of equal channels, as there."""
         nz, ny, nx = self.grid.shape
         side = target.shape[2] if target.ndim == 5 else 0
         if target.shape != (ny, nx, side, side, CHANNELS) or side % 2 == 0:
@@ -415,18 +418,26 @@ class DiffusionSolver:
                   batch.lit.data, self.source.data, squares.data, d_response.data, r.data, np.int64(self.n_cells),
                   np.int32(ny), np.int32(nx), np.int32(window), c.real(area))
             total += area**2 * float(np.sum(squares.get().astype(np.float64)))
-            self._pcg(psi, r, p, w, batch.channel)
-            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, batch.channel.data,
-                  self.kappa.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch),
+            solved = batch.channel
+            if tied:  # each group's adjoint sources and detector weights, summed into its first block
+                cells, columns = batch.patterns * self.n_cells, batch.patterns * pixels
+                for copy, origin in self._channel_copies:
+                    r[origin * cells : (origin + 1) * cells] += r[copy * cells : (copy + 1) * cells]
+                    d_response[origin * columns : (origin + 1) * columns] += d_response[copy * columns : (copy + 1) * columns]
+                solved = batch.forward_channel
+            self._pcg(psi, r, p, w, solved)
+            c.run("accumulate_gradient", (CHANNELS * self.n_cells,), phi.data, psi.data, solved.data,
+                  self.kappa.data, grad_kappa.data, grad_sigma.data, np.int32(solved.size),
                   *self._shape_args, *self._spacing_args, *self._boundary_args)
-            c.run("source_gradient", (CHANNELS * pixels,), phi.data, psi.data, batch.channel.data, batch.lit.data,
+            c.run("source_gradient", (CHANNELS * pixels,), phi.data, psi.data, solved.data, batch.lit.data,
                   d_response.data, self.source.data, self.source_d_kappa.data, self.source_d_sigma.data,
-                  self.source_d_depth.data, grad_kappa.data, grad_sigma.data, np.int32(n_batch), *self._shape_args)
+                  self.source_d_depth.data, grad_kappa.data, grad_sigma.data, np.int32(solved.size), *self._shape_args)
             progress.advance(batch.lights)
         shape = (CHANNELS,) + tuple(self.grid.shape)
+        kept = [group[0] for group in self.channel_groups] if tied else list(range(CHANNELS))
 
         def to_host(gradient):
-            return np.moveaxis(gradient.get().astype(np.float64).reshape(shape), 0, -1)
+            return np.moveaxis(gradient.get().astype(np.float64).reshape(shape)[kept], 0, -1)
 
         return total, to_host(grad_kappa), to_host(grad_sigma)
 
@@ -479,12 +490,14 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
-                           device: cl.Device | cl.Context | str | None = None, precision: str | None = None):
+                           device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
+                           tied: bool = False):
     """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3] on a device: as
     :func:`sssfab.diffusion.objective_and_gradient` (``spacing`` None) or the probed E_p of
-    :func:`sssfab.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`)."""
+    :func:`sssfab.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`;
+    ``tied`` as there)."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision)
-    return solver.objective_and_gradient(target, spacing)
+    return solver.objective_and_gradient(target, spacing, tied)
 
 
 def stencil_throughput(shape: tuple[int, int, int], n_batch: int, repeats: int, *,

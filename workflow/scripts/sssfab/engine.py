@@ -13,18 +13,26 @@ becomes an :class:`Engine`. Its methods have the interface of
 
 ``simulation_z_mm`` sets the depth of the simulation's cells (:meth:`Engine.voxelise`);
 the accuracy it costs is stated in the schema.
+
+:meth:`Engine.objective_and_depth_gradient` is what an optimiser of a layered
+volume calls: E and its gradient with respect to the boundary depths, with the
+channels whose coefficients are equal in every material tied (one adjoint
+solve per pattern for all of them, :mod:`sssfab.probing`, "Tied channels").
+The window W(tolerance) of a volume, which sets the probing spacing, is
+computed once per volume and kept for the next call on the same one.
 """
 
 from __future__ import annotations
 
+import hashlib
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from . import diffusion, probing
 from .diffusion import Boundaries, Grid
-from .volume import LayeredVolume, voxelise
+from .volume import LayeredVolume, boundary_gradient, voxelise
 
 
 @dataclass(frozen=True)
@@ -37,6 +45,7 @@ class Engine:
     simulation_z_mm: float | None = None
     tolerance: float = probing.TOLERANCE
     workers: int = 2
+    _windows: dict = field(default_factory=dict, init=False, compare=False, repr=False)  # volume digest -> W
 
     def __post_init__(self):
         if self.implementation not in diffusion.IMPLEMENTATIONS:
@@ -56,7 +65,8 @@ class Engine:
     @classmethod
     def from_config(cls, section: dict) -> "Engine":
         """The engine of a (schema-validated) ``diffusion`` section; absent keys take the defaults."""
-        unknown = sorted(set(section) - set(cls.__dataclass_fields__))
+        settings = {name for name, spec in cls.__dataclass_fields__.items() if spec.init}
+        unknown = sorted(set(section) - settings)
         if unknown:
             raise ValueError(f"diffusion: unknown key(s) {unknown}")
         return cls(**section)
@@ -74,32 +84,59 @@ class Engine:
 
     def window(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries = Boundaries()) -> int:
         """The window radius W (pixels) that holds all but ``tolerance`` of every light's energy."""
-        return probing.volume_window(kappa, sigma_a, grid, boundaries, self.tolerance)
+        digest = hashlib.blake2b(digest_size=16)
+        for array in (kappa, sigma_a):
+            digest.update(np.ascontiguousarray(array, dtype=float).tobytes())
+        digest.update(repr((grid, boundaries)).encode())
+        key = digest.hexdigest()
+        if key not in self._windows:
+            self._windows.clear()  # one volume at a time: an optimiser moves on
+            self._windows[key] = probing.volume_window(kappa, sigma_a, grid, boundaries, self.tolerance)
+        return self._windows[key]
 
-    def _opencl_options(self, kappa, sigma_a, grid, window, boundaries) -> dict:
-        spacing = probing.probing_spacing(kappa, sigma_a, grid, window, boundaries, self.tolerance)
-        return {"device": self.device, "precision": None if self.precision == "auto" else self.precision,
-                "spacing": spacing}
+    def _spacing(self, kappa, sigma_a, grid, window, boundaries) -> int:
+        """The probing spacing for windows of radius ``window`` (:func:`sssfab.probing.spacing_of`)."""
+        return probing.spacing_of(window, self.window(kappa, sigma_a, grid, boundaries))
 
     def responses(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
                   boundaries: Boundaries = Boundaries()) -> np.ndarray:
         """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses`."""
+        spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
             from . import diffusion_cl
 
-            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries,
-                                          **self._opencl_options(kappa, sigma_a, grid, window, boundaries))
-        return probing.responses(kappa, sigma_a, grid, window, boundaries, tolerance=self.tolerance,
-                                 workers=self.workers)
+            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
+                                          **self._opencl_options())
+        return probing.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
+                                 tolerance=self.tolerance, workers=self.workers)
 
     def objective_and_gradient(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                               boundaries: Boundaries = Boundaries()):
-        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`."""
+                               boundaries: Boundaries = Boundaries(), *, tied: bool = False):
+        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`;
+        ``tied``: per group of equal channels instead, as :func:`sssfab.probing.objective_and_gradient`."""
+        window = (target.shape[2] - 1) // 2 if target.ndim == 5 else 0
+        spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
             from . import diffusion_cl
 
-            window = (target.shape[2] - 1) // 2
-            return diffusion_cl.objective_and_gradient(
-                kappa, sigma_a, grid, target, boundaries, **self._opencl_options(kappa, sigma_a, grid, window, boundaries))
-        return probing.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, tolerance=self.tolerance,
-                                              workers=self.workers)
+            return diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
+                                                       tied=tied, **self._opencl_options())
+        return probing.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
+                                              tolerance=self.tolerance, workers=self.workers, tied=tied)
+
+    def objective_and_depth_gradient(self, volume: LayeredVolume, materials, target: np.ndarray,
+                                     boundaries: Boundaries = Boundaries()):
+        """E (Eq. 3, probed) of a layered volume against ``target`` [Ny, Nx, 2W+1, 2W+1, 3] (mm^-2) and
+        dE/d(boundary depth) [Ny, Nx, N_l + 1] (per mm, :func:`sssfab.volume.boundary_gradient`) on the
+        simulation grid; ``materials`` as :meth:`voxelise`. Channels whose coefficients are equal in every
+        material are tied (module docstring)."""
+        kappa, sigma_a, grid = self.voxelise(volume, materials)
+        coefficients = [np.array([getattr(m, name) for m in materials]) for name in ("sigma_t_prime", "sigma_a")]
+        groups = probing.channel_groups(kappa, sigma_a)
+        tied = probing.channel_groups(*coefficients) == groups
+        value, d_kappa, d_sigma = self.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, tied=tied)
+        gradient = boundary_gradient(volume, materials, grid.spacing[0], d_kappa, d_sigma, groups if tied else None)
+        return value, gradient
+
+    def _opencl_options(self) -> dict:
+        return {"device": self.device, "precision": None if self.precision == "auto" else self.precision}

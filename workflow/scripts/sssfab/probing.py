@@ -45,6 +45,14 @@ solved once (:func:`channel_groups`), and only the adjoint fields, whose
 sources hold each channel's own target, are solved per channel (together,
 as one batch of right-hand sides).
 
+Tied channels. Where the equal channels' coefficients also move together
+(the boundary depths of grey materials: every channel's kappa and sigma_a
+change by the same amount), only the sum over a group of its channels'
+gradients is needed. With Phi shared, every term of the gradient below is
+linear in (Psi_c, D_c), so the sum is the gradient of one adjoint field
+Psi = M^-1 sum_c (adjoint source of c) with D = sum_c D_c: one adjoint solve
+per pattern and group instead of one per channel (``tied=True``).
+
 Gradient. The probed objective E_p sums Eq. 3 over the windows read from the
 pattern fields Phi_p = M^-1 sum_{i in p} b_i. Its adjoint right-hand side is
 the sum of the lights' adjoint sources over their (disjoint) windows, and
@@ -195,11 +203,16 @@ def patterns(shape: tuple[int, int], spacing: int) -> list[np.ndarray]:
     return [index[oy::spacing, ox::spacing].ravel() for oy in range(min(spacing, ny)) for ox in range(min(spacing, nx))]
 
 
+def spacing_of(window: int, tolerance_window: int) -> int:
+    """s = window + W(tolerance) + 1: the spacing at which neighbours' tails hold the probing error to the
+    tolerance (module docstring), for windows of radius ``window`` and W(tolerance) = ``tolerance_window``."""
+    return window + tolerance_window + 1
+
+
 def probing_spacing(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
                     boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE) -> int:
-    """s = window + W(tolerance) + 1: the spacing at which neighbours' tails hold the probing error to the
-    tolerance (module docstring)."""
-    return window + volume_window(kappa, sigma_a, grid, boundaries, tolerance) + 1
+    """:func:`spacing_of` the window and the volume's W(tolerance) (:func:`volume_window`)."""
+    return spacing_of(window, volume_window(kappa, sigma_a, grid, boundaries, tolerance))
 
 
 def _pattern_sources(sources: diffusion.ColumnSources, group: list[np.ndarray]) -> np.ndarray:
@@ -315,10 +328,14 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
-                           tolerance: float = TOLERANCE, workers: int = 1):
+                           tolerance: float = TOLERANCE, workers: int = 1, tied: bool = False):
     """E_p and its gradient dE_p/dkappa, dE_p/dsigma_a [nz, ny, nx, 3] by probing (module docstring), for
     ``target`` [ny, nx, 2W+1, 2W+1, 3] as :func:`sssfab.diffusion.objective_and_gradient` (sigma_a > 0);
-    the keywords as :func:`responses`."""
+    the keywords as :func:`responses`.
+
+    ``tied``: the gradients are [nz, ny, nx, G] instead, entry g the sum over the channels of group g of
+    :func:`channel_groups` (module docstring, "Tied channels").
+    """
     nz, ny, nx = grid.shape
     side = target.shape[2] if target.ndim == 5 else 0
     if target.shape != (ny, nx, side, side, CHANNELS) or side % 2 == 0:
@@ -335,27 +352,30 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     area = grid.pixel_area
     target = target.reshape(ny * nx, side, side, CHANNELS)
     squares = []
-    d_kappa, d_sigma = np.zeros(kappa.shape), np.zeros(sigma_a.shape)
     channels = channel_groups(kappa, sigma_a)
+    d_kappa = np.zeros(kappa.shape[:-1] + (len(channels) if tied else CHANNELS,))
+    d_sigma = np.zeros(d_kappa.shape)
     progress = _Progress("probed objective and gradient", len(channels) * sum(map(len, groups)))
     lock = threading.Lock()
-    for same in channels:
+    for index, same in enumerate(channels):
         operator = Operator(kappa[..., same[0]], sigma_a[..., same[0]], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
-        gradients = [diffusion.GradientSum(operator) for _ in same]
+        adjoints = [same] if tied else [[c] for c in same]  # the channels whose adjoint sources each field sums
+        gradients = [diffusion.GradientSum(operator) for _ in adjoints]
 
         def solve(group):
             n = len(group)
             phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
             emergent = diffusion._emergent(sources, phi)
-            d_response = np.zeros((ny * nx, n * len(same)))  # dE_p/dR' on every pixel, per pattern and channel
-            for k, c in enumerate(same):
-                for column, lights in enumerate(group):
-                    residual = _read_windows(emergent[:, column], lights, flat, inside)
-                    residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
-                    squares.append(area**2 * float(np.sum(residual**2)))
-                    d_response[:, k * n + column] = np.bincount(flat[lights][inside[lights]],
-                                                                2.0 * area**2 * residual[inside[lights]], ny * nx)
+            d_response = np.zeros((ny * nx, n * len(adjoints)))  # dE_p/dR' on every pixel, per pattern and adjoint
+            for k, summed in enumerate(adjoints):
+                for c in summed:
+                    for column, lights in enumerate(group):
+                        residual = _read_windows(emergent[:, column], lights, flat, inside)
+                        residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
+                        squares.append(area**2 * float(np.sum(residual**2)))
+                        d_response[:, k * n + column] += np.bincount(
+                            flat[lights][inside[lights]], 2.0 * area**2 * residual[inside[lights]], ny * nx)
             adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape[0], -1)
             psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance)
             with lock:
@@ -365,6 +385,6 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
             progress.advance(n)
 
         _for_each(solve, groups, workers)
-        for c, gradient in zip(same, gradients):
-            d_kappa[..., c], d_sigma[..., c] = gradient.result(sources)
+        for out, gradient in zip([index] if tied else same, gradients):
+            d_kappa[..., out], d_sigma[..., out] = gradient.result(sources)
     return math.fsum(squares), d_kappa, d_sigma

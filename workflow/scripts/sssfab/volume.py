@@ -191,16 +191,30 @@ def voxelise(volume: LayeredVolume, materials, nz: int):
     return kappa, sigma_a, hz
 
 
-def boundary_gradient(volume: LayeredVolume, materials, hz: float, d_kappa: np.ndarray, d_sigma_a: np.ndarray):
+def boundary_gradient(volume: LayeredVolume, materials, hz: float, d_kappa: np.ndarray, d_sigma_a: np.ndarray,
+                      channels: list[list[int]] | None = None):
     """dE/d(depth of each inner boundary) [Ny, Nx, N_l + 1] from dE/dkappa and dE/dsigma_a per cell.
 
     Moving the boundary between layers l-1 and l down by dh changes only the cell
     that holds it, by dkappa = (kappa_{l-1} - kappa_l) dh / hz (and likewise
     sigma_a): the derivative of the blend of :func:`voxelise` (Eq. 11 and 12).
     The outer faces and boundaries next to an absent layer get 0.
+
+    ``channels``: what the gradients' last axis holds, entry g the sum over the channels of group g
+    (tied channels, whose coefficients are equal in every material); default one entry per channel.
     """
     kappa_of = np.array([1.0 / (3.0 * m.sigma_t_prime) for m in materials])
     sigma_of = np.array([m.sigma_a for m in materials])
+    channels = [[c] for c in range(kappa_of.shape[1])] if channels is None else channels
+    if d_kappa.shape[-1] != len(channels) or d_sigma_a.shape != d_kappa.shape:
+        raise ValueError(f"dE/dkappa {d_kappa.shape} and dE/dsigma_a {d_sigma_a.shape} must have one entry per "
+                         f"channel group {channels} last")
+    for group in channels:
+        for values in (kappa_of, sigma_of):
+            if not np.all(values[:, group] == values[:, group[:1]]):
+                raise ValueError(f"channels {group} are tied but the materials' coefficients differ in them")
+    first = [group[0] for group in channels]
+    kappa_of, sigma_of = kappa_of[:, first], sigma_of[:, first]
     nz = d_kappa.shape[0]
     gradient = np.zeros(volume.boundaries.shape)
     ny, nx, n_layers = volume.materials.shape
