@@ -54,12 +54,15 @@ def max_relative(value, reference):
     return float(np.max(np.abs(value[nonzero] - reference[nonzero]) / np.abs(reference[nonzero])))
 
 
+@pytest.mark.parametrize("rows", [False, True], ids=["cells", "rows"])
 @pytest.mark.parametrize("boundaries", BOUNDARIES)
-def test_operator_apply_equals_the_reference_matrix(double, boundaries):
+def test_operator_apply_equals_the_reference_matrix(double, boundaries, rows):
+    """Both stencil layouts (one work item per cell or per row), whichever the device would use."""
     rng, grid, kappa, sigma_a = heterogeneous(0)
     channels = np.array([0, 1, 2, 2, 0])
     vectors = rng.standard_normal((len(channels),) + grid.shape)
     solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, boundaries, precision=double)
+    solver.stencil_rows = rows
     applied = solver.apply(vectors, channels)
     for b, c in enumerate(channels):
         matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, boundaries).matrix
@@ -256,6 +259,7 @@ def test_stencil_throughput_reports_consistent_rates():
     assert result["bytes_per_apply"] == itemsize * 120 * (2 * n_batch + 4 * n_batch)
     assert result["gb_per_s"] == pytest.approx(result["bytes_per_apply"] / result["seconds_per_apply"] / 1e9)
     assert result["vector_applies_per_s"] == pytest.approx(n_batch * result["applies_per_s"])
+    assert result["layout"] in ("cells", "rows")
 
 
 def test_tied_channels_sum_their_adjoints_as_the_probing_reference(double):

@@ -89,12 +89,11 @@ def stencil_reference(kappa, sigma_a, grid, memory: float):
     operator = diffusion.Operator(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
     matrix = operator.matrix.tocsr()
     x = np.random.default_rng(2).standard_normal(matrix.shape[0])
-    matrix @ x
-    repeats = 20
-    start = time.perf_counter()
-    for _ in range(repeats):
+    seconds = np.inf
+    for _ in range(21):  # the best of 20 after one that warms up, as the triad and the OpenCL stencil
+        start = time.perf_counter()
         matrix @ x
-    seconds = (time.perf_counter() - start) / repeats
+        seconds = min(seconds, time.perf_counter() - start)
     moved = matrix.data.nbytes + matrix.indices.nbytes + matrix.indptr.nbytes + 2 * x.nbytes
     rate = moved / seconds / 1e9
     print(f"  reference (scipy CSR matvec, float64): {seconds * 1e3:.1f} ms per apply, {rate:.1f} GB/s "
@@ -109,7 +108,8 @@ def stencil_opencl(shape, memory: float):
     except Exception as error:  # no OpenCL platform or device: say so and go on
         print(f"  opencl: not measured ({type(error).__name__}: {error})")
         return
-    print(f"  opencl ({figures['device']}, {figures['precision']}): {figures['seconds_per_apply'] * 1e3:.1f} ms per "
+    print(f"  opencl ({figures['device']}, {figures['precision']}, a work item per {figures['layout'][:-1]}): "
+          f"{figures['seconds_per_apply'] * 1e3:.1f} ms per "
           f"batched apply of 6, {figures['gb_per_s']:.1f} GB/s ({figures['gb_per_s'] / memory:.0%} of the triad's), "
           f"{figures['vector_applies_per_s'] * np.prod(shape) / 1e6:.0f} M cells/s")
 

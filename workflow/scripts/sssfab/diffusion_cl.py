@@ -9,7 +9,9 @@ with the same public functions :func:`responses` and
 * the operator M is applied matrix-free (7-point stencil with per-face
   conductances, boundary conductances and sigma_a V on the diagonal) to a batch
   of vectors [n_batch, nz, ny, nx]; a batch holds right-hand sides of all 3
-  channels, each tagged with its channel;
+  channels, each tagged with its channel; one work item per cell on GPUs,
+  per row along x on CPUs (whose compilers vectorise the row's loops: about
+  twice the throughput on PoCL);
 * every solve is preconditioned conjugate gradients batched over the right-hand
   sides, with the reference's preconditioner (each z column's tridiagonal block
   solved exactly, one work item per right-hand side and column) and its
@@ -200,6 +202,7 @@ class DiffusionSolver:
         if np.any(kappa <= 0) or np.any(sigma_a < 0):
             raise ValueError("kappa must be positive and sigma_a non-negative")
         self.compute = compute_for(device, precision)
+        self.stencil_rows = bool(self.compute.device.type & cl.device_type.CPU)  # the stencil's layout (kernels)
         self.grid, self.boundaries = grid, boundaries
         self.n_cells = int(np.prod(grid.shape))
         self.tolerance = CG_TOLERANCE if self.compute.precision == "double" else SINGLE_CG_TOLERANCE
@@ -238,7 +241,9 @@ class DiffusionSolver:
 
     def _apply(self, x: cla.Array, out: cla.Array, channel: cla.Array, active: cla.Array):
         n_batch = channel.size
-        self.compute.run("apply_operator", (n_batch * self.n_cells,), x.data, out.data, channel.data, active.data,
+        nz, ny, _ = self.grid.shape
+        name, size = ("apply_operator_rows", n_batch * nz * ny) if self.stencil_rows else ("apply_operator", n_batch * self.n_cells)
+        self.compute.run(name, (size,), x.data, out.data, channel.data, active.data,
                          self.diagonal.data, self.cz.data, self.cy.data, self.cx.data, *self._shape_args,
                          np.int32(n_batch))
 
@@ -503,13 +508,14 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
 def stencil_throughput(shape: tuple[int, int, int], n_batch: int, repeats: int, *,
                        device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
                        seed: int = 0) -> dict:
-    """Time ``repeats`` applications of M to a batch of ``n_batch`` random vectors on a grid ``shape`` (nz, ny, nx).
+    """The best time of ``repeats`` applications of M (after one more that warms up) to a batch of ``n_batch``
+    random vectors on a grid ``shape`` (nz, ny, nx), as the triad of the benchmark takes its best.
 
     Vector b uses channel b mod 3 of a random heterogeneous volume (1 mm x 1 mm x 0.1 mm cells).
     ``bytes_per_apply`` is the least traffic of one batched apply: each vector read and each
     result written once, plus the 4 coefficient arrays of the channels used.
-    Returns device, precision, bytes_per_apply, seconds_per_apply, gb_per_s (1e9 bytes/s),
-    applies_per_s (batched applies) and vector_applies_per_s.
+    Returns device, precision, layout (of the stencil's work items: "cells" or "rows"), bytes_per_apply,
+    seconds_per_apply, gb_per_s (1e9 bytes/s), applies_per_s (batched applies) and vector_applies_per_s.
     """
     if n_batch < 1 or repeats < 1:
         raise ValueError(f"n_batch and repeats must be >= 1, got {n_batch} and {repeats}")
@@ -523,17 +529,17 @@ def stencil_throughput(shape: tuple[int, int, int], n_batch: int, repeats: int, 
     out = c.zeros(x.shape)
     channel = c.integers(np.arange(n_batch) % CHANNELS)
     active = cla.zeros(c.queue, n_batch, np.int32) + 1
-    solver._apply(x, out, channel, active)
-    c.queue.finish()
-    start = time.perf_counter()
-    for _ in range(repeats):
+    seconds = np.inf
+    for _ in range(repeats + 1):  # the first warms the device up
+        start = time.perf_counter()
         solver._apply(x, out, channel, active)
-    c.queue.finish()
-    seconds = (time.perf_counter() - start) / repeats
+        c.queue.finish()
+        seconds = min(seconds, time.perf_counter() - start)
     moved = c.dtype.itemsize * solver.n_cells * (2 * n_batch + 4 * min(n_batch, CHANNELS))
     return {
         "device": c.device.name,
         "precision": c.precision,
+        "layout": "rows" if solver.stencil_rows else "cells",
         "bytes_per_apply": moved,
         "seconds_per_apply": seconds,
         "gb_per_s": moved / seconds / 1e9,

@@ -112,7 +112,8 @@ __kernel void column_factors(__global const real *diagonal, __global const real 
     }
 }
 
-/* out = M x for every active right-hand side: the 7-point stencil. */
+/* out = M x for every active right-hand side: the 7-point stencil, one work item per cell (the layout for
+ * GPUs, whose neighbouring work items then read neighbouring cells). */
 __kernel void apply_operator(__global const real *x, __global real *out,
                              __global const int *channel, __global const int *active,
                              __global const real *diagonal, __global const real *cz,
@@ -138,6 +139,39 @@ __kernel void apply_operator(__global const real *x, __global real *out,
     if (xi > 0) s -= cx[co - 1] * x[i - 1];
     if (xi < nx - 1) s -= cx[co] * x[i + 1];
     out[i] = s;
+}
+
+/* The same, one work item per row along x of one right-hand side (the layout for CPUs, whose compilers
+ * vectorise the loop over x). A z or y neighbour row outside the grid is replaced by the row itself with
+ * weight 0, so that one loop serves every row. */
+__kernel void apply_operator_rows(__global const real *x, __global real *out,
+                                  __global const int *channel, __global const int *active,
+                                  __global const real *diagonal, __global const real *cz,
+                                  __global const real *cy, __global const real *cx,
+                                  int nz, int ny, int nx, int n_batch)
+{
+    const long row = get_global_id(0);
+    if (row >= (long)n_batch * nz * ny) return;
+    const int b = (int)(row / ((long)nz * ny));
+    if (!active[b]) return;
+    const int zy = (int)(row - (long)b * nz * ny);
+    const int z = zy / ny, y = zy % ny;
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long at = row * nx, coefficient = channel[b] * n + (long)zy * nx;
+    const long below = z < nz - 1 ? plane : 0, above = z > 0 ? plane : 0;
+    const long next = y < ny - 1 ? nx : 0, previous = y > 0 ? nx : 0;
+    const real w_below = below ? 1 : 0, w_above = above ? 1 : 0, w_next = next ? 1 : 0, w_previous = previous ? 1 : 0;
+    __global const real *xs = x + at;
+    __global const real *d = diagonal + coefficient, *fx = cx + coefficient;
+    __global const real *f_below = cz + coefficient, *f_above = cz + coefficient - above;
+    __global const real *f_next = cy + coefficient, *f_previous = cy + coefficient - previous;
+    __global real *o = out + at;
+    for (int i = 0; i < nx; ++i)
+        o[i] = d[i] * xs[i] - w_below * f_below[i] * xs[i + below] - w_above * f_above[i] * xs[i - above]
+               - w_next * f_next[i] * xs[i + next] - w_previous * f_previous[i] * xs[i - previous];
+    for (int i = 1; i < nx; ++i) o[i] -= fx[i - 1] * xs[i - 1];
+    for (int i = 0; i < nx - 1; ++i) o[i] -= fx[i] * xs[i + 1];
 }
 
 /* out = P^-1 r, P the z-column blocks of M (block Jacobi, as sssfab.diffusion): one work item per
