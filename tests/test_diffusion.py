@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from sssfab import diffusion, optics
+from sssfab.engine import Engine
 from sssfab.materials import Material
 from sssfab.volume import LayeredVolume, boundary_gradient, voxelise
 
@@ -15,8 +16,13 @@ MATERIALS = [
 ]
 
 
-def heterogeneous(rng, shape=(6, 5, 5), spacing=(0.2, 1.0, 1.0)):
-    grid = diffusion.Grid(shape, spacing)
+GRADED_CELLS = (0.1, 0.12, 0.17, 0.25, 0.4, 0.6)  # mm, top first
+
+
+def heterogeneous(rng, shape=(6, 5, 5), spacing=(0.2, 1.0, 1.0), z_cells=None):
+    """A random volume; ``z_cells``: on the graded grid of those depths instead of ``spacing[0]``."""
+    grid = (diffusion.Grid(shape, spacing) if z_cells is None
+            else diffusion.Grid.graded(z_cells, shape[1], shape[2], spacing[1], spacing[2]))
     kappa = rng.uniform(0.1, 0.4, shape + (3,))
     sigma_a = rng.uniform(0.005, 0.05, shape + (3,))
     return grid, kappa, sigma_a
@@ -32,8 +38,9 @@ def layered_volume(rng, ny=4, nx=4, thickness=1.2):
     return LayeredVolume(("a", "b", "c"), materials, boundaries, (1.0, 1.0, 0.1))
 
 
-def test_responses_are_reciprocal():
-    grid, kappa, sigma_a = heterogeneous(np.random.default_rng(0))
+@pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
+def test_responses_are_reciprocal(z_cells):
+    grid, kappa, sigma_a = heterogeneous(np.random.default_rng(0), z_cells=z_cells)
     window = 2
     local = diffusion.responses(kappa, sigma_a, grid, window)
     _, ny, nx = grid.shape
@@ -73,9 +80,10 @@ def central_difference(function, x, direction, step):
     return (function(x + step * direction) - function(x - step * direction)) / (2 * step)
 
 
-def test_the_adjoint_gradient_matches_finite_differences_per_channel():
+@pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
+def test_the_adjoint_gradient_matches_finite_differences_per_channel(z_cells):
     rng = np.random.default_rng(3)
-    grid, kappa, sigma_a = heterogeneous(rng)
+    grid, kappa, sigma_a = heterogeneous(rng, z_cells=z_cells)
     target = diffusion.responses(kappa, sigma_a, grid, 2) * (1 + 0.1 * rng.standard_normal((5, 5, 5, 5, 3)))
     _, d_kappa, d_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
     for channel in range(3):
@@ -92,22 +100,23 @@ def test_the_adjoint_gradient_matches_finite_differences_per_channel():
             assert np.sum(d_sigma * direction_s) == pytest.approx(numeric_s, rel=1e-4)
 
 
-def test_the_boundary_depth_gradient_matches_finite_differences():
+@pytest.mark.parametrize("z_cells", [None, (0.05, 0.07, 0.1, 0.13, 0.17, 0.23, 0.45)], ids=["uniform", "graded"])
+def test_the_boundary_depth_gradient_matches_finite_differences(z_cells):
     """Eq. 11 and 12: the chain from cell properties to boundary depths, through the blended voxels."""
     rng = np.random.default_rng(4)
     volume = layered_volume(rng)
-    nz = 12
-    kappa, sigma_a, hz = voxelise(volume, MATERIALS, nz)
-    grid = diffusion.Grid((nz, 4, 4), (hz, 1.0, 1.0))
+    nz = 12 if z_cells is None else len(z_cells)
+    kappa, sigma_a, hz = voxelise(volume, MATERIALS, nz, z_cells)
+    grid = diffusion.Grid((nz, 4, 4), (hz, 1.0, 1.0), z_cells)
     target = diffusion.responses(kappa, sigma_a, grid, 1) * (1 + 0.1 * rng.standard_normal((4, 4, 3, 3, 3)))
 
     def error(boundaries):
         moved = LayeredVolume(volume.material_names, volume.materials, boundaries, volume.voxel_mm)
-        k, s, _ = voxelise(moved, MATERIALS, nz)
+        k, s, _ = voxelise(moved, MATERIALS, nz, z_cells)
         return diffusion.objective_and_gradient(k, s, grid, target)[0]
 
     _, d_kappa, d_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)
-    gradient = boundary_gradient(volume, MATERIALS, hz, d_kappa, d_sigma)
+    gradient = boundary_gradient(volume, MATERIALS, grid.hz, d_kappa, d_sigma)
     assert np.all(gradient[..., [0, -1]] == 0)
     for _ in range(10):
         direction = np.zeros(volume.boundaries.shape)
@@ -166,7 +175,7 @@ THREE_LAYERS = [(1.0, (2.0, 1.5, 3.0), (0.02, 0.01, 0.05)), (2.0, (1.0, 0.8, 0.6
 def laterally_uniform(layers, grid):
     """kappa, sigma_a [nz, ny, nx, 3] of ``layers`` [(thickness mm, sigma_s' [3], sigma_a [3]), ...], top first,
     on the black backing at their total thickness (each layer a whole number of cells)."""
-    depth = (np.arange(grid.shape[0]) + 0.5) * grid.spacing[0]
+    depth = np.cumsum(grid.hz) - 0.5 * grid.hz  # the cells' centres
     bottoms = np.cumsum([layer[0] for layer in layers])
     index = np.searchsorted(bottoms, depth)
     sigma_s = np.array([layer[1] for layer in layers])[index]
@@ -309,3 +318,27 @@ def test_sources_need_scattering_and_the_gradient_absorption():
     target = np.zeros((3, 3, 3, 3, 3))
     with pytest.raises(ValueError, match="sigma_a must be positive"):
         diffusion.objective_and_gradient(kappa, np.where(np.arange(3) == 0, 0.0, sigma_a), grid, target)
+
+
+def test_a_graded_grid_is_near_fine_equal_cells_with_fewer_cells_than_coarse_ones():
+    """Three layers (boundaries at 1.05 and 2.95 mm, on 5 mm) of 1 mm pixels: the centre light's whole response
+    on 0.05 mm cells against a graded grid (0.1 mm on top, each cell 1.15 times deeper, at most 0.4 mm) and
+    against equal 0.1 and 0.2 mm cells (measured, largest channel: Eq. 5 1.2e-5 graded with 18 cells,
+    4.7e-6 for 0.1 mm with 50, 4.0e-4 for 0.2 mm with 25)."""
+    materials = [Material(f"layer {i}", layer[2], layer[1]) for i, layer in enumerate(THREE_LAYERS)]
+    ny = nx = 17
+    boundaries = np.broadcast_to([0.0, 1.05, 2.95, 5.0], (ny, nx, 4)).copy()
+    index = np.broadcast_to(np.arange(3, dtype=np.int16), (ny, nx, 3)).copy()
+    volume = LayeredVolume(("a", "b", "c"), index, boundaries, (1.0, 1.0, 0.05))
+
+    def response(engine):
+        kappa, sigma_a, grid = engine.voxelise(volume, materials)
+        return diffusion.point_response(kappa, sigma_a, grid, (8, 8))[0], grid.shape[0]
+
+    fine, _ = response(Engine(simulation_z_mm=0.05))
+    graded, cells = response(Engine(simulation_z_mm=0.1, simulation_z_growth=1.15, simulation_z_max_mm=0.4))
+    errors = {"graded": eq5(graded, fine).max()}
+    for hz in (0.1, 0.2):
+        errors[hz] = eq5(response(Engine(simulation_z_mm=hz))[0], fine).max()
+    assert cells < 5.0 / 0.2 and errors["graded"] < 3e-5
+    assert errors[0.1] < errors[0.2] and errors["graded"] < 0.1 * errors[0.2]

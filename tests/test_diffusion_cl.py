@@ -35,9 +35,14 @@ def double():
     return "double"
 
 
-def heterogeneous(seed, shape=(6, 7, 8), spacing=(0.15, 0.9, 1.1)):
+GRADED_CELLS = (0.08, 0.1, 0.14, 0.2, 0.3, 0.45)  # mm, top first
+
+
+def heterogeneous(seed, shape=(6, 7, 8), spacing=(0.15, 0.9, 1.1), z_cells=None):
+    """A random volume; ``z_cells``: on the graded grid of those depths instead of ``spacing[0]``."""
     rng = np.random.default_rng(seed)
-    grid = diffusion.Grid(shape, spacing)
+    grid = (diffusion.Grid(shape, spacing) if z_cells is None
+            else diffusion.Grid.graded(z_cells, shape[1], shape[2], spacing[1], spacing[2]))
     kappa = rng.uniform(0.1, 0.4, shape + (3,))
     sigma_a = rng.uniform(0.005, 0.05, shape + (3,))
     return rng, grid, kappa, sigma_a
@@ -54,11 +59,12 @@ def max_relative(value, reference):
     return float(np.max(np.abs(value[nonzero] - reference[nonzero]) / np.abs(reference[nonzero])))
 
 
+@pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
 @pytest.mark.parametrize("rows", [False, True], ids=["cells", "rows"])
 @pytest.mark.parametrize("boundaries", BOUNDARIES)
-def test_operator_apply_equals_the_reference_matrix(double, boundaries, rows):
+def test_operator_apply_equals_the_reference_matrix(double, boundaries, rows, z_cells):
     """Both stencil layouts (one work item per cell or per row), whichever the device would use."""
-    rng, grid, kappa, sigma_a = heterogeneous(0)
+    rng, grid, kappa, sigma_a = heterogeneous(0, z_cells=z_cells)
     channels = np.array([0, 1, 2, 2, 0])
     vectors = rng.standard_normal((len(channels),) + grid.shape)
     solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, boundaries, precision=double)
@@ -118,8 +124,9 @@ def test_responses_are_reciprocal(double):
     assert max_relative(np.array(back), np.array(forth)) < 1e-6
 
 
-def test_objective_and_gradient_agree_with_the_reference(double):
-    rng, grid, kappa, sigma_a = heterogeneous(4)
+@pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
+def test_objective_and_gradient_agree_with_the_reference(double, z_cells):
+    rng, grid, kappa, sigma_a = heterogeneous(4, z_cells=z_cells)
     target = noisy_target(rng, kappa, sigma_a, grid, 2)
     total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision=double)
     reference_total, reference_kappa, reference_sigma = diffusion.objective_and_gradient(kappa, sigma_a, grid, target)

@@ -31,7 +31,9 @@ def test_the_schema_defaults_are_the_engine_defaults(section_schema):
 
 
 @pytest.mark.parametrize("key, value", [("implementation", "cuda"), ("device", "first"), ("precision", "half"),
-                                        ("simulation_z_mm", 0), ("tolerance", 0.5), ("workers", 0), ("speed", 1)])
+                                        ("simulation_z_mm", 0), ("simulation_z_growth", 0.9),
+                                        ("simulation_z_growth", 2.5), ("simulation_z_max_mm", 0), ("tolerance", 0.5),
+                                        ("workers", 0), ("speed", 1)])
 def test_the_schema_and_the_engine_refuse_bad_settings_naming_the_key(section_schema, key, value):
     with pytest.raises(jsonschema.ValidationError):
         jsonschema.validate({key: value}, section_schema)
@@ -108,13 +110,14 @@ def off_faces(volume: LayeredVolume, rng) -> LayeredVolume:
     return LayeredVolume(volume.material_names, volume.materials, boundaries, volume.voxel_mm)
 
 
-@pytest.mark.parametrize("materials, adjoints", [(MATERIALS, 3), (GREY, 1)])
-def test_the_depth_gradient_matches_finite_differences(materials, adjoints, monkeypatch):
+@pytest.mark.parametrize("materials, adjoints, growth", [(MATERIALS, 3, 1.0), (GREY, 1, 1.0), (GREY, 1, 1.3)],
+                         ids=["colour", "grey", "grey graded"])
+def test_the_depth_gradient_matches_finite_differences(materials, adjoints, growth, monkeypatch):
     """Eq. 11 and 12 through the engine; grey materials tie the channels (one adjoint for all three),
-    which must give the per-channel result."""
+    which must give the per-channel result; also on a graded simulation grid."""
     rng = np.random.default_rng(8)
     volume = off_faces(two_layers(0.25), rng)
-    engine = Engine(tolerance=1e-2, workers=1)
+    engine = Engine(tolerance=1e-2, workers=1, simulation_z_mm=0.1 if growth > 1 else None, simulation_z_growth=growth)
     kappa, sigma_a, grid = engine.voxelise(volume, materials)
     target = engine.responses(kappa, sigma_a, grid, engine.window(kappa, sigma_a, grid))
     target *= 1 + 0.1 * rng.standard_normal(target.shape)
@@ -130,7 +133,7 @@ def test_the_depth_gradient_matches_finite_differences(materials, adjoints, monk
     value, gradient = engine.objective_and_depth_gradient(volume, materials, target)
     assert gradients == [adjoints]
     _, d_kappa, d_sigma = engine.objective_and_gradient(kappa, sigma_a, grid, target)
-    np.testing.assert_allclose(gradient, boundary_gradient(volume, materials, grid.spacing[0], d_kappa, d_sigma),
+    np.testing.assert_allclose(gradient, boundary_gradient(volume, materials, grid.hz, d_kappa, d_sigma),
                                rtol=1e-9, atol=1e-12 * np.abs(gradient).max())
 
     def error(boundaries):
@@ -177,3 +180,18 @@ def test_the_opencl_depth_gradient_agrees_with_the_reference(materials, double_d
     expected_value, expected = reference.objective_and_depth_gradient(volume, materials, target)
     assert value == pytest.approx(expected_value, rel=1e-4)
     np.testing.assert_allclose(gradient, expected, rtol=1e-4, atol=1e-4 * np.abs(expected).max())
+
+
+def test_a_graded_grid_grows_from_the_top_cell_to_the_deepest_and_fills_the_thickness():
+    cells = Engine(simulation_z_growth=1.2, simulation_z_max_mm=0.5).z_cells(6.0, 0.1)
+    assert cells.sum() == pytest.approx(6.0, rel=1e-12)
+    scale = cells[0] / 0.1  # the one factor that makes them fill the thickness
+    assert 0.9 < scale <= 1.0
+    np.testing.assert_allclose(cells, scale * np.minimum(0.1 * 1.2 ** np.arange(len(cells)), 0.5), rtol=1e-12)
+    kappa, sigma_a, grid = Engine(simulation_z_mm=0.25, simulation_z_growth=1.2).voxelise(two_layers(), MATERIALS)
+    assert grid.shape[0] == len(grid.z_cells) == kappa.shape[0] and grid.hz.sum() == pytest.approx(2.0)
+    # Every cell holds its materials by their depth share: the column's mean is the thickness-weighted one.
+    column = np.sum(sigma_a[:, 0, 3] * grid.hz[:, None], axis=0) / 2.0
+    first = 0.6 + 0.1 * 3
+    np.testing.assert_allclose(column, (first * MATERIALS[0].sigma_a + (2.0 - first) * MATERIALS[1].sigma_a) / 2.0,
+                               rtol=1e-12)

@@ -2,10 +2,12 @@
 evaluation and one gradient of a 130 x 130 x 60 volume (1 x 1 x 0.1 mm voxels).
 
 Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick] [--sets reference translucent]
-[--workers N] [--steps forward gradient channel-gradient] [--no-opencl] [--z-mm HZ] [--z-accuracy HZ ...]`` (prints figures;
-asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in z, windows for
-1e-2, the reference set unless ``--sets`` names others. ``--z-mm``: a coarser simulation grid over the same
-volume. ``--z-accuracy 0.05 0.1 0.2``: what coarser cells cost, as Eq. 5 against the finest (no timings).
+[--workers N] [--steps forward gradient channel-gradient] [--no-opencl] [--z-mm Z] [--z-accuracy Z ...]``
+(prints figures; asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in
+z, windows for 1e-2, the reference set unless ``--sets`` names others. A simulation grid Z over the same
+volume is "HZ" (equal cells, mm) or "TOP:GROWTH:MAX" (graded, :meth:`sssfab.engine.Engine.z_cells`):
+``--z-mm`` for the timings, ``--z-accuracy 0.05 0.1 0.2 0.05:1.15:0.3``: what each grid costs, as Eq. 5
+against the first (no timings).
 Channels of equal coefficients (both sets are grey) share their forward solves, and for the gradient with
 respect to the boundary depths (what an optimiser needs) also their adjoint solves (tied channels).
 
@@ -29,8 +31,9 @@ import tracemalloc
 import numpy as np
 
 from sssfab import diffusion, probing
+from sssfab.engine import Engine
 from sssfab.materials import Material
-from sssfab.volume import LayeredVolume, boundary_gradient, voxelise
+from sssfab.volume import LayeredVolume, boundary_gradient
 
 THICKNESS_MM = 6.0
 VOXEL_MM = (1.0, 1.0, 0.1)
@@ -56,24 +59,30 @@ def bandwidth(elements: int, repeats: int = 5) -> float:
     return TRIAD_BYTES * elements / best / 1e9
 
 
-def layered_volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
-    """The benchmark's LayeredVolume with ``layers`` (sigma_s', sigma_a) and voxels ``z_mm`` deep, and its materials."""
+def layered_volume(columns: int, layers) -> tuple:
+    """The benchmark's LayeredVolume with ``layers`` (sigma_s', sigma_a), and its materials."""
     materials = [Material(f"layer {i}", [a] * 3, [s] * 3) for i, (s, a) in enumerate(layers)]
     y, x = (np.mgrid[0:columns, 0:columns] + 0.5) / columns
     first = 1.5 + 0.5 * np.sin(2 * np.pi * x) * np.cos(np.pi * y)
     second = first + 2.5 + 0.5 * np.cos(2 * np.pi * (x + 0.5 * y))
     boundaries = np.stack([np.zeros_like(x), first, second, np.full_like(x, THICKNESS_MM)], axis=-1)
     index = np.broadcast_to(np.arange(3, dtype=np.int16), (columns, columns, 3)).copy()
-    return LayeredVolume(tuple(m.name for m in materials), index, boundaries, VOXEL_MM[:2] + (z_mm,)), materials
+    return LayeredVolume(tuple(m.name for m in materials), index, boundaries, VOXEL_MM), materials
 
 
-def volume(columns: int, layers, z_mm: float = VOXEL_MM[2]) -> tuple:
+def z_engine(spec: str) -> Engine:
+    """The engine whose simulation grid ``spec`` names: "HZ" (mm, equal cells) or "TOP:GROWTH:MAX" (graded)."""
+    values = [float(part) for part in spec.split(":")]
+    if len(values) == 1:
+        return Engine(simulation_z_mm=values[0])
+    top, growth, largest = values
+    return Engine(simulation_z_mm=top, simulation_z_growth=growth, simulation_z_max_mm=largest)
+
+
+def volume(columns: int, layers, z: str = str(VOXEL_MM[2])) -> tuple:
     """kappa, sigma_a [nz, n, n, 3] and the grid of the benchmark volume with ``layers`` (sigma_s', sigma_a)
-    and cells ``z_mm`` thick."""
-    layered, materials = layered_volume(columns, layers, z_mm)
-    nz = int(round(THICKNESS_MM / z_mm))
-    kappa, sigma_a, hz = voxelise(layered, materials, nz)
-    return kappa, sigma_a, diffusion.Grid((nz, columns, columns), (hz, VOXEL_MM[1], VOXEL_MM[0]))
+    on the simulation grid ``z`` (:func:`z_engine`)."""
+    return z_engine(z).voxelise(*layered_volume(columns, layers))
 
 
 def measured(step):
@@ -114,8 +123,8 @@ def stencil_opencl(shape, memory: float):
           f"{figures['vector_applies_per_s'] * np.prod(shape) / 1e6:.0f} M cells/s")
 
 
-def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: int, steps: list[str]):
-    kappa, sigma_a, grid = volume(columns, SETS[name], z_mm)
+def evaluate(name: str, columns: int, z: str, tolerance: float, workers: int, steps: list[str]):
+    kappa, sigma_a, grid = volume(columns, SETS[name], z)
     print(f"{name} set, {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells, {workers} worker(s):", flush=True)
     window, seconds, peak = measured(lambda: probing.volume_window(kappa, sigma_a, grid, tolerance=tolerance))
     spacing = probing.spacing_of(window, window)
@@ -132,13 +141,13 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
     else:  # the gradient's cost does not depend on the target's values
         local = np.zeros(grid.shape[1:] + (side, side, diffusion.CHANNELS))
     if "gradient" in steps:
-        layered, materials = layered_volume(columns, SETS[name], z_mm)
+        layered, materials = layered_volume(columns, SETS[name])
 
         def depth_gradient():
             value, d_kappa, d_sigma = probing.objective_and_gradient(kappa, sigma_a, grid, local, tied=True,
                                                                      **options)
             groups = probing.channel_groups(kappa, sigma_a)
-            return value, boundary_gradient(layered, materials, grid.spacing[0], d_kappa, d_sigma, groups)
+            return value, boundary_gradient(layered, materials, grid.hz, d_kappa, d_sigma, groups)
 
         (objective, gradient), seconds, peak = measured(depth_gradient)
         print(f"  depth gradient, channels tied (E = {objective:.3e}, |dE/dh| = {np.linalg.norm(gradient):.3e}): "
@@ -151,15 +160,15 @@ def evaluate(name: str, columns: int, z_mm: float, tolerance: float, workers: in
               flush=True)
 
 
-def z_accuracy(name: str, columns: int, spacings_mm: list[float]):
-    """Eq. 5 error of the responses on coarser z grids against the finest of ``spacings_mm``: 16 lights on a
-    4 x 4 lattice of the benchmark volume at ``columns`` x ``columns``, every light's whole response."""
-    finest = min(spacings_mm)
+def z_accuracy(name: str, columns: int, grids: list[str]):
+    """Eq. 5 error of the responses on the simulation grids ``grids`` (:func:`z_engine`) against the first:
+    16 lights on a 4 x 4 lattice of the benchmark volume at ``columns`` x ``columns``, every light's whole
+    response."""
     lights = np.array([(y * columns + x) for y in range(columns // 8, columns, columns // 4)
                        for x in range(columns // 8, columns, columns // 4)])
-    fields = {}
-    for z_mm in sorted(spacings_mm):
-        kappa, sigma_a, grid = volume(columns, SETS[name], z_mm)
+    reference = None
+    for z in grids:
+        kappa, sigma_a, grid = volume(columns, SETS[name], z)
         start = time.perf_counter()
         out = np.zeros((columns * columns, len(lights), diffusion.CHANNELS))
         for c in probing.channel_groups(kappa, sigma_a):
@@ -167,12 +176,11 @@ def z_accuracy(name: str, columns: int, spacings_mm: list[float]):
             sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, operator.boundaries)
             emergent = diffusion._emergent(sources, operator.solve(diffusion.lights_rhs(sources, lights), 1e-8))
             out[..., c] = emergent[..., None]
-        fields[z_mm] = out
         seconds = time.perf_counter() - start
-        reference = fields[finest]
+        reference = out if reference is None else reference
         error = np.sum((out - reference) ** 2, axis=0) / np.sum(reference**2, axis=0)
         total = np.sum(out, axis=0) / np.sum(reference, axis=0) - 1.0
-        print(f"  {name} set, hz = {z_mm:g} mm ({grid.shape[0]} cells deep): Eq. 5 against hz = {finest:g} mm "
+        print(f"  {name} set, z grid {z} ({grid.shape[0]} cells deep): Eq. 5 against {grids[0]} "
               f"mean {error.mean():.2e}, max {error.max():.2e}; totals {total.min():+.2%} to {total.max():+.2%}; "
               f"{seconds:.1f} s for {len(lights)} lights", flush=True)
 
@@ -188,29 +196,31 @@ def main():
                              "solve per pattern); channel-gradient: dE/dkappa, dE/dsigma_a per channel (three); "
                              "a gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")
-    parser.add_argument("--z-mm", type=float, help="cell depth of the simulation grid (default 0.1 mm, 0.3 if --quick)")
-    parser.add_argument("--z-accuracy", nargs="+", type=float, metavar="HZ_MM",
-                        help="instead of the timings: Eq. 5 of responses on these z spacings (mm) against the finest, "
+    parser.add_argument("--z-mm", metavar="HZ | TOP:GROWTH:MAX",
+                        help="the simulation grid: cell depth (mm; default 0.1, 0.3 if --quick), or a graded grid's "
+                             "top cell, growth and deepest cell")
+    parser.add_argument("--z-accuracy", nargs="+", metavar="HZ | TOP:GROWTH:MAX",
+                        help="instead of the timings: Eq. 5 of responses on these simulation grids against the first, "
                              "on 40 x 40 columns")
     args = parser.parse_args()
     if args.z_accuracy:
         for name in args.sets or list(SETS):
             z_accuracy(name, 40, args.z_accuracy)
         return
-    columns, z_mm, tolerance = (40, 0.3, 1e-2) if args.quick else (130, VOXEL_MM[2], probing.TOLERANCE)
-    z_mm = args.z_mm or z_mm
+    columns, z, tolerance = (40, "0.3", 1e-2) if args.quick else (130, str(VOXEL_MM[2]), probing.TOLERANCE)
+    z = args.z_mm or z
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
     tracemalloc.start()
     memory = bandwidth(TRIAD_ELEMENTS // (16 if args.quick else 1))
     print(f"memory bandwidth (numpy triad, {TRIAD_BYTES} bytes moved per element): {memory:.1f} GB/s", flush=True)
-    kappa, sigma_a, grid = volume(columns, SETS["reference"], z_mm)
+    kappa, sigma_a, grid = volume(columns, SETS["reference"], z)
     print(f"stencil throughput on {grid.shape[2]} x {grid.shape[1]} x {grid.shape[0]} cells:", flush=True)
     stencil_reference(kappa, sigma_a, grid, memory)
     if not args.no_opencl:
         stencil_opencl(grid.shape, memory)
     for name in args.sets or (["reference"] if args.quick else list(SETS)):
-        evaluate(name, columns, z_mm, tolerance, args.workers, args.steps)
+        evaluate(name, columns, z, tolerance, args.workers, args.steps)
     print(f"load average {os.getloadavg()[0]:.1f} at the end; "
           f"resident peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
 

@@ -320,6 +320,27 @@ properties:
         type: [number, "null"]
         exclusiveMinimum: 0
         default: null
+      simulation_z_growth:
+        description: >
+          1 for equal cells; above 1 a graded grid whose top cell is
+          simulation_z_mm deep and each cell below this many times deeper
+          than the one above, up to simulation_z_max_mm
+          (sssfab.engine.Engine.z_cells): fine where the light enters,
+          coarse where the field is smooth. On the benchmark volume (6 mm)
+          0.1 mm, 1.15 and 0.4 mm make 20 cells instead of 60; against
+          0.05 mm cells they give Eq. 5 errors of 3e-6 and totals within
+          0.3 percent for the reference set (as 0.1 mm cells do), 5e-5 and
+          -1.0 percent for the translucent one (0.2 mm cells: 1e-5 and -0.3
+          percent), and cut the probed evaluation 2.4 times.
+        type: number
+        minimum: 1
+        maximum: 2
+        default: 1.0
+      simulation_z_max_mm:
+        description: Deepest cell of a graded grid (mm); null for no limit.
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: null
       tolerance:
         description: >
           Energy fraction of a light allowed outside its window, and the

@@ -4,13 +4,16 @@ This is the float64 NumPy/SciPy reference (direct sparse solves, for volumes of
 up to some 1e5 voxels); conventions as in :mod:`sssfab.optics` (mm, mm^-1, z
 down from the top, RGB last).
 
-Discretisation. Cell-centred finite volumes on a regular grid of nz x ny x nx
-cells of size hz x hy x hx (mm; anisotropic allowed). Eq. 7,
-div(kappa grad phi) - sigma_a phi = 0, becomes per cell
+Discretisation. Cell-centred finite volumes on a grid of nz x ny x nx cells of
+size hz x hy x hx (mm; anisotropic allowed), or graded in z: layer z of cells
+hz_z deep (:class:`Grid`). Eq. 7, div(kappa grad phi) - sigma_a phi = 0,
+becomes per cell
 sum_faces C_f (phi - phi_neighbour) + sigma_a V phi + sum_boundary G_b phi = b (the light's source, below),
-with face conductances C_f = (A_f / h_f) 2 kappa kappa' / (kappa + kappa')
-(harmonic mean: flux continuity across material boundaries). The matrix is
-symmetric positive definite, so responses are reciprocal.
+with face conductances C_f = A_f / (h / (2 kappa) + h' / (2 kappa')) for cells of
+extents h, h' along the face's normal (flux continuity across material
+boundaries; on equal cells (A_f / h) 2 kappa kappa' / (kappa + kappa'), the
+harmonic mean). The matrix is symmetric positive definite, so responses are
+reciprocal.
 
 Boundaries. Every face of the block carries the Robin condition of Eq. 8
 without its source term, phi + 2 c kappa dphi/dn = 0 (outward normal n): from
@@ -27,10 +30,10 @@ A = hx hy), uniformly over it. Its source, and the detector of the light
 emerging from a pixel, are one distribution down the pixel's column: cell z
 (top first) holds
 
-    b[z] = nu(alpha'_z) exp(-2 tau_z) (1 - exp(-2 sigma_t'_z hz)),
+    b[z] = nu(alpha'_z) exp(-2 tau_z) (1 - exp(-2 sigma_t'_z hz_z)),
 
 with sigma_t' = 1 / (3 kappa), alpha' = 1 - 3 kappa sigma_a (= sigma_s' / sigma_t')
-and tau_z = hz sum_{z' < z} sigma_t'_z' the optical depth of the cell's top
+and tau_z = sum_{z' < z} hz_z' sigma_t'_z' the optical depth of the cell's top
 face: the cell's share of an exponential of rate 2 sigma_t' down the column.
 The response (mm^-2, per unit power entering at x_i, the normalisation of
 :func:`sssfab.optics.layered_profile`, in which targets are given) is
@@ -103,7 +106,7 @@ which gives (the derivation of the garbled Eq. 13 and 14):
   both the light at c and the detector at c, so with U_c[z] = psi_c[z] + sum_i D(c, i) phi_i[z]
   (on column c), dE/dp(v) gains sum_z U_c[z] db_c[z]/dp(v) for v in c. Cell v enters b[v]
   through nu and its share, and every b[z] below it through exp(-2 tau_z): with
-  E = exp(-2 tau_v), P = 1 - exp(-2 sigma_t'_v hz), nu' = dnu/dalpha' and
+  E = exp(-2 tau_v), P = 1 - exp(-2 sigma_t'_v hz) (hz: the depth of v), nu' = dnu/dalpha' and
   dsigma_t'/dkappa = -3 sigma_t'^2, dalpha'/dkappa = -3 sigma_a, dalpha'/dsigma_a = -3 kappa,
 
       db[v]/dsigma_a(v) = -3 kappa nu' E P,
@@ -116,6 +119,7 @@ solves M psi = +dE/dphi; tests check every term against finite differences.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,18 +137,44 @@ POSITIVE_ABSORPTION = ("sigma_a must be positive for the gradient (the source no
 
 @dataclass(frozen=True)
 class Grid:
-    """Cells [nz, ny, nx] of size (hz, hy, hx) in mm."""
+    """Cells [nz, ny, nx] of size (hz, hy, hx) in mm. A graded grid gives each layer of cells its own depth,
+    ``z_cells`` [nz] (mm, top first); its ``spacing[0]`` is their mean. Code reads the depths from :attr:`hz`."""
 
     shape: tuple[int, int, int]
     spacing: tuple[float, float, float]
+    z_cells: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        if self.z_cells is None:
+            return
+        cells = tuple(float(h) for h in self.z_cells)
+        if len(cells) != self.shape[0] or not min(cells) > 0:
+            raise ValueError(f"z_cells must hold {self.shape[0]} positive depths (mm), got {len(cells)}: {cells}")
+        if not math.isclose(self.spacing[0], sum(cells) / len(cells), rel_tol=1e-9):
+            raise ValueError(f"spacing[0] = {self.spacing[0]} must be the mean depth of z_cells, {sum(cells) / len(cells)}")
+        object.__setattr__(self, "z_cells", cells)
+
+    @classmethod
+    def graded(cls, z_cells, ny: int, nx: int, hy: float, hx: float) -> "Grid":
+        """The grid of cells ``z_cells`` [nz] deep (mm, top first) under ny x nx pixels of hy x hx mm."""
+        cells = tuple(float(h) for h in z_cells)
+        return cls((len(cells), ny, nx), (sum(cells) / len(cells), hy, hx), cells)
+
+    @property
+    def hz(self) -> np.ndarray:
+        """The depth of each layer of cells [nz] (mm)."""
+        if self.z_cells is None:
+            return np.full(self.shape[0], float(self.spacing[0]))
+        return np.array(self.z_cells)
 
     @property
     def pixel_area(self) -> float:
         return self.spacing[1] * self.spacing[2]
 
     @property
-    def cell_volume(self) -> float:
-        return self.spacing[0] * self.spacing[1] * self.spacing[2]
+    def cell_volumes(self) -> np.ndarray:
+        """The volume of the cells of each layer [nz, 1, 1] (mm^3), to broadcast over [nz, ny, nx]."""
+        return (self.hz * self.pixel_area)[:, None, None]
 
 
 @dataclass(frozen=True)
@@ -170,6 +200,14 @@ def _conductance(kappa, area, length, c):
     return value, derivative
 
 
+def face_conductance(k_lower, k_upper, area, h_lower, h_upper):
+    """The conductance A / (h / (2 k) + h' / (2 k')) of the face between two cells of depths (or widths)
+    h, h' along the face's normal (mm), and its derivatives in k and k'."""
+    denominator = h_lower * k_upper + h_upper * k_lower
+    value = 2.0 * area * k_lower * k_upper / denominator
+    return value, 2.0 * area * h_lower * k_upper**2 / denominator**2, 2.0 * area * h_upper * k_lower**2 / denominator**2
+
+
 class Operator:
     """The matrix M of one channel (module docstring) and what its derivatives need."""
 
@@ -179,31 +217,35 @@ class Operator:
             raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be the grid's {grid.shape}")
         if np.any(kappa <= 0) or np.any(sigma_a < 0):
             raise ValueError("kappa must be positive and sigma_a non-negative")
-        hz, hy, hx = grid.spacing
+        _, hy, hx = grid.spacing
+        hz = grid.hz[:, None, None]  # [nz, 1, 1]: the depth of each layer of cells
         self.grid, self.kappa, self.sigma_a, self.boundaries = grid, kappa, sigma_a, boundaries
         index = np.arange(kappa.size).reshape(grid.shape)
         self.index = index
-        # Interior faces along z, y, x: (cell, neighbour, area / length).
+        # Interior faces along z, y, x: (lower cells, upper cells, area, the two cells' extents along the
+        # axis), the last three broadcasting over the faces' slice of the grid.
         self.faces = []
-        for axis, (area, length) in enumerate(((hy * hx, hz), (hz * hx, hy), (hz * hy, hx))):
+        for axis, geometry in enumerate(((hy * hx, hz[:-1], hz[1:]), (hz * hx, hy, hy), (hz * hy, hx, hx))):
             lower, upper = _face_slices(axis)
-            self.faces.append((index[lower].ravel(), index[upper].ravel(), area / length))
+            self.faces.append((lower, upper) + geometry)
         # Boundary faces: (cells, area, length to the face times 2, c); the first entry is the top.
         c_top = boundary_coefficient(boundaries.eta)
         c_bottom, c_sides = boundaries.coefficient(boundaries.bottom), boundaries.coefficient(boundaries.sides)
+        side_y, side_x = np.broadcast_to(hz * hx, (nz, 1, nx)), np.broadcast_to(hz * hy, (nz, ny, 1))
         self.boundary_faces = [
-            (index[0].ravel(), hy * hx, hz, c_top),
-            (index[-1].ravel(), hy * hx, hz, c_bottom),
-            (index[:, 0, :].ravel(), hz * hx, hy, c_sides),
-            (index[:, -1, :].ravel(), hz * hx, hy, c_sides),
-            (index[:, :, 0].ravel(), hz * hy, hx, c_sides),
-            (index[:, :, -1].ravel(), hz * hy, hx, c_sides),
+            (index[0].ravel(), hy * hx, hz[0, 0, 0], c_top),
+            (index[-1].ravel(), hy * hx, hz[-1, 0, 0], c_bottom),
+            (index[:, 0, :].ravel(), side_y.ravel(), hy, c_sides),
+            (index[:, -1, :].ravel(), side_y.ravel(), hy, c_sides),
+            (index[:, :, 0].ravel(), side_x.ravel(), hx, c_sides),
+            (index[:, :, -1].ravel(), side_x.ravel(), hx, c_sides),
         ]
         k = kappa.ravel()
         rows, cols, values = [], [], []
-        diagonal = sigma_a.ravel() * grid.cell_volume
-        for a, b, ratio in self.faces:
-            conductance = ratio * 2.0 * k[a] * k[b] / (k[a] + k[b])
+        diagonal = (sigma_a * grid.cell_volumes).ravel()
+        for lower, upper, area, h_lower, h_upper in self.faces:
+            a, b = index[lower].ravel(), index[upper].ravel()
+            conductance = face_conductance(kappa[lower], kappa[upper], area, h_lower, h_upper)[0].ravel()
             rows += [a, b]
             cols += [b, a]
             values += [-conductance, -conductance]
@@ -249,10 +291,10 @@ class ColumnSources:
     d_depth: np.ndarray
 
 
-def _optical_depths(kappa: np.ndarray, sigma_a: np.ndarray, hz: float):
+def _optical_depths(kappa: np.ndarray, sigma_a: np.ndarray, hz: np.ndarray):
     """sigma_t' = 1 / (3 kappa) (mm^-1), alpha' = 1 - 3 kappa sigma_a and the optical depth of each
-    cell's top face, tau_z = hz sum_{z' < z} sigma_t', all [nz, ny * nx], of one channel's kappa and
-    sigma_a [nz, ny, nx] (mm, mm^-1) on cells hz (mm) deep."""
+    cell's top face, tau_z = sum_{z' < z} hz_z' sigma_t'_z', all [nz, ny * nx], of one channel's kappa and
+    sigma_a [nz, ny, nx] (mm, mm^-1) on layers of cells hz [nz, 1] (mm) deep."""
     nz = kappa.shape[0]
     kappa = kappa.reshape(nz, -1)
     albedo = 1.0 - 3.0 * kappa * sigma_a.reshape(nz, -1)
@@ -286,7 +328,7 @@ def source_normalisation(albedo: np.ndarray, eta: float):
 def column_sources(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries) -> ColumnSources:
     """The weights b[z] = nu(alpha'_z) e^{-2 tau_z} (1 - e^{-2 sigma_t'_z hz}) of every column (module docstring)
     for one channel's kappa, sigma_a [nz, ny, nx] (mm, mm^-1)."""
-    hz = grid.spacing[0]
+    hz = grid.hz[:, None]
     sigma_t, albedo, tau = _optical_depths(kappa, sigma_a, hz)
     nu, d_nu = source_normalisation(albedo, boundaries.eta)
     reach = np.exp(-2.0 * tau)
@@ -339,13 +381,11 @@ class GradientSum:
         k = operator.kappa
         self.kappa, self.sigma_a = np.zeros(shape), np.zeros(shape)
         self.source_weight = np.zeros((shape[0], shape[1] * shape[2]))  # what multiplies each column's b
-        # Per axis, dC/dkappa of each face for its lower and its upper cell: C = r 2 k k' / (k + k').
+        # Per axis, dC/dkappa of each face for its lower and its upper cell (:func:`face_conductance`).
         self.face_derivatives = []
-        for axis, (_, _, ratio) in enumerate(operator.faces):
-            lower, upper = _face_slices(axis)
-            k_lower, k_upper = k[lower], k[upper]
-            scale = 2.0 * ratio / (k_lower + k_upper) ** 2
-            self.face_derivatives.append((lower, upper, scale * k_upper**2, scale * k_lower**2))
+        for lower, upper, area, h_lower, h_upper in operator.faces:
+            _, d_lower, d_upper = face_conductance(k[lower], k[upper], area, h_lower, h_upper)
+            self.face_derivatives.append((lower, upper, d_lower, d_upper))
 
     def add(self, phi: np.ndarray, psi: np.ndarray, d_response: np.ndarray, lit: list[np.ndarray]) -> None:
         op = self.operator
@@ -360,7 +400,7 @@ class GradientSum:
         for cells, area_b, length, cb in op.boundary_faces:  # the cells of one face are distinct
             derivative = _conductance(k[cells], area_b, length, cb)[1]
             flat_kappa[cells] -= derivative * np.einsum("ij,ij->i", psi[cells], phi[cells])
-        self.sigma_a -= op.grid.cell_volume * np.einsum("ij,ij->i", psi, phi).reshape(op.grid.shape)
+        self.sigma_a -= op.grid.cell_volumes * np.einsum("ij,ij->i", psi, phi).reshape(op.grid.shape)
         # Column c's b is the light at c (weighted by its field's psi) and the detector at c (weighted by
         # every field's dE/dR' at c times that field's phi).
         columns = self.source_weight.shape + (phi.shape[1],)
@@ -469,16 +509,18 @@ def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tu
         op = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
         sources = column_sources(op.kappa, op.sigma_a, grid, boundaries)
         out[:, c] = _emergent(sources, op.solve(lights_rhs(sources, np.array([light]))))[:, 0]
-        sigma_t, albedo, tau = (value[:, light] for value in _optical_depths(op.kappa, op.sigma_a, grid.spacing[0]))
-        interacting = np.exp(-tau) * -np.expm1(-sigma_t * grid.spacing[0])  # first interactions per cell
+        hz = grid.hz
+        sigma_t, albedo, tau = (value[:, light] for value in _optical_depths(op.kappa, op.sigma_a, hz[:, None]))
+        interacting = np.exp(-tau) * -np.expm1(-sigma_t * hz)  # first interactions per cell
         scattered = np.zeros((nz, ny * nx, 1))
         scattered[:, light, 0] = albedo * interacting
         phi = op.solve(scattered.reshape(-1, 1))[:, 0]
         k = op.kappa.ravel()
         lost = sum(float(np.sum(_conductance(k[cells], area, length, cb)[0] * phi[cells]))
                    for cells, area, length, cb in op.boundary_faces[1:])
-        lost += float(np.exp(-tau[-1] - sigma_t[-1] * grid.spacing[0]))  # unscattered through the bottom
-        absorbed = float(np.sum(op.sigma_a.ravel() * phi)) * grid.cell_volume + float(np.sum((1.0 - albedo) * interacting))
+        lost += float(np.exp(-tau[-1] - sigma_t[-1] * hz[-1]))  # unscattered through the bottom
+        absorbed = (float(np.sum(op.sigma_a * grid.cell_volumes * phi.reshape(grid.shape)))
+                    + float(np.sum((1.0 - albedo) * interacting)))
         balance[c] = float(np.sum(out[:, c])) * grid.pixel_area + absorbed + lost
     return out.reshape(ny, nx, CHANNELS), balance
 

@@ -207,13 +207,14 @@ class DiffusionSolver:
         self.n_cells = int(np.prod(grid.shape))
         self.tolerance = CG_TOLERANCE if self.compute.precision == "double" else SINGLE_CG_TOLERANCE
         nz, ny, nx = grid.shape
-        hz, hy, hx = grid.spacing
+        _, hy, hx = grid.spacing
         real = self.compute.real
         self._shape_args = (np.int32(nz), np.int32(ny), np.int32(nx))
         self._boundary_args = (real(boundary_coefficient(boundaries.eta)),
                                real(boundaries.coefficient(boundaries.bottom)),
                                real(boundaries.coefficient(boundaries.sides)))
-        self._spacing_args = (real(hz), real(hy), real(hx))
+        self.hz = self.compute.to_device(grid.hz)
+        self._spacing_args = (self.hz.data, real(hy), real(hx))
         self.kappa = self.compute.to_device(np.moveaxis(kappa, -1, 0))
         sigma = self.compute.to_device(np.moveaxis(sigma_a, -1, 0))
         self.diagonal, self.cz, self.cy, self.cx, self.factor, self.pivot = (

@@ -12,7 +12,10 @@ becomes an :class:`Engine`. Its methods have the interface of
   patterns, solved to the implementation's fixed tolerance.
 
 ``simulation_z_mm`` sets the depth of the simulation's cells (:meth:`Engine.voxelise`);
-the accuracy it costs is stated in the schema.
+with ``simulation_z_growth`` above 1 it is the top cell's, and each cell below is
+that much deeper than the one above, up to ``simulation_z_max_mm`` (a graded grid:
+fine where the light enters, coarse where the field is smooth). The accuracy each
+costs is stated in the schema.
 
 :meth:`Engine.objective_and_depth_gradient` is what an optimiser of a layered
 volume calls: E and its gradient with respect to the boundary depths, with the
@@ -43,6 +46,8 @@ class Engine:
     device: str | None = None
     precision: str = "auto"
     simulation_z_mm: float | None = None
+    simulation_z_growth: float = 1.0
+    simulation_z_max_mm: float | None = None
     tolerance: float = probing.TOLERANCE
     workers: int = 2
     _windows: dict = field(default_factory=dict, init=False, compare=False, repr=False)  # volume digest -> W
@@ -57,6 +62,10 @@ class Engine:
             raise ValueError(f"diffusion.precision must be auto, double or single, got {self.precision!r}")
         if self.simulation_z_mm is not None and not self.simulation_z_mm > 0:
             raise ValueError(f"diffusion.simulation_z_mm must be positive or null, got {self.simulation_z_mm}")
+        if not 1.0 <= self.simulation_z_growth <= 2.0:
+            raise ValueError(f"diffusion.simulation_z_growth must be in [1, 2], got {self.simulation_z_growth}")
+        if self.simulation_z_max_mm is not None and not self.simulation_z_max_mm > 0:
+            raise ValueError(f"diffusion.simulation_z_max_mm must be positive or null, got {self.simulation_z_max_mm}")
         if not 0 < self.tolerance <= 0.1:
             raise ValueError(f"diffusion.tolerance must be in (0, 0.1], got {self.tolerance}")
         if self.workers < 1:
@@ -74,13 +83,29 @@ class Engine:
     def voxelise(self, volume: LayeredVolume, materials) -> tuple[np.ndarray, np.ndarray, Grid]:
         """kappa, sigma_a [nz, Ny, Nx, 3] (mm, mm^-1) and the simulation grid of a volume: cells
         ``simulation_z_mm`` deep (the nearest whole number of them over the thickness), else the
-        volume's own z voxel."""
+        volume's own z voxel; graded by :meth:`z_cells` if ``simulation_z_growth`` > 1."""
         thickness = float(volume.boundaries[..., -1].max())
         z_mm = self.simulation_z_mm or volume.voxel_mm[2]
-        nz = max(1, int(round(thickness / z_mm)))
-        kappa, sigma_a, hz = voxelise(volume, materials, nz)
         ny, nx = volume.materials.shape[:2]
-        return kappa, sigma_a, Grid((nz, ny, nx), (hz, volume.voxel_mm[1], volume.voxel_mm[0]))
+        hy, hx = volume.voxel_mm[1], volume.voxel_mm[0]
+        if self.simulation_z_growth == 1.0:
+            nz = max(1, int(round(thickness / z_mm)))
+            kappa, sigma_a, hz = voxelise(volume, materials, nz)
+            return kappa, sigma_a, Grid((nz, ny, nx), (hz, hy, hx))
+        cells = self.z_cells(thickness, z_mm)
+        kappa, sigma_a, _ = voxelise(volume, materials, len(cells), cells)
+        return kappa, sigma_a, Grid.graded(cells, ny, nx, hy, hx)
+
+    def z_cells(self, thickness: float, top_mm: float) -> np.ndarray:
+        """The depths (mm, top first) of a graded grid over ``thickness`` mm: top_mm, then each cell
+        ``simulation_z_growth`` times the one above, at most ``simulation_z_max_mm``, all scaled by the
+        one factor (at most 1) that makes them sum to the thickness."""
+        largest = self.simulation_z_max_mm or thickness
+        cells, depth = [], top_mm
+        while sum(cells) < thickness * (1.0 - 1e-12):
+            cells.append(min(depth, largest))
+            depth *= self.simulation_z_growth
+        return np.array(cells) * (thickness / sum(cells))
 
     def window(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries = Boundaries()) -> int:
         """The window radius W (pixels) that holds all but ``tolerance`` of every light's energy."""
@@ -135,7 +160,7 @@ class Engine:
         groups = probing.channel_groups(kappa, sigma_a)
         tied = probing.channel_groups(*coefficients) == groups
         value, d_kappa, d_sigma = self.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, tied=tied)
-        gradient = boundary_gradient(volume, materials, grid.spacing[0], d_kappa, d_sigma, groups if tied else None)
+        gradient = boundary_gradient(volume, materials, grid.hz, d_kappa, d_sigma, groups if tied else None)
         return value, gradient
 
     def _opencl_options(self) -> dict:

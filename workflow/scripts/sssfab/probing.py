@@ -110,9 +110,10 @@ def window_radius(response: np.ndarray, pixel: tuple[int, int], tolerance: float
 
 
 def stack_window(kappa: np.ndarray, sigma_a: np.ndarray, spacing: tuple[float, float, float],
-                 boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE) -> int:
+                 boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE, z_cells=None) -> int:
     """W(tolerance) (pixels) of a laterally uniform stack of the column kappa, sigma_a [nz, 3] (mm, mm^-1)
-    with cells ``spacing`` (hz, hy, hx) mm; the largest over channels (module docstring)."""
+    with cells ``spacing`` (hz, hy, hx) mm (``z_cells``: their depths on a graded grid, as
+    :class:`sssfab.diffusion.Grid`); the largest over channels (module docstring)."""
     nz = kappa.shape[0]
     if kappa.shape != (nz, CHANNELS) or sigma_a.shape != (nz, CHANNELS):
         raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be one column [nz, 3]")
@@ -120,7 +121,7 @@ def stack_window(kappa: np.ndarray, sigma_a: np.ndarray, spacing: tuple[float, f
     half = MIN_HALF_WIDTH
     while True:
         side = 2 * half + 1
-        grid = Grid((nz, side, side), tuple(spacing))
+        grid = Grid((nz, side, side), tuple(spacing), z_cells)
         shape = (nz, side, side, CHANNELS)
         response, _ = diffusion.point_response(np.broadcast_to(kappa[:, None, None], shape).copy(),
                                                np.broadcast_to(sigma_a[:, None, None], shape).copy(),
@@ -188,7 +189,7 @@ def volume_window(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries
                   tolerance: float = TOLERANCE) -> int:
     """W(tolerance) (pixels) of a volume kappa, sigma_a [nz, ny, nx, 3]: that of its most translucent column."""
     y, x = most_translucent_column(kappa, sigma_a, grid, boundaries)
-    return stack_window(kappa[:, y, x], sigma_a[:, y, x], grid.spacing, boundaries, tolerance)
+    return stack_window(kappa[:, y, x], sigma_a[:, y, x], grid.spacing, boundaries, tolerance, grid.z_cells)
 
 
 # --------------------------------------------------------------------------- patterns

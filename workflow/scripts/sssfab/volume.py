@@ -168,37 +168,49 @@ class LayeredVolume:
             raise io.InputError(f"{path}: {error}") from error
 
 
-def voxelise(volume: LayeredVolume, materials, nz: int):
-    """kappa = 1 / (3 sigma_t') and sigma_a [nz, Ny, Nx, 3] on nz equal cells over the volume's thickness.
+def cell_tops(hz: np.ndarray) -> np.ndarray:
+    """The depth of the top face of each layer of cells hz [nz] (mm), and of the bottom last: [nz + 1]."""
+    return np.concatenate([[0.0], np.cumsum(hz)])
+
+
+def voxelise(volume: LayeredVolume, materials, nz: int, z_cells=None):
+    """kappa = 1 / (3 sigma_t') and sigma_a [nz, Ny, Nx, 3] on nz cells over the volume's thickness: equal
+    ones, or ``z_cells`` [nz] deep (mm, top first, summing to the thickness: a graded grid).
 
     A cell that a boundary crosses blends the materials of the two layers by the
     fraction of the cell each holds (paper Eq. 12), so kappa and sigma_a are
     piecewise linear, and the error differentiable, in the boundary depths.
     ``materials``: the :class:`sssfab.materials.Material` of each index of
-    ``volume.materials``. Returns (kappa, sigma_a, hz in mm).
+    ``volume.materials``. Returns (kappa, sigma_a, the cells' mean depth in mm).
     """
     thickness = float(volume.boundaries[..., -1].max())
-    hz = thickness / nz
+    if z_cells is None:
+        hz = np.full(nz, thickness / nz)
+    else:
+        hz = np.asarray(z_cells, dtype=float)
+        if hz.shape != (nz,) or not np.all(hz > 0) or not math.isclose(float(hz.sum()), thickness, rel_tol=1e-9):
+            raise ValueError(f"z_cells must be {nz} positive depths summing to the thickness {thickness} mm")
     kappa_of = np.array([1.0 / (3.0 * m.sigma_t_prime) for m in materials])
     sigma_of = np.array([m.sigma_a for m in materials])
-    top = np.arange(nz)[:, None, None, None] * hz
+    top, depth = cell_tops(hz)[:-1, None, None, None], hz[:, None, None, None]
     upper, lower = volume.boundaries[None, ..., :-1], volume.boundaries[None, ..., 1:]
-    fraction = np.clip(np.minimum(top + hz, lower) - np.maximum(top, upper), 0.0, hz) / hz  # [nz, Ny, Nx, N_l]
+    fraction = np.clip(np.minimum(top + depth, lower) - np.maximum(top, upper), 0.0, depth) / depth  # [nz, Ny, Nx, N_l]
     present = volume.materials >= 0
     index = np.where(present, volume.materials, 0)
     kappa = np.einsum("zyxl,yxlc->zyxc", fraction * present, kappa_of[index])
     sigma_a = np.einsum("zyxl,yxlc->zyxc", fraction * present, sigma_of[index])
-    return kappa, sigma_a, hz
+    return kappa, sigma_a, thickness / nz
 
 
-def boundary_gradient(volume: LayeredVolume, materials, hz: float, d_kappa: np.ndarray, d_sigma_a: np.ndarray,
+def boundary_gradient(volume: LayeredVolume, materials, hz, d_kappa: np.ndarray, d_sigma_a: np.ndarray,
                       channels: list[list[int]] | None = None):
     """dE/d(depth of each inner boundary) [Ny, Nx, N_l + 1] from dE/dkappa and dE/dsigma_a per cell.
 
     Moving the boundary between layers l-1 and l down by dh changes only the cell
     that holds it, by dkappa = (kappa_{l-1} - kappa_l) dh / hz (and likewise
     sigma_a): the derivative of the blend of :func:`voxelise` (Eq. 11 and 12).
-    The outer faces and boundaries next to an absent layer get 0.
+    The outer faces and boundaries next to an absent layer get 0. ``hz``: the cells'
+    depth (mm), or each layer's [nz] on a graded grid.
 
     ``channels``: what the gradients' last axis holds, entry g the sum over the channels of group g
     (tied channels, whose coefficients are equal in every material); default one entry per channel.
@@ -216,14 +228,16 @@ def boundary_gradient(volume: LayeredVolume, materials, hz: float, d_kappa: np.n
     first = [group[0] for group in channels]
     kappa_of, sigma_of = kappa_of[:, first], sigma_of[:, first]
     nz = d_kappa.shape[0]
+    hz = np.broadcast_to(np.asarray(hz, dtype=float), (nz,))
+    tops = cell_tops(hz)
     gradient = np.zeros(volume.boundaries.shape)
     ny, nx, n_layers = volume.materials.shape
     y, x = np.mgrid[0:ny, 0:nx]
     for l in range(1, n_layers):
         above, below = volume.materials[..., l - 1], volume.materials[..., l]
         inner = (above >= 0) & (below >= 0)
-        cell = np.clip((volume.boundaries[..., l] / hz).astype(int), 0, nz - 1)
+        cell = np.clip(np.searchsorted(tops, volume.boundaries[..., l], side="right") - 1, 0, nz - 1)
         a, b = np.where(above >= 0, above, 0), np.where(below >= 0, below, 0)
         change = np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b]) + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1)
-        gradient[..., l] = np.where(inner, change / hz, 0.0)
+        gradient[..., l] = np.where(inner, change / hz[cell], 0.0)
     return gradient

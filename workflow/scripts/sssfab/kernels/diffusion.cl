@@ -20,17 +20,18 @@ typedef double real;
 typedef float real;
 #endif
 
-/* Face conductance (A / h) 2 k k' / (k + k'), lo the cell of lower index (fixes the rounding). */
-static real face_conductance(real ratio, real lo, real hi)
+/* Face conductance A / (h / (2 k) + h' / (2 k')) between cells of extents h, h' along its normal
+ * (sssfab.diffusion.face_conductance), lo the cell of lower index (fixes the rounding). */
+static real face_conductance(real area, real lo, real hi, real h_lo, real h_hi)
 {
-    return ratio * 2 * lo * hi / (lo + hi);
+    return 2 * area * lo * hi / (h_lo * hi + h_hi * lo);
 }
 
-/* d/dk of face_conductance(ratio, k, other) (either order). */
-static real face_derivative(real ratio, real k, real other)
+/* d/dk of the conductance of the face between a cell (k, h_k) and another (either order). */
+static real face_derivative(real area, real k, real other, real h_k, real h_other)
 {
-    real sum = k + other;
-    return ratio * 2 * other * other / (sum * sum);
+    const real denominator = h_k * other + h_other * k;
+    return 2 * area * h_k * other * other / (denominator * denominator);
 }
 
 /* Boundary conductance A 2 k / (h + 4 c k) and its derivative in k. */
@@ -49,7 +50,7 @@ static real boundary_derivative(real k, real area, real length, real c)
  * (0 at the last cell). */
 __kernel void coefficients(__global const real *kappa, __global const real *sigma_a,
                            __global real *diagonal, __global real *cz, __global real *cy, __global real *cx,
-                           int nz, int ny, int nx, real hz, real hy, real hx,
+                           int nz, int ny, int nx, __global const real *hz_cells, real hy, real hx,
                            real c_top, real c_bottom, real c_sides)
 {
     const long n = (long)nz * ny * nx;
@@ -62,14 +63,14 @@ __kernel void coefficients(__global const real *kappa, __global const real *sigm
     const int x = (int)(v % nx);
     const long plane = (long)ny * nx;
     const real k = kappa[i];
-    const real rz = hy * hx / hz, ry = hz * hx / hy, rx = hz * hy / hx;
+    const real hz = hz_cells[z], az = hy * hx, ay = hz * hx, ax = hz * hy;
 
-    const real up_z = z < nz - 1 ? face_conductance(rz, k, kappa[i + plane]) : 0;
-    const real down_z = z > 0 ? face_conductance(rz, kappa[i - plane], k) : 0;
-    const real up_y = y < ny - 1 ? face_conductance(ry, k, kappa[i + nx]) : 0;
-    const real down_y = y > 0 ? face_conductance(ry, kappa[i - nx], k) : 0;
-    const real up_x = x < nx - 1 ? face_conductance(rx, k, kappa[i + 1]) : 0;
-    const real down_x = x > 0 ? face_conductance(rx, kappa[i - 1], k) : 0;
+    const real up_z = z < nz - 1 ? face_conductance(az, k, kappa[i + plane], hz, hz_cells[z + 1]) : 0;
+    const real down_z = z > 0 ? face_conductance(az, kappa[i - plane], k, hz_cells[z - 1], hz) : 0;
+    const real up_y = y < ny - 1 ? face_conductance(ay, k, kappa[i + nx], hy, hy) : 0;
+    const real down_y = y > 0 ? face_conductance(ay, kappa[i - nx], k, hy, hy) : 0;
+    const real up_x = x < nx - 1 ? face_conductance(ax, k, kappa[i + 1], hx, hx) : 0;
+    const real down_x = x > 0 ? face_conductance(ax, kappa[i - 1], k, hx, hx) : 0;
     cz[i] = up_z;
     cy[i] = up_y;
     cx[i] = up_x;
@@ -408,7 +409,7 @@ __kernel void window_residuals(__global const real *phi, __global const real *ta
 __kernel void accumulate_gradient(__global const real *phi, __global const real *psi,
                                   __global const int *channel, __global const real *kappa,
                                   __global real *grad_kappa, __global real *grad_sigma, int n_batch,
-                                  int nz, int ny, int nx, real hz, real hy, real hx,
+                                  int nz, int ny, int nx, __global const real *hz_cells, real hy, real hx,
                                   real c_top, real c_bottom, real c_sides)
 {
     const long plane = (long)ny * nx;
@@ -421,13 +422,17 @@ __kernel void accumulate_gradient(__global const real *phi, __global const real 
     const int y = (int)((v / nx) % ny);
     const int x = (int)(v % nx);
     const real k = kappa[i];
-    const real rz = hy * hx / hz, ry = hz * hx / hy, rx = hz * hy / hx;
-    const real area = hy * hx;
+    const real hz = hz_cells[z], area = hy * hx;
     const long step[6] = {-plane, plane, -nx, nx, -1, 1};
     const bool inside[6] = {z > 0, z < nz - 1, y > 0, y < ny - 1, x > 0, x < nx - 1};
-    const real ratio[6] = {rz, rz, ry, ry, rx, rx};
+    const real areas[6] = {area, area, hz * hx, hz * hx, hz * hy, hz * hy};
+    const real own[6] = {hz, hz, hy, hy, hx, hx};
     real d_face[6];
-    for (int f = 0; f < 6; ++f) d_face[f] = inside[f] ? face_derivative(ratio[f], k, kappa[i + step[f]]) : 0;
+    for (int f = 0; f < 6; ++f) {
+        if (!inside[f]) { d_face[f] = 0; continue; }
+        const real other = f == 0 ? hz_cells[z - 1] : f == 1 ? hz_cells[z + 1] : own[f];
+        d_face[f] = face_derivative(areas[f], k, kappa[i + step[f]], own[f], other);
+    }
     real d_boundary = 0;
     if (z == 0) d_boundary += boundary_derivative(k, area, hz, c_top);
     if (z == nz - 1) d_boundary += boundary_derivative(k, area, hz, c_bottom);
