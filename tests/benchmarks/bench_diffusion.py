@@ -18,15 +18,15 @@ holds all but 1e-3 of every light's energy (:func:`sssfab.probing.volume_window`
 :func:`sssfab.probing.responses` (all lights, all channels), the gradient
 :func:`sssfab.probing.objective_and_gradient` against the forward responses perturbed by 5 %: tied and
 chained to the depths (:func:`sssfab.volume.boundary_gradient`), or per channel.
-Peak memory: the peak of the traced memory (tracemalloc) during each step, and the resident peak of the process.
+Peak memory: the resident peak during each step (sampled), and that of the whole process.
 """
 
 import argparse
 import os
 import platform
 import resource
+import threading
 import time
-import tracemalloc
 
 import numpy as np
 
@@ -85,13 +85,31 @@ def volume(columns: int, layers, z: str = str(VOXEL_MM[2])) -> tuple:
     return z_engine(z).voxelise(*layered_volume(columns, layers))
 
 
+def resident_mb() -> float:
+    """The process's resident memory now (MB; Linux /proc)."""
+    with open("/proc/self/statm") as statm:
+        return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+
 def measured(step):
-    """(result, seconds, traced peak in MB) of step()."""
-    tracemalloc.reset_peak()
+    """(result, seconds, peak resident MB) of step(): the resident memory sampled every 20 ms by a thread
+    (tracemalloc would slow NumPy's many small allocations, and the threads that make them, down)."""
+    peak, done = [resident_mb()], threading.Event()
+
+    def sample():
+        while not done.wait(0.02):
+            peak[0] = max(peak[0], resident_mb())
+
+    sampler = threading.Thread(target=sample, daemon=True)
+    sampler.start()
     start = time.perf_counter()
-    result = step()
-    seconds = time.perf_counter() - start
-    return result, seconds, tracemalloc.get_traced_memory()[1] / 1e6
+    try:
+        result = step()
+    finally:
+        seconds = time.perf_counter() - start
+        done.set()
+        sampler.join()
+    return result, seconds, max(peak[0], resident_mb())
 
 
 def stencil_reference(kappa, sigma_a, grid, memory: float):
@@ -130,12 +148,12 @@ def evaluate(name: str, columns: int, z: str, tolerance: float, workers: int, st
     spacing = probing.spacing_of(window, window)
     solves = len(probing.channel_groups(kappa, sigma_a)) * len(probing.patterns(grid.shape[1:], spacing))
     print(f"  window W = {window} for {tolerance:g} (spacing {spacing}, {solves} solves per evaluation): "
-          f"{seconds:.1f} s, {peak:.0f} MB", flush=True)
+          f"{seconds:.1f} s, resident peak {peak:.0f} MB", flush=True)
     options = dict(spacing=spacing, tolerance=tolerance, workers=workers)
     side = 2 * window + 1
     if "forward" in steps:
         local, seconds, peak = measured(lambda: probing.responses(kappa, sigma_a, grid, window, **options))
-        print(f"  forward (responses [{', '.join(map(str, local.shape))}]): {seconds:.1f} s, {peak:.0f} MB "
+        print(f"  forward (responses [{', '.join(map(str, local.shape))}]): {seconds:.1f} s, resident peak {peak:.0f} MB "
               f"({seconds / solves * 1e3:.0f} ms per solve)", flush=True)
         local *= 1.0 + 0.05 * np.random.default_rng(3).standard_normal(local.shape)
     else:  # the gradient's cost does not depend on the target's values
@@ -151,12 +169,12 @@ def evaluate(name: str, columns: int, z: str, tolerance: float, workers: int, st
 
         (objective, gradient), seconds, peak = measured(depth_gradient)
         print(f"  depth gradient, channels tied (E = {objective:.3e}, |dE/dh| = {np.linalg.norm(gradient):.3e}): "
-              f"{seconds:.1f} s, {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
+              f"{seconds:.1f} s, resident peak {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per pair of solves)", flush=True)
     if "channel-gradient" in steps:
         (objective, d_kappa, _), seconds, peak = measured(
             lambda: probing.objective_and_gradient(kappa, sigma_a, grid, local, **options))
         print(f"  gradient per channel (E = {objective:.3e}, |dE/dkappa| = {np.linalg.norm(d_kappa):.3e}): "
-              f"{seconds:.1f} s, {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per forward and 3 adjoint solves)",
+              f"{seconds:.1f} s, resident peak {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per forward and 3 adjoint solves)",
               flush=True)
 
 
@@ -211,7 +229,6 @@ def main():
     z = args.z_mm or z
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, "
           f"load average {os.getloadavg()[0]:.1f} at the start")
-    tracemalloc.start()
     memory = bandwidth(TRIAD_ELEMENTS // (16 if args.quick else 1))
     print(f"memory bandwidth (numpy triad, {TRIAD_BYTES} bytes moved per element): {memory:.1f} GB/s", flush=True)
     kappa, sigma_a, grid = volume(columns, SETS["reference"], z)
@@ -222,7 +239,7 @@ def main():
     for name in args.sets or (["reference"] if args.quick else list(SETS)):
         evaluate(name, columns, z, tolerance, args.workers, args.steps)
     print(f"load average {os.getloadavg()[0]:.1f} at the end; "
-          f"resident peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+          f"resident peak {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024 / 1e6:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -331,7 +331,7 @@ properties:
           0.05 mm cells they give Eq. 5 errors of 3e-6 and totals within
           0.3 percent for the reference set (as 0.1 mm cells do), 5e-5 and
           -1.0 percent for the translucent one (0.2 mm cells: 1e-5 and -0.3
-          percent), and cut the probed evaluation 2.4 times.
+          percent), and make the probed evaluation 2.8 times faster.
         type: number
         minimum: 1
         maximum: 2
