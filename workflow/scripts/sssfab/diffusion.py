@@ -386,6 +386,10 @@ class GradientSum:
         for lower, upper, area, h_lower, h_upper in operator.faces:
             _, d_lower, d_upper = face_conductance(k[lower], k[upper], area, h_lower, h_upper)
             self.face_derivatives.append((lower, upper, d_lower, d_upper))
+        # Per boundary face, its cells and dG/dkappa of each.
+        flat_k = k.ravel()
+        self.boundary_derivatives = [(cells, _conductance(flat_k[cells], area, length, c)[1])
+                                     for cells, area, length, c in operator.boundary_faces]
 
     def add(self, phi: np.ndarray, psi: np.ndarray, d_response: np.ndarray, lit: list[np.ndarray]) -> None:
         op = self.operator
@@ -395,10 +399,8 @@ class GradientSum:
             product = np.einsum("...j,...j->...", grid_phi[upper] - grid_phi[lower], grid_psi[upper] - grid_psi[lower])
             self.kappa[lower] -= d_lower * product
             self.kappa[upper] -= d_upper * product
-        k = op.kappa.ravel()
         flat_kappa = self.kappa.reshape(-1)
-        for cells, area_b, length, cb in op.boundary_faces:  # the cells of one face are distinct
-            derivative = _conductance(k[cells], area_b, length, cb)[1]
+        for cells, derivative in self.boundary_derivatives:  # the cells of one face are distinct
             flat_kappa[cells] -= derivative * np.einsum("ij,ij->i", psi[cells], phi[cells])
         self.sigma_a -= op.grid.cell_volumes * np.einsum("ij,ij->i", psi, phi).reshape(op.grid.shape)
         # Column c's b is the light at c (weighted by its field's psi) and the detector at c (weighted by

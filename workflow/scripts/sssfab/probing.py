@@ -369,11 +369,11 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
             phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
             emergent = diffusion._emergent(sources, phi)
             d_response = np.zeros((ny * nx, n * len(adjoints)))  # dE_p/dR' on every pixel, per pattern and adjoint
-            for k, summed in enumerate(adjoints):
-                for c in summed:
-                    for column, lights in enumerate(group):
-                        residual = _read_windows(emergent[:, column], lights, flat, inside)
-                        residual -= np.where(inside[lights], target[lights, ..., c], 0.0)
+            for column, lights in enumerate(group):
+                windows = _read_windows(emergent[:, column], lights, flat, inside)  # the same for every channel
+                for k, summed in enumerate(adjoints):
+                    for c in summed:
+                        residual = windows - np.where(inside[lights], target[lights, ..., c], 0.0)
                         squares.append(area**2 * float(np.sum(residual**2)))
                         d_response[:, k * n + column] += np.bincount(
                             flat[lights][inside[lights]], 2.0 * area**2 * residual[inside[lights]], ny * nx)
