@@ -6,7 +6,7 @@ import pytest
 import scipy.sparse
 import scipy.sparse.linalg
 
-from sssfab import diffusion, diffusion_cl, probing
+from sssfab import diffusion, diffusion_cl, multigrid, probing
 
 
 def _has_platform() -> bool:
@@ -82,7 +82,8 @@ def test_batched_cg_takes_the_iterations_of_scipy_cg_with_the_column_preconditio
     channels = np.array([0, 1, 2, 1])
     rhs = rng.standard_normal((len(channels),) + grid.shape)
     rhs[3] = 0.0
-    solution, iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double).solve(rhs, channels)
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double, preconditioner="columns")
+    solution, iterations = solver.solve(rhs, channels)
     plane = grid.shape[1] * grid.shape[2]
     for b, c in enumerate(channels[:3]):
         matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries()).matrix.tocoo()
@@ -97,6 +98,67 @@ def test_batched_cg_takes_the_iterations_of_scipy_cg_with_the_column_preconditio
         exact = scipy.sparse.linalg.spsolve(matrix.tocsc(), rhs[b].ravel())
         assert np.max(np.abs(solution[b].ravel() - exact)) < 1e-8 * np.max(np.abs(exact))
     assert iterations[3] == 0 and np.all(solution[3] == 0)
+
+
+def _cycle(solver, vectors, channels):
+    """The OpenCL V-cycle applied to vectors [n, nz, ny, nx] (float64 on the host)."""
+    c = solver.compute
+    r, out = c.to_device(vectors), c.zeros(vectors.shape)
+    active = c.integers(np.ones(len(vectors)))
+    solver._precondition(r, out, c.integers(channels), active)
+    return out.get().astype(np.float64)
+
+
+@pytest.mark.parametrize("shape", [(8, 16, 13), (5, 1, 7), (6, 11, 1), (4, 1, 1)])
+def test_the_opencl_v_cycle_equals_the_reference_cycle_down_to_one_column(double, shape, monkeypatch):
+    """The same cycle as sssfab.multigrid's (float32, zebra sweeps, 2 x 2 coarsening), when that one too
+    recurses down to a single column instead of solving a coarse grid directly; odd sizes and thin grids."""
+    rng, grid, kappa, sigma_a = heterogeneous(4, shape=shape, spacing=(0.1, 1.0, 1.0))
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    channels = np.array([2, 0, 1])
+    vectors = rng.standard_normal((len(channels),) + grid.shape)
+    cycled = _cycle(solver, vectors, channels)
+    monkeypatch.setattr(multigrid, "COARSEST_COLUMNS", 1)
+    for b, c in enumerate(channels):
+        matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries()).matrix
+        expected = multigrid.ColumnMultigrid(matrix, grid.shape).precondition(vectors[b].ravel())
+        assert np.max(np.abs(cycled[b].ravel() - expected)) < 1e-5 * np.max(np.abs(expected))
+
+
+def test_the_opencl_v_cycle_is_symmetric_positive_definite(double):
+    """u . B v = v . B u and v . B v > 0: what conjugate gradients need of a preconditioner."""
+    rng, grid, kappa, sigma_a = heterogeneous(5, shape=(7, 12, 10), spacing=(0.1, 1.0, 1.0))
+    solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    for c in range(3):
+        u, v = rng.standard_normal((2,) + grid.shape)
+        bu, bv = _cycle(solver, np.stack([u, v]), np.array([c, c]))
+        assert abs(np.vdot(u, bv) - np.vdot(v, bu)) < 1e-5 * np.sqrt(np.vdot(u, bu) * np.vdot(v, bv))
+        assert np.vdot(u, bu) > 0 and np.vdot(v, bv) > 0
+
+
+@pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
+def test_multigrid_cg_solves_in_few_iterations_where_column_jacobi_needs_many(double, z_cells):
+    """On a translucent volume (light spreads laterally far beyond a column) of 40 x 36 columns."""
+    rng, grid, kappa, sigma_a = heterogeneous(6, shape=(6, 40, 36), spacing=(0.1, 1.0, 1.0), z_cells=z_cells)
+    kappa, sigma_a = 10.0 * kappa, 0.2 * sigma_a
+    channels = np.array([0, 1, 2])
+    rhs = rng.standard_normal((len(channels),) + grid.shape)
+    solution, iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double).solve(rhs, channels)
+    _, column_iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double,
+                                                        preconditioner="columns").solve(rhs, channels)
+    assert np.all(iterations <= 12) and np.all(column_iterations > 3 * iterations)  # measured: 9 to 10 and 48 to 70
+    for b, c in enumerate(channels):
+        matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries()).matrix
+        exact = scipy.sparse.linalg.spsolve(matrix.tocsc(), rhs[b].ravel())
+        assert np.max(np.abs(solution[b].ravel() - exact)) < 1e-8 * np.max(np.abs(exact))
+
+
+def test_the_solver_refuses_an_unknown_preconditioner_and_a_bad_tolerance(double):
+    _, grid, kappa, sigma_a = heterogeneous(0)
+    with pytest.raises(ValueError, match="preconditioner"):
+        diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double, preconditioner="jacobi")
+    with pytest.raises(ValueError, match="tolerance"):
+        diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double, tolerance=0.0)
 
 
 @pytest.mark.parametrize("boundaries", BOUNDARIES)
@@ -140,6 +202,9 @@ def test_patterns_split_over_many_batches_give_the_same_results(double, monkeypa
     rng, grid, kappa, sigma_a = heterogeneous(5, shape=(4, 5, 6))
     target = noisy_target(rng, kappa, sigma_a, grid, 1)
     whole = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
+    if whole.compute.device.type & cl.device_type.CPU:
+        assert whole._patterns_per_batch(5, 30) == diffusion_cl.CPU_PATTERNS_PER_BATCH
+        monkeypatch.setattr(diffusion_cl, "CPU_PATTERNS_PER_BATCH", 30)
     assert whole._patterns_per_batch(5, 30) == 30
     one_batch = whole.responses(1, spacing), whole.objective_and_gradient(target, spacing)
     monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one pattern (of each channel) per batch

@@ -2,7 +2,7 @@
 evaluation and one gradient of a 130 x 130 x 60 volume (1 x 1 x 0.1 mm voxels).
 
 Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick] [--sets reference translucent]
-[--workers N] [--steps forward gradient channel-gradient] [--no-opencl] [--z-mm Z] [--z-accuracy Z ...]``
+[--workers N] [--steps forward opencl-forward gradient channel-gradient] [--no-opencl] [--z-mm Z] [--z-accuracy Z ...]``
 (prints figures; asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in
 z, windows for 1e-2, the reference set unless ``--sets`` names others. A simulation grid Z over the same
 volume is "HZ" (equal cells, mm) or "TOP:GROWTH:MAX" (graded, :meth:`sssfab.engine.Engine.z_cells`):
@@ -155,6 +155,9 @@ def evaluate(name: str, columns: int, z: str, tolerance: float, workers: int, st
         local, seconds, peak = measured(lambda: probing.responses(kappa, sigma_a, grid, window, **options))
         print(f"  forward (responses [{', '.join(map(str, local.shape))}]): {seconds:.1f} s, resident peak {peak:.0f} MB "
               f"({seconds / solves * 1e3:.0f} ms per solve)", flush=True)
+    if "opencl-forward" in steps:
+        opencl_forward(kappa, sigma_a, grid, window, spacing, tolerance, local if "forward" in steps else None)
+    if "forward" in steps:
         local *= 1.0 + 0.05 * np.random.default_rng(3).standard_normal(local.shape)
     else:  # the gradient's cost does not depend on the target's values
         local = np.zeros(grid.shape[1:] + (side, side, diffusion.CHANNELS))
@@ -176,6 +179,25 @@ def evaluate(name: str, columns: int, z: str, tolerance: float, workers: int, st
         print(f"  gradient per channel (E = {objective:.3e}, |dE/dkappa| = {np.linalg.norm(d_kappa):.3e}): "
               f"{seconds:.1f} s, resident peak {peak:.0f} MB ({seconds / solves * 1e3:.0f} ms per forward and 3 adjoint solves)",
               flush=True)
+
+
+def opencl_forward(kappa, sigma_a, grid, window: int, spacing: int, tolerance: float, reference):
+    """The probed forward evaluation by the OpenCL solver (multigrid-preconditioned, solved to the reference
+    probing's accuracy), and how far it is from the reference's ``reference`` responses (if given)."""
+    try:
+        from sssfab import diffusion_cl
+
+        solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, tolerance=probing.SOLVE_FRACTION * tolerance)
+    except Exception as error:  # no OpenCL platform or device: say so and go on
+        print(f"  opencl forward: not measured ({type(error).__name__}: {error})")
+        return
+    local, seconds, peak = measured(lambda: solver.responses(window, spacing))
+    against = ""
+    if reference is not None:
+        largest = np.max(np.abs(local - reference)) / np.max(reference)
+        against = f", largest difference from the reference's {largest:.1e} of its largest entry"
+    print(f"  opencl forward ({solver.compute.device.name}, {solver.compute.precision}): {seconds:.1f} s, "
+          f"resident peak {peak:.0f} MB{against}", flush=True)
 
 
 def z_accuracy(name: str, columns: int, grids: list[str]):
@@ -208,9 +230,9 @@ def main():
     parser.add_argument("--quick", action="store_true", help="40 x 40 columns, 0.3 mm in z, windows for 1e-2")
     parser.add_argument("--sets", nargs="+", choices=sorted(SETS), help="default: both, or reference if --quick")
     parser.add_argument("--workers", type=int, default=1, help="threads solving patterns at once")
-    parser.add_argument("--steps", nargs="+", choices=("forward", "gradient", "channel-gradient"),
+    parser.add_argument("--steps", nargs="+", choices=("forward", "opencl-forward", "gradient", "channel-gradient"),
                         default=["forward", "gradient"],
-                        help="gradient: with respect to the boundary depths, the grey channels tied (one adjoint "
+                        help="opencl-forward: the forward evaluation by the OpenCL solver; gradient: with respect to the boundary depths, the grey channels tied (one adjoint "
                              "solve per pattern); channel-gradient: dE/dkappa, dE/dsigma_a per channel (three); "
                              "a gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")

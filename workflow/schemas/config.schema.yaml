@@ -294,7 +294,8 @@ properties:
         description: >
           reference (float64 NumPy/SciPy, multigrid-preconditioned conjugate
           gradients, lights probed in patterns) or opencl (pyopencl kernels,
-          on a GPU where there is one).
+          the same probing and the same column multigrid, on a GPU where
+          there is one).
         enum: [reference, opencl]
         default: reference
       device:

@@ -13,10 +13,26 @@ with the same public functions :func:`responses` and
   per row along x on CPUs (whose compilers vectorise the row's loops: about
   twice the throughput on PoCL);
 * every solve is preconditioned conjugate gradients batched over the right-hand
-  sides, with the reference's preconditioner (each z column's tridiagonal block
-  solved exactly, one work item per right-hand side and column) and its
-  stopping rule (|r| < ``diffusion.CG_TOLERANCE`` |b|, per right-hand side;
-  converged ones stop updating), so iteration counts match scipy's ``cg``;
+  sides, stopping per right-hand side when |r| < tolerance |b| (converged ones
+  stop updating). The preconditioner (``preconditioner``) is
+
+  - ``"multigrid"`` (default): one V-cycle of the column multigrid of
+    :mod:`sssfab.multigrid` (zebra relaxation of whole z columns, 2 x 2
+    coarsening in x and y with the coarse stencils of
+    :meth:`sssfab.multigrid.Stencil.coarsened`), red then black before the
+    coarse correction and black then red after it, from a zero guess, down to
+    a single column, which one column solve inverts exactly. After the
+    pre-sweeps the residual lies on the red columns only (the lateral pull of
+    their black neighbours): the coarse right-hand side sums it over each 2 x 2
+    block, and the correction is added back to the red columns piecewise
+    constant, the black ones being solved afresh against it. A symmetric
+    positive definite preconditioner, run in single precision (it need only
+    approximate M^-1; the iteration stays in the solver's precision), that
+    needs a few iterations at any grid size (4 to a relative residual of 1e-4
+    on the 130 x 130 benchmark volume, as the reference's);
+  - ``"columns"``: each z column's tridiagonal block solved exactly (block
+    Jacobi, one work item per right-hand side and column). Its iteration counts
+    match scipy's ``cg`` with that preconditioner; they grow with the grid's width;
 * the window gather of the responses, the residuals, the adjoint sources, the
   per-cell accumulation of dE/dkappa and dE/dsigma_a and the per-column source
   and detector terms are kernels too; the column source weights and their
@@ -27,9 +43,10 @@ Probing (:mod:`sssfab.probing`). A right-hand side is a pattern of lights of one
 channel: with ``spacing`` an int, the lattices of :func:`sssfab.probing.patterns`
 (spacing^2 x 3 right-hand sides instead of ny nx x 3); with ``spacing=None`` one light
 each (the one-pixel patterns of a spacing of max(ny, nx), the reference
-:mod:`sssfab.diffusion`). A per right-hand side map of its lit pixels drives the
-kernels: each (right-hand side, top pixel) work item detects the pattern's field
-at its pixel once and serves every light whose window holds it, so the probed
+:mod:`sssfab.diffusion`). Each right-hand side carries a map of its lit pixels
+and its lattice's first light: each (right-hand side, top pixel) work item
+detects the pattern's field at its pixel once and serves every light whose
+window holds it (the lattice points within the window radius), so the probed
 objective E_p and its adjoint source (the sum over the lights' windows, which may
 overlap when spacing < 2W + 1) are formed without write races; the gradient is
 then that of :func:`sssfab.probing.objective_and_gradient`, exactly. Channels of
@@ -38,7 +55,9 @@ solves; the adjoint ones are per channel, or per group where the channels are ti
 (``tied=True``: the group's adjoint sources and detector weights summed into its
 first channel's block, :mod:`sssfab.probing`, "Tied channels").
 
-Patterns are processed in batches sized to a quarter of the device's memory.
+Patterns are processed in batches sized to a quarter of the device's memory, on
+CPU devices at most ``CPU_PATTERNS_PER_BATCH`` (whose solves are no faster in
+larger batches, which only leave the caches and take more memory).
 
 Precision. ``precision="double"`` (float64, needs ``cl_khr_fp64``: PoCL's CPU
 device and NVIDIA GPUs have it) or ``"single"`` (float32, stopping at
@@ -69,6 +88,7 @@ import pyopencl.array as cla
 
 from .diffusion import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
 from .optics import boundary_coefficient
+from .multigrid import Stencil
 from .probing import channel_groups, patterns
 
 LOG = logging.getLogger(__name__)
@@ -78,9 +98,13 @@ SINGLE_CG_TOLERANCE = 1e-6  # relative residual of float32 solves (about where f
 MAX_ITERATIONS = 10_000  # as the reference's cg
 CHECK_EVERY = 8  # iterations between reads of the convergence flags
 MEMORY_FRACTION = 0.25  # of the device's global memory, for one batch of lights
+CPU_PATTERNS_PER_BATCH = 16  # PoCL on 2 cores: the same time per solve from 4 to 48, 3.1x less memory than 89
 REDUCTION_LOCAL_SIZE = 256  # largest work-group size of the dot products
 REDUCTION_GROUPS = 64  # most work groups per right-hand side in a dot product
 LOG_EVERY_S = 5.0
+PRECONDITIONERS = ("multigrid", "columns")
+CYCLE_PRECISION = np.float32  # of the multigrid's V-cycle (kernels: cycle_real)
+RED, BLACK = 0, 1  # column colours of the multigrid's zebra sweeps: parity of y + x
 
 
 # --------------------------------------------------------------------------- devices
@@ -191,21 +215,33 @@ def compute_for(device: cl.Device | cl.Context | str | None = None, precision: s
 class DiffusionSolver:
     """The operators M of the 3 channels on a device, and batched solves, responses and gradients.
 
-    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1), as :func:`sssfab.diffusion.responses`.
+    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1), as :func:`sssfab.diffusion.responses`;
+    ``preconditioner``: one of ``PRECONDITIONERS`` (module docstring); ``tolerance``: the relative residual
+    of the solves (default ``diffusion.CG_TOLERANCE``, or ``SINGLE_CG_TOLERANCE`` in single precision, which
+    is also the least a single-precision solve is run to).
     """
 
     def __init__(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries = Boundaries(),
-                 *, device: cl.Device | cl.Context | str | None = None, precision: str | None = None):
+                 *, device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
+                 preconditioner: str = "multigrid", tolerance: float | None = None):
         expected = tuple(grid.shape) + (CHANNELS,)
         if kappa.shape != expected or sigma_a.shape != expected:
             raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be [nz, ny, nx, 3] = {expected}")
         if np.any(kappa <= 0) or np.any(sigma_a < 0):
             raise ValueError("kappa must be positive and sigma_a non-negative")
+        if preconditioner not in PRECONDITIONERS:
+            raise ValueError(f"preconditioner must be one of {PRECONDITIONERS}, got {preconditioner!r}")
+        if tolerance is not None and not 0 < tolerance < 1:
+            raise ValueError(f"tolerance must be in (0, 1), got {tolerance}")
         self.compute = compute_for(device, precision)
         self.stencil_rows = bool(self.compute.device.type & cl.device_type.CPU)  # the stencil's layout (kernels)
         self.grid, self.boundaries = grid, boundaries
         self.n_cells = int(np.prod(grid.shape))
-        self.tolerance = CG_TOLERANCE if self.compute.precision == "double" else SINGLE_CG_TOLERANCE
+        if self.compute.precision == "double":
+            self.tolerance = CG_TOLERANCE if tolerance is None else tolerance
+        else:
+            self.tolerance = max(SINGLE_CG_TOLERANCE, tolerance or 0.0)
+        self.preconditioner = preconditioner
         nz, ny, nx = grid.shape
         _, hy, hx = grid.spacing
         real = self.compute.real
@@ -237,6 +273,25 @@ class DiffusionSolver:
                                 for group in self.channel_groups for c in group[1:]]
         self.compute.run("column_factors", (CHANNELS * ny * nx,), self.diagonal.data, self.cz.data,
                          self.factor.data, self.pivot.data, *self._shape_args)
+        self.levels = self._hierarchy() if preconditioner == "multigrid" else []
+        self._level_vectors: dict[int, list[tuple[cla.Array, cla.Array]]] = {}
+
+    def _hierarchy(self) -> list["_Level"]:
+        """The multigrid's grids in its precision: the operator's own, then 2 x 2 columns merged each
+        (:meth:`sssfab.multigrid.Stencil.coarsened` of the device's coefficients, per group of equal
+        channels) down to one column."""
+        shape = tuple(self.grid.shape)
+        fields = [array.get().astype(np.float64).reshape((CHANNELS,) + shape)
+                  for array in (self.diagonal, self.cz, self.cy, self.cx)]
+        stencils = [Stencil(fields[0][c], fields[1][c][:-1], fields[2][c][:, :-1], fields[3][c][..., :-1])
+                    for c in (group[0] for group in self.channel_groups)]
+        group_of = [next(g for g, group in enumerate(self.channel_groups) if c in group) for c in range(CHANNELS)]
+        levels = [_Level.upload(self.compute.queue, [stencils[g] for g in group_of])]
+        while shape[1] * shape[2] > 1:
+            stencils = [stencil.coarsened() for stencil in stencils]
+            shape = stencils[0].shape
+            levels.append(_Level.upload(self.compute.queue, [stencils[g] for g in group_of]))
+        return levels
 
     # ----------------------------------------------------------------- device-side building blocks
 
@@ -249,10 +304,57 @@ class DiffusionSolver:
                          np.int32(n_batch))
 
     def _precondition(self, r: cla.Array, out: cla.Array, channel: cla.Array, active: cla.Array):
+        if self.preconditioner == "multigrid":
+            n = np.int64(channel.size * self.n_cells)
+            b, v = self._cycle_vectors(channel.size)[0]
+            self.compute.run("to_cycle", (int(n),), r.data, b.data, n)
+            self._cycle(0, b, v, channel, active)
+            self.compute.run("from_cycle", (int(n),), v.data, out.data, n)
+            return
         _, ny, nx = self.grid.shape
         n_batch = channel.size
         self.compute.run("column_solve", (n_batch * ny * nx,), r.data, out.data, channel.data, active.data,
                          self.factor.data, self.pivot.data, self.cz.data, *self._shape_args, np.int32(n_batch))
+
+    def _cycle_vectors(self, n_batch: int) -> list[tuple[cla.Array, cla.Array]]:
+        """(right-hand side, solution) work vectors of each level, in the cycle's precision, for batches of
+        ``n_batch``."""
+        if n_batch not in self._level_vectors:
+            self._level_vectors.clear()  # batches mostly keep one size
+            self._level_vectors[n_batch] = [
+                tuple(cla.zeros(self.compute.queue, n_batch * level.cells, CYCLE_PRECISION) for _ in range(2))
+                for level in self.levels]
+        return self._level_vectors[n_batch]
+
+    def _relax(self, level: "_Level", b: cla.Array, v: cla.Array, channel: cla.Array, active: cla.Array,
+               colour: int, from_zero: bool = False):
+        nz, ny, nx = level.shape
+        n_batch = channel.size
+        self.compute.run("zebra_relax", (n_batch * ny * ((nx + 1) // 2),), b.data, v.data, channel.data,
+                         active.data, level.cz.data, level.cy.data, level.cx.data, level.factor.data,
+                         level.inverse_pivot.data, np.int32(nz), np.int32(ny), np.int32(nx), np.int32(n_batch),
+                         np.int32(colour), np.int32(from_zero))
+
+    def _cycle(self, depth: int, b: cla.Array, v: cla.Array, channel: cla.Array, active: cla.Array):
+        """v = one V-cycle from a zero guess applied to b on level ``depth`` (module docstring; vectors in
+        the cycle's precision)."""
+        level = self.levels[depth]
+        if depth == len(self.levels) - 1:  # one column (the red one), solved exactly
+            self._relax(level, b, v, channel, active, RED, from_zero=True)
+            return
+        n_batch = channel.size
+        nz, ny, nx = level.shape
+        shape_args = (np.int32(nz), np.int32(ny), np.int32(nx), np.int32(n_batch))
+        coarse_b, coarse_v = self._cycle_vectors(n_batch)[depth + 1]
+        red_columns = n_batch * ny * ((nx + 1) // 2)
+        self._relax(level, b, v, channel, active, RED, from_zero=True)
+        self._relax(level, b, v, channel, active, BLACK)
+        self.compute.run("restrict_pull", (n_batch * ((ny + 1) // 2) * ((nx + 1) // 2),), v.data, coarse_b.data,
+                         channel.data, active.data, level.cy.data, level.cx.data, *shape_args)
+        self._cycle(depth + 1, coarse_b, coarse_v, channel, active)
+        self.compute.run("prolong_red", (red_columns,), v.data, coarse_v.data, active.data, *shape_args)
+        self._relax(level, b, v, channel, active, BLACK)
+        self._relax(level, b, v, channel, active, RED)
 
     def _reduction(self, n_batch: int):
         """(groups per right-hand side, global size, local size) of the dot-product kernels."""
@@ -321,14 +423,17 @@ class DiffusionSolver:
         ``vectors`` device vectors."""
         device = self.compute.device
         per_rhs = self.n_cells * self.compute.dtype.itemsize
+        vectors += 2 * (self.preconditioner == "multigrid")  # the cycle's two vectors per level, in single precision
         by_memory = int(MEMORY_FRACTION * device.global_mem_size) // (CHANNELS * vectors * per_rhs)
         by_allocation = device.max_mem_alloc_size // (CHANNELS * per_rhs)
-        return max(1, min(n_patterns, by_memory, by_allocation))
+        by_kind = CPU_PATTERNS_PER_BATCH if device.type & cl.device_type.CPU else n_patterns
+        return max(1, min(n_patterns, by_memory, by_allocation, by_kind))
 
     def _batches(self, spacing: int | None, vectors: int):
         """The patterns of lights of ``spacing`` (None: one light each) in batches (:class:`_Batch`)."""
         _, ny, nx = self.grid.shape
-        every = patterns((ny, nx), max(ny, nx) if spacing is None else spacing)
+        spacing = max(ny, nx) if spacing is None else spacing
+        every = patterns((ny, nx), spacing)
         size = self._patterns_per_batch(vectors, len(every))
         forward = len(self.channel_groups)
         for start in range(0, len(every), size):
@@ -336,10 +441,12 @@ class DiffusionSolver:
             lit = np.zeros((len(group), ny * nx), np.int32)
             for row, lights in enumerate(group):
                 lit[row, lights] = 1
+            offset = np.array([divmod(int(lights[0]), nx) for lights in group])
             channels = np.repeat(self._channel_order, len(group))
             yield _Batch(len(group), sum(map(len, group)), self.compute.integers(channels),
                          self.compute.integers(channels[: forward * len(group)]),
-                         self.compute.integers(np.tile(lit, (CHANNELS, 1))))
+                         self.compute.integers(np.tile(lit, (CHANNELS, 1))),
+                         self.compute.integers(np.tile(offset, (CHANNELS, 1))), np.int32(spacing))
 
     def _solve_patterns(self, batch: _Batch, phi, r, p, w):
         """phi = the fields of the batch's pattern sources: solved for the first channel of each group of
@@ -390,8 +497,8 @@ class DiffusionSolver:
             phi, r, p, w = self._vectors(batch.channel.size, 4)
             self._solve_patterns(batch, phi, r, p, w)
             self.compute.run("gather_responses", (ny * nx, batch.channel.size), phi.data, out.data,
-                             batch.channel.data, batch.lit.data, self.source.data, np.int64(self.n_cells),
-                             np.int32(ny), np.int32(nx), np.int32(window))
+                             batch.channel.data, batch.offset.data, batch.spacing, self.source.data,
+                             np.int64(self.n_cells), np.int32(ny), np.int32(nx), np.int32(window))
             progress.advance(batch.lights)
         return out.get().astype(np.float64).reshape(ny, nx, side, side, CHANNELS)
 
@@ -421,8 +528,8 @@ class DiffusionSolver:
             self._solve_patterns(batch, phi, r, p, w)
             squares, d_response = c.zeros(n_batch * pixels), c.zeros(n_batch * pixels)
             c.run("window_residuals", (pixels, n_batch), phi.data, target_device.data, batch.channel.data,
-                  batch.lit.data, self.source.data, squares.data, d_response.data, r.data, np.int64(self.n_cells),
-                  np.int32(ny), np.int32(nx), np.int32(window), c.real(area))
+                  batch.offset.data, batch.spacing, self.source.data, squares.data, d_response.data, r.data,
+                  np.int64(self.n_cells), np.int32(ny), np.int32(nx), np.int32(window), c.real(area))
             total += area**2 * float(np.sum(squares.get().astype(np.float64)))
             solved = batch.channel
             if tied:  # each group's adjoint sources and detector weights, summed into its first block
@@ -455,16 +562,57 @@ def _check_spacing(spacing):
 
 
 @dataclass(frozen=True)
+class _Level:
+    """One grid [nz, ny, nx] of the multigrid hierarchy on the device, in the cycle's precision: the
+    conductances to the next cell along z, y, x (0 at the last) and the Thomas elimination's factors and
+    inverse pivots of the z columns (as ``column_factors``), each [3, nz, ny, nx]."""
+
+    shape: tuple[int, int, int]
+    cz: cla.Array
+    cy: cla.Array
+    cx: cla.Array
+    factor: cla.Array
+    inverse_pivot: cla.Array
+
+    @property
+    def cells(self) -> int:
+        return int(np.prod(self.shape))
+
+    @classmethod
+    def upload(cls, queue: cl.CommandQueue, stencils: list[Stencil]) -> "_Level":
+        """The level of one stencil per channel (all of one shape)."""
+        shape = stencils[0].shape
+
+        def faces(part: str, axis: int) -> np.ndarray:
+            pad = [(0, 0)] * 3
+            pad[axis] = (0, 1)
+            return np.stack([np.pad(getattr(stencil, part), pad) for stencil in stencils])
+
+        cz, cy, cx = faces("z", 0), faces("y", 1), faces("x", 2)
+        diagonal = np.stack([stencil.diagonal for stencil in stencils])
+        factor, pivot = np.zeros_like(diagonal), diagonal.copy()
+        for z in range(1, shape[0]):
+            factor[:, z] = -cz[:, z - 1] / pivot[:, z - 1]
+            pivot[:, z] = diagonal[:, z] + factor[:, z] * cz[:, z - 1]
+        arrays = [cla.to_device(queue, np.ascontiguousarray(a, dtype=CYCLE_PRECISION))
+                  for a in (cz, cy, cx, factor, 1.0 / pivot)]
+        return cls(shape, *arrays)
+
+
+@dataclass(frozen=True)
 class _Batch:
     """Right-hand sides of ``patterns`` patterns holding ``lights`` lights, a block of them per channel:
     ``channel`` [n_rhs] (device int), ``forward_channel`` its prefix of the blocks that are solved (the first
-    channel of each group of equal channels) and ``lit`` [n_rhs, ny nx] (device int, 1 on the pattern's lights)."""
+    channel of each group of equal channels), ``lit`` [n_rhs, ny nx] (device int, 1 on the pattern's lights),
+    ``offset`` [n_rhs, 2] (device int, (y, x) of its first light) and the lattice's ``spacing``."""
 
     patterns: int
     lights: int
     channel: cla.Array
     forward_channel: cla.Array
     lit: cla.Array
+    offset: cla.Array
+    spacing: np.int32
 
 
 class _Progress:
@@ -487,22 +635,26 @@ class _Progress:
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
               boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
-              device: cl.Device | cl.Context | str | None = None, precision: str | None = None) -> np.ndarray:
+              device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
+              preconditioner: str = "multigrid", tolerance: float | None = None) -> np.ndarray:
     """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) on a device: as :func:`sssfab.diffusion.responses`
-    (``spacing`` None) or probed as :func:`sssfab.probing.responses` (:meth:`DiffusionSolver.responses`)."""
-    solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision)
+    (``spacing`` None) or probed as :func:`sssfab.probing.responses` (:meth:`DiffusionSolver.responses`);
+    the solver's keywords as :class:`DiffusionSolver`."""
+    solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
+                             preconditioner=preconditioner, tolerance=tolerance)
     return solver.responses(window, spacing)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
                            device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
-                           tied: bool = False):
+                           tied: bool = False, preconditioner: str = "multigrid", tolerance: float | None = None):
     """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3] on a device: as
     :func:`sssfab.diffusion.objective_and_gradient` (``spacing`` None) or the probed E_p of
     :func:`sssfab.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`;
-    ``tied`` as there)."""
-    solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision)
+    ``tied`` as there); the solver's keywords as :class:`DiffusionSolver`."""
+    solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
+                             preconditioner=preconditioner, tolerance=tolerance)
     return solver.objective_and_gradient(target, spacing, tied)
 
 

@@ -9,7 +9,9 @@ becomes an :class:`Engine`. Its methods have the interface of
   ``tolerance``, ``workers`` threads;
 * ``implementation: opencl``: :mod:`sssfab.diffusion_cl` on ``device`` (or the
   device its selection rule finds) in ``precision``, with the same probing
-  patterns, solved to the implementation's fixed tolerance.
+  patterns, conjugate gradients preconditioned by the same column multigrid,
+  solved to the implementation's fixed tolerance (its responses equal the
+  reference's to 1e-4 in every window entry).
 
 ``simulation_z_mm`` sets the depth of the simulation's cells (:meth:`Engine.voxelise`);
 with ``simulation_z_growth`` above 1 it is the top cell's, and each cell below is

@@ -10,7 +10,8 @@
  * fields [n_batch][ny][nx] (per right-hand side). Right-hand side b
  * belongs to channel[b]; only those with active[b] != 0 are updated. A right-hand side is a pattern
  * of lights of one channel (sssfab.probing), in distinct columns: lit[b][ny][nx] is 1 on the top
- * pixels of its lights, 0 elsewhere.
+ * pixels of its lights, 0 elsewhere, and they are the points of a lattice of ``spacing`` whose first is
+ * offset[b] = (y, x).
  * Lengths in mm, kappa in mm, sigma_a in mm^-1. Built with DOUBLE_PRECISION 0 or 1.
  */
 #if DOUBLE_PRECISION
@@ -206,6 +207,135 @@ __kernel void column_solve(__global const real *r, __global real *out,
     }
 }
 
+/* Multigrid preconditioner (sssfab.multigrid has the method; sssfab.diffusion_cl the cycle), in single
+ * precision whatever ``real`` is (it need only approximate M^-1). Kernels on one level of the hierarchy, a
+ * grid [nz][ny][nx] with its own coefficients [3][nz][ny][nx] (the conductances to the next cell along z,
+ * y, x; the column factors and inverse pivots of its Thomas elimination) and vectors [n_batch][nz][ny][nx].
+ * A column (y, x) is red if y + x is even, black otherwise; the work items of the sweeps and transfers are
+ * (right-hand side, column of a colour): per_row = (nx + 1) / 2 of them per row. */
+typedef float cycle_real;
+
+/* The column (y, x) of work item i, for the columns of ``colour``; 0 if there is none. */
+static int colour_column(long i, int ny, int nx, int n_batch, int colour, int *b, int *y, int *x)
+{
+    const int per_row = (nx + 1) / 2;
+    if (i >= (long)n_batch * ny * per_row) return 0;
+    *b = (int)(i / ((long)ny * per_row));
+    const int rest = (int)(i - (long)*b * ny * per_row);
+    *y = rest / per_row;
+    *x = 2 * (rest % per_row) + ((*y + colour) & 1);
+    return *x < nx;
+}
+
+__kernel void to_cycle(__global const real *in, __global cycle_real *out, long n)
+{
+    const long i = get_global_id(0);
+    if (i < n) out[i] = (cycle_real)in[i];
+}
+
+__kernel void from_cycle(__global const cycle_real *in, __global real *out, long n)
+{
+    const long i = get_global_id(0);
+    if (i < n) out[i] = (real)in[i];
+}
+
+/* One zebra half-sweep: the columns of ``colour`` (0 red, 1 black) solved exactly with the other colour's
+ * values held, v = T^-1 (b + L v) on them (T the column blocks, L the lateral faces' pull); with
+ * from_zero the other colour counts as 0 and v need not hold anything. Forward elimination as
+ * column_solve, then back substitution. */
+__kernel void zebra_relax(__global const cycle_real *b_vec, __global cycle_real *v,
+                          __global const int *channel, __global const int *active,
+                          __global const cycle_real *cz, __global const cycle_real *cy, __global const cycle_real *cx,
+                          __global const cycle_real *factor, __global const cycle_real *inverse_pivot,
+                          int nz, int ny, int nx, int n_batch, int colour, int from_zero)
+{
+    int b, y, x;
+    if (!colour_column(get_global_id(0), ny, nx, n_batch, colour, &b, &y, &x) || !active[b]) return;
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const long column = (long)y * nx + x;
+    const long base = b * n + column;
+    const long co = channel[b] * n + column;
+    const int pull = !from_zero;
+    cycle_real forward = 0;
+    for (int z = 0; z < nz; ++z) {
+        const long at = base + z * plane, c = co + z * plane;
+        cycle_real s = b_vec[at];
+        if (pull) {
+            if (y > 0) s += cy[c - nx] * v[at - nx];
+            if (y < ny - 1) s += cy[c] * v[at + nx];
+            if (x > 0) s += cx[c - 1] * v[at - 1];
+            if (x < nx - 1) s += cx[c] * v[at + 1];
+        }
+        forward = s - factor[c] * forward;  /* factor is 0 in the top cell */
+        v[at] = forward;
+    }
+    const long last = (long)(nz - 1) * plane;
+    cycle_real value = v[base + last] * inverse_pivot[co + last];
+    v[base + last] = value;
+    for (int z = nz - 2; z >= 0; --z) {
+        value = (v[base + z * plane] + cz[co + z * plane] * value) * inverse_pivot[co + z * plane];
+        v[base + z * plane] = value;
+    }
+}
+
+/* The lateral pull (L v) at cell ``at`` of column (y, x), coefficients at ``c``. */
+static cycle_real lateral_pull(__global const cycle_real *v, __global const cycle_real *cy,
+                               __global const cycle_real *cx, long at, long c, int y, int x, int ny, int nx)
+{
+    cycle_real s = 0;
+    if (y > 0) s += cy[c - nx] * v[at - nx];
+    if (y < ny - 1) s += cy[c] * v[at + nx];
+    if (x > 0) s += cx[c - 1] * v[at - 1];
+    if (x < nx - 1) s += cx[c] * v[at + 1];
+    return s;
+}
+
+/* The coarse right-hand side after the pre-sweeps (red from zero, then black): the residual b - M v is then
+ * 0 on the black columns and the black neighbours' pull (L v) on the red ones, and coarse[b][z][Y][X] sums it
+ * over the red columns (2Y, 2X) and (2Y + 1, 2X + 1) of the 2 x 2 block. One work item per (right-hand side,
+ * coarse column). */
+__kernel void restrict_pull(__global const cycle_real *v, __global cycle_real *coarse,
+                            __global const int *channel, __global const int *active,
+                            __global const cycle_real *cy, __global const cycle_real *cx,
+                            int nz, int ny, int nx, int n_batch)
+{
+    const int cny = (ny + 1) / 2, cnx = (nx + 1) / 2;
+    const long coarse_plane = (long)cny * cnx;
+    const long i = get_global_id(0);
+    if (i >= n_batch * coarse_plane) return;
+    const int b = (int)(i / coarse_plane);
+    if (!active[b]) return;
+    const int coarse_y = (int)((i - b * coarse_plane) / cnx), coarse_x = (int)(i % cnx);
+    const long plane = (long)ny * nx;
+    const long n = nz * plane;
+    const int y0 = 2 * coarse_y, x0 = 2 * coarse_x;
+    const int second = y0 + 1 < ny && x0 + 1 < nx;  /* the block's other red column is inside the grid */
+    const long first_at = b * n + (long)y0 * nx + x0, first_c = channel[b] * n + (long)y0 * nx + x0;
+    const long next = nx + 1;
+    const long coarse_at = b * nz * coarse_plane + (long)coarse_y * cnx + coarse_x;
+    for (int z = 0; z < nz; ++z) {
+        const long at = first_at + z * plane, c = first_c + z * plane;
+        cycle_real s = lateral_pull(v, cy, cx, at, c, y0, x0, ny, nx);
+        if (second) s += lateral_pull(v, cy, cx, at + next, c + next, y0 + 1, x0 + 1, ny, nx);
+        coarse[coarse_at + z * coarse_plane] = s;
+    }
+}
+
+/* The coarse correction on the red columns: v[b][z][y][x] += coarse[b][z][y / 2][x / 2] (piecewise constant;
+ * the black ones are solved afresh against it). One work item per (right-hand side, red column). */
+__kernel void prolong_red(__global cycle_real *v, __global const cycle_real *coarse, __global const int *active,
+                          int nz, int ny, int nx, int n_batch)
+{
+    int b, y, x;
+    if (!colour_column(get_global_id(0), ny, nx, n_batch, 0, &b, &y, &x) || !active[b]) return;
+    const int cny = (ny + 1) / 2, cnx = (nx + 1) / 2;
+    const long plane = (long)ny * nx, coarse_plane = (long)cny * cnx;
+    const long at = b * nz * plane + (long)y * nx + x;
+    const long coarse_at = b * nz * coarse_plane + (long)(y / 2) * cnx + x / 2;
+    for (int z = 0; z < nz; ++z) v[at + z * plane] += coarse[coarse_at + z * coarse_plane];
+}
+
 /* Work-group tree sum of scratch[0 .. local size), the size a power of two; the sum ends in scratch[0]. */
 static void group_sum(__local real *scratch)
 {
@@ -350,29 +480,37 @@ static real emergent(__global const real *phi, __global const real *source, int 
 
 /* The light pixel whose window entry k = (dy + W) (2W + 1) + (dx + W) is top pixel o (o minus the
  * entry's offset), or -1 outside the grid. */
-static int window_light(int o, int k, int window, int ny, int nx)
+/* The first coordinate >= low of the lattice offset + spacing Z (0 <= offset < spacing). */
+static int lattice_from(int low, int offset, int spacing)
 {
-    const int side = 2 * window + 1;
-    const int y = o / nx - (k / side - window);
-    const int x = o % nx - (k % side - window);
-    return (y >= 0 && y < ny && x >= 0 && x < nx) ? y * nx + x : -1;
+    return low <= offset ? offset : offset + (low - offset + spacing - 1) / spacing * spacing;
 }
+
+/* The lights of right-hand side b whose window holds pixel (y, x): the points of its lattice (spacing,
+ * offset[b] = (y, x) of its first light) within ``window`` of it, each with the index of the pixel in its
+ * window. FOR_EACH_WINDOW(...) { body using q (the light's pixel) and k (the window entry) } */
+#define FOR_EACH_WINDOW(y, x, b, offset, spacing, window, ny, nx)                                            \
+    for (int ly = lattice_from(max((y) - (window), 0), (offset)[2 * (b)], (spacing));                       \
+         ly <= min((y) + (window), (ny) - 1); ly += (spacing))                                              \
+        for (int lx = lattice_from(max((x) - (window), 0), (offset)[2 * (b) + 1], (spacing)),               \
+                 q = ly * (nx) + lx, k = ((y) - ly + (window)) * (2 * (window) + 1) + (x) - lx + (window);  \
+             lx <= min((x) + (window), (nx) - 1);                                                           \
+             lx += (spacing), q += (spacing), k -= (spacing))
 
 /* out[light][k][channel] = R'_d over the windows of the lights of every right-hand side. Work item
  * (o, b) detects b's field at o once and writes it to each window entry of a light of b that is o
  * (a light and channel belong to one right-hand side, so no entry is written twice; entries outside
  * the grid keep the buffer's 0). Global size (ny nx, n_batch). */
 __kernel void gather_responses(__global const real *phi, __global real *out,
-                               __global const int *channel, __global const int *lit, __global const real *source,
-                               long n, int ny, int nx, int window)
+                               __global const int *channel, __global const int *offset, int spacing,
+                               __global const real *source, long n, int ny, int nx, int window)
 {
     const int o = get_global_id(0), b = get_global_id(1);
     const int entries = (2 * window + 1) * (2 * window + 1), pixels = ny * nx, c = channel[b];
+    const int y = o / nx, x = o % nx;
     const real value = emergent(phi, source, b, c, o, n, pixels);
-    for (int k = 0; k < entries; ++k) {
-        const int q = window_light(o, k, window, ny, nx);
-        if (q >= 0 && lit[(long)b * pixels + q]) out[((long)q * entries + k) * 3 + c] = value;
-    }
+    FOR_EACH_WINDOW(y, x, b, offset, spacing, window, ny, nx)
+        out[((long)q * entries + k) * 3 + c] = value;
 }
 
 /* The residuals R' - R of the windows of the lights of right-hand side b that hold top pixel o, R'
@@ -381,17 +519,17 @@ __kernel void gather_responses(__global const real *phi, __global real *out,
  * overlap), and the adjoint right-hand side D(o, b) times the detector of o, down the column of o.
  * Work item (o, b) writes only its own pixel: every buffer is written whole. Global size (ny nx, n_batch). */
 __kernel void window_residuals(__global const real *phi, __global const real *target,
-                               __global const int *channel, __global const int *lit, __global const real *source,
+                               __global const int *channel, __global const int *offset, int spacing,
+                               __global const real *source,
                                __global real *squares, __global real *d_response, __global real *adjoint_rhs,
                                long n, int ny, int nx, int window, real area)
 {
     const int o = get_global_id(0), b = get_global_id(1);
     const int entries = (2 * window + 1) * (2 * window + 1), pixels = ny * nx, c = channel[b];
+    const int y = o / nx, x = o % nx;
     const real value = emergent(phi, source, b, c, o, n, pixels);
     real square = 0, d = 0;
-    for (int k = 0; k < entries; ++k) {
-        const int q = window_light(o, k, window, ny, nx);
-        if (q < 0 || !lit[(long)b * pixels + q]) continue;
+    FOR_EACH_WINDOW(y, x, b, offset, spacing, window, ny, nx) {
         const real residual = value - target[((long)q * entries + k) * 3 + c];
         square += residual * residual;
         d += 2 * (area * area) * residual;
