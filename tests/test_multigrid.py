@@ -160,3 +160,24 @@ def test_a_tolerance_that_is_not_positive_is_refused():
     op = operator(shape)
     with pytest.raises(ValueError, match="tolerance"):
         multigrid.ColumnMultigrid(op.matrix, shape).solve(top_lights(op, 1), 0.0)
+
+
+def test_a_good_initial_guess_saves_iterations_and_a_bad_one_is_ignored():
+    shape = (8, 24, 22)
+    op = operator(shape, seed=1)
+    solver = multigrid.ColumnMultigrid(op.matrix, shape)
+    b = top_lights(op, 3)
+    cold, cold_iterations = solver.solve(b, 1e-8)
+    exact = scipy.sparse.linalg.spsolve(op.matrix.tocsc(), b)
+    rng = np.random.default_rng(3)
+    near = exact * (1.0 + 1e-3 * rng.standard_normal(exact.shape))
+    warm, warm_iterations = solver.solve(b, 1e-8, initial=near)
+    assert np.all(warm_iterations < cold_iterations)
+    residual = np.linalg.norm(op.matrix @ warm - b, axis=0)
+    assert np.all(residual <= 1e-8 * np.linalg.norm(b, axis=0))
+    _, exact_iterations = solver.solve(b, 1e-8, initial=exact)
+    assert np.all(exact_iterations == 0)
+    far, far_iterations = solver.solve(b, 1e-8, initial=1e3 * rng.standard_normal(b.shape))
+    assert np.array_equal(far_iterations, cold_iterations) and np.array_equal(far, cold)  # started from 0
+    with pytest.raises(ValueError, match="initial"):
+        solver.solve(b, 1e-8, initial=near[:, :2])

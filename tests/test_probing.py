@@ -87,6 +87,35 @@ def test_patterns_partition_the_pixels_at_the_spacing(shape, spacing):
         assert np.all(apart[~np.eye(len(lights), dtype=bool)] >= spacing)
 
 
+@pytest.mark.parametrize("shape, spacing, count", [((7, 10), 3, 4), ((5, 5), 7, 3), ((12, 9), 4, 8), ((6, 6), 2, 9)])
+def test_pattern_runs_walk_every_pattern_once_one_pixel_at_a_time(shape, spacing, count):
+    runs = probing.pattern_runs(shape, spacing, count)
+    offsets = min(spacing, shape[0]) * min(spacing, shape[1])
+    lengths = [len(run) for run in runs]
+    assert len(runs) == min(count, offsets) and lengths == sorted(lengths, reverse=True)
+    assert lengths[0] - lengths[-1] <= 1
+    lights = [lights for run in runs for lights, _ in run]
+    assert len(lights) == offsets
+    assert np.array_equal(np.sort(np.concatenate(lights)), np.arange(shape[0] * shape[1]))
+    for run in runs:
+        assert run[0][1] is None
+        for (before, _), (lights, shift) in zip(run, run[1:]):
+            assert abs(shift[0]) + abs(shift[1]) == 1
+            assert np.array_equal(np.divmod(lights[0], shape[1]), np.add(np.divmod(before[0], shape[1]), shift))
+
+
+def test_a_warm_start_is_the_previous_field_moved_by_its_shift():
+    previous = np.arange(2 * 3 * 4 * 2, dtype=float).reshape(2 * 3 * 4, 2)
+    guess = probing._warm_start(previous, [(0, 1), (-1, 0)], (2, 3, 4))
+    fields = previous.T.reshape(2, 2, 3, 4)
+    moved = guess.T.reshape(2, 2, 3, 4)
+    np.testing.assert_array_equal(moved[0][:, :, 1:], fields[0][:, :, :-1])  # one pixel to +x
+    np.testing.assert_array_equal(moved[0][:, :, 0], 0)
+    np.testing.assert_array_equal(moved[1][:, :-1], fields[1][:, 1:])  # one pixel to -y
+    np.testing.assert_array_equal(moved[1][:, -1], 0)
+    assert probing._warm_start(None, [None], (2, 3, 4)) is None
+
+
 def test_the_decay_length_is_that_of_a_line_of_light():
     """A row of columns lit at one end: far from the light the field falls by exp(-1/l) per pixel (pixels
     0.25 mm wide and 20 mm long in y, so that the side faces of the row take little)."""

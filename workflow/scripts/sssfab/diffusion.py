@@ -259,19 +259,24 @@ class Operator:
             (np.concatenate(values), (np.concatenate(rows), np.concatenate(cols))), shape=(k.size, k.size)
         )
 
-    def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE) -> np.ndarray:
+    def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE, initial: np.ndarray | None = None) -> np.ndarray:
         """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else conjugate gradients
         preconditioned by a column-relaxing multigrid V-cycle (:mod:`sssfab.multigrid`), all right-hand
-        sides at once, each to |M x - rhs| <= tolerance |rhs|."""
+        sides at once, each to |M x - rhs| <= tolerance |rhs|, starting from ``initial`` (as rhs; default 0,
+        :meth:`sssfab.multigrid.ColumnMultigrid.solve`; the direct solve needs none)."""
         if self.kappa.size <= DIRECT_SOLVE_CELLS:
             if not hasattr(self, "_lu"):
                 self._lu = scipy.sparse.linalg.splu(self.matrix)
             return self._lu.solve(rhs)
+        return self.multigrid().solve(rhs, tolerance, initial=initial)[0]
+
+    def multigrid(self):
+        """The (cached) :class:`sssfab.multigrid.ColumnMultigrid` of the matrix."""
         if not hasattr(self, "_multigrid"):
             from .multigrid import ColumnMultigrid
 
             self._multigrid = ColumnMultigrid(self.matrix, self.grid.shape)
-        return self._multigrid.solve(rhs, tolerance)[0]
+        return self._multigrid
 
 
 @dataclass(frozen=True)
@@ -430,11 +435,12 @@ def window_offsets(window: int) -> tuple[np.ndarray, np.ndarray]:
     return dy, dx
 
 
-def _window_gather(grid: Grid, window: int):
-    """For every light pixel, the flat indices of its window's pixels and a mask of those inside the grid."""
+def _window_gather(grid: Grid, window: int, lights: np.ndarray | None = None):
+    """For each light pixel (flat indices; default all), the flat indices of its window's pixels and a mask of
+    those inside the grid, each [n_lights, 2W+1, 2W+1]."""
     _, ny, nx = grid.shape
     dy, dx = window_offsets(window)
-    y, x = np.divmod(np.arange(ny * nx), nx)
+    y, x = np.divmod(np.arange(ny * nx) if lights is None else np.asarray(lights), nx)
     wy, wx = y[:, None, None] + dy, x[:, None, None] + dx
     inside = (wy >= 0) & (wy < ny) & (wx >= 0) & (wx < nx)
     flat = np.where(inside, wy * nx + wx, 0)

@@ -168,9 +168,15 @@ def merge_columns(values: np.ndarray) -> np.ndarray:
 def to_sublattices(values: np.ndarray, fill: float = 0.0) -> np.ndarray:
     """[..., ny, nx] as [..., 4, ny/2, nx/2] in the order of SUBLATTICES, odd sizes padded with ``fill``."""
     *lead, ny, nx = values.shape
-    padded = np.pad(values, [(0, 0)] * len(lead) + [(0, ny % 2), (0, nx % 2)], constant_values=fill)
-    blocks = padded.reshape(*lead, (ny + 1) // 2, 2, (nx + 1) // 2, 2)
-    return np.stack([blocks[..., :, py, :, px] for py, px in SUBLATTICES], axis=-3)
+    h, w = (ny + 1) // 2, (nx + 1) // 2
+    out = np.empty((*lead, 4, h, w), dtype=values.dtype)
+    for s, (py, px) in enumerate(SUBLATTICES):
+        part = values[..., py::2, px::2]
+        rows, columns = part.shape[-2:]
+        out[..., s, :rows, :columns] = part
+        out[..., s, rows:, :] = fill
+        out[..., s, :rows, columns:] = fill
+    return out
 
 
 def from_sublattices(values: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -205,7 +211,7 @@ def _window(shift: tuple[int, int], h: int, w: int) -> tuple[tuple[slice, slice]
     return target, source
 
 
-def _shifted(values: np.ndarray, shift: tuple[int, int]) -> np.ndarray:
+def shifted(values: np.ndarray, shift: tuple[int, int]) -> np.ndarray:
     """out[..., i, j] = values[..., i + dy, j + dx], 0 outside."""
     out = np.zeros_like(values)
     target, source = _window(shift, *values.shape[-2:])
@@ -231,7 +237,7 @@ class Level:
         for target in range(4):
             terms = []
             for source, shift, (axis, owner, owner_shift) in _NEIGHBOURS[target]:
-                conductance = _shifted(faces[axis][:, owner], owner_shift)
+                conductance = shifted(faces[axis][:, owner], owner_shift)
                 into, out_of = _window(shift, self.h, self.w)
                 terms.append((source, into, out_of, conductance[(slice(None),) + into].astype(PRECISION)))
             terms.sort(key=lambda term: term[1] != (slice(0, self.h), slice(0, self.w)))
@@ -289,8 +295,9 @@ class ColumnMultigrid:
 
     def __init__(self, matrix, shape: tuple[int, int, int]):
         self.shape = tuple(int(n) for n in shape)
-        self.matrix = scipy.sparse.csr_matrix(matrix)
-        stencil = Stencil.from_matrix(self.matrix, self.shape)
+        matrix = scipy.sparse.csr_matrix(matrix)
+        stencil = Stencil.from_matrix(matrix, self.shape)
+        self.sublattice_matrix = _in_sublattice_order(matrix, self.shape)  # for the true residuals
         self.levels = []
         while stencil.shape[1] * stencil.shape[2] > COARSEST_COLUMNS:
             self.levels.append(Level(stencil))
@@ -306,7 +313,7 @@ class ColumnMultigrid:
         """One V-cycle from a zero guess for b [k, nz, 4, h, w] on level ``depth``: v, or (v, M v) if
         ``product`` (module docstring)."""
         level = self.levels[depth]
-        v = np.zeros_like(b)
+        v = np.empty_like(b)  # red, then black, all set below
         v[:, :, RED] = level.column_solve(RED, b[:, :, RED].copy())
         level.relax(BLACK, b, v)
         residual = level.pull(RED, v)  # exactly the residual: the red columns were solved with black at 0,
@@ -343,10 +350,13 @@ class ColumnMultigrid:
         return scipy.sparse.linalg.LinearOperator((n, n), matvec=self.precondition, matmat=self.precondition,
                                                   dtype=float)
 
-    def solve(self, rhs: np.ndarray, tolerance: float, max_iterations: int = MAX_ITERATIONS):
+    def solve(self, rhs: np.ndarray, tolerance: float, max_iterations: int = MAX_ITERATIONS,
+              initial: np.ndarray | None = None):
         """x = M^-1 rhs for rhs [n_cells, k] by conjugate gradients preconditioned with one V-cycle,
         ``BATCH`` right-hand sides at a time, each stopping when |M x - rhs| <= tolerance |rhs| (2-norms).
 
+        ``initial`` [n_cells, k]: where the iterations start (default 0); a right-hand side whose initial
+        residual is larger than itself starts from 0 instead.
         Returns (x [n_cells, k], iterations [k]); a zero right-hand side gives 0 in 0 iterations.
         Raises RuntimeError if a right-hand side has not converged after ``max_iterations``.
         """
@@ -354,24 +364,30 @@ class ColumnMultigrid:
             raise ValueError(f"tolerance must be positive, got {tolerance}")
         if rhs.ndim != 2 or rhs.shape[0] != self.n_cells:
             raise ValueError(f"rhs {rhs.shape} must be [n_cells, k] with n_cells = {self.n_cells}")
+        if initial is not None and initial.shape != rhs.shape:
+            raise ValueError(f"initial {initial.shape} must have the shape of rhs {rhs.shape}")
         x = np.empty(rhs.shape)
         iterations = np.zeros(rhs.shape[1], dtype=int)
         for start in range(0, rhs.shape[1], BATCH):
             batch = slice(start, start + BATCH)
-            b = np.ascontiguousarray(rhs[:, batch].T, dtype=float).reshape((-1,) + self.shape)
-            solution, iterations[batch] = self._conjugate_gradients(b, tolerance, max_iterations)
+            b, guess = (None if a is None else
+                        np.ascontiguousarray(a[:, batch].T, dtype=float).reshape((-1,) + self.shape)
+                        for a in (rhs, initial))
+            solution, iterations[batch] = self._conjugate_gradients(b, tolerance, max_iterations, guess)
             x[:, batch] = solution.reshape(len(b), -1).T
         return x, iterations
 
-
     def _residuals(self, b: np.ndarray, x: np.ndarray) -> np.ndarray:
-        """b - M x in float64, sublattice layout, for b [k, nz, ny, nx] and x [k, nz, 4, h, w]."""
-        k = len(b)
-        applied = self.matrix @ from_sublattices(x, self.shape[1:]).reshape(k, -1).T
-        return to_sublattices(b - applied.T.reshape(b.shape))
+        """b - M x in float64 for b and x [k, nz, 4, h, w] (sublattice layout)."""
+        residual = np.empty_like(b)
+        for out, vector in zip(residual, x):
+            out.reshape(-1)[:] = self.sublattice_matrix @ vector.ravel()
+        return np.subtract(b, residual, out=residual)
 
-    def _conjugate_gradients(self, b: np.ndarray, tolerance: float, max_iterations: int):
-        """Solutions [k, nz, ny, nx] and iteration counts [k] for b [k, nz, ny, nx] (float64).
+    def _conjugate_gradients(self, b: np.ndarray, tolerance: float, max_iterations: int,
+                             initial: np.ndarray | None = None):
+        """Solutions [k, nz, ny, nx] and iteration counts [k] for b [k, nz, ny, nx] (float64), from
+        ``initial`` (as b; None: 0) where its residual is below |b|, else from 0.
 
         The directions p and their products M p, updated from M z, are kept in the V-cycle's precision,
         so the updated residual drifts from the true one by some ``DRIFT`` of where it started. Once it
@@ -387,9 +403,27 @@ class ColumnMultigrid:
             out[active] = self._coarse_correction(b[active], 0)
             return out, iterations
         threshold = tolerance * norms[active]
-        checkpoint = np.maximum(threshold, DRIFT * norms[active])  # where the true residual is checked next
-        r = to_sublattices(b[active])
+        b = to_sublattices(b[active])
+        r = b.copy()
         x = np.zeros_like(r)
+        if initial is not None:
+            guess = to_sublattices(initial[active])
+            guessed = self._residuals(b, guess)
+            better = np.sqrt(_dots(guessed, guessed)) < norms[active]
+            if np.all(better):
+                x, r = guess, guessed
+            else:
+                x[better], r[better] = guess[better], guessed[better]
+        start_norms = np.sqrt(_dots(r, r))
+        done = np.flatnonzero(start_norms <= threshold)  # the guess already meets the tolerance
+        if len(done):
+            out[active[done]] = from_sublattices(x[done], self.shape[1:])
+            keep = np.setdiff1d(np.arange(len(active)), done)
+            active, threshold, start_norms, b, x, r = (active[keep], threshold[keep], start_norms[keep], b[keep],
+                                                       x[keep], r[keep])
+            if len(active) == 0:
+                return out, iterations
+        checkpoint = np.maximum(threshold, DRIFT * start_norms)  # where the true residual is checked next
         fresh = np.ones(len(active), dtype=bool)  # start (or restart) from the steepest direction
         p = q = rz = scratch = None
         start = last_log = time.perf_counter()
@@ -412,7 +446,7 @@ class ColumnMultigrid:
             fresh[:] = False
             small = np.flatnonzero(np.sqrt(_dots(r, r)) <= checkpoint)
             if len(small):
-                r[small] = self._residuals(b[active[small]], x[small])
+                r[small] = self._residuals(b[small], x[small])
                 true = np.sqrt(_dots(r[small], r[small]))
                 met = true <= threshold[small]
                 fresh[small[~met]] = True
@@ -421,8 +455,8 @@ class ColumnMultigrid:
                 if len(done):
                     out[active[done]] = from_sublattices(x[done], self.shape[1:])
                     keep = np.setdiff1d(np.arange(len(active)), done)
-                    active, threshold, checkpoint, x, r, p, q, rz, fresh, scratch = (
-                        active[keep], threshold[keep], checkpoint[keep], x[keep], r[keep], p[keep], q[keep],
+                    active, threshold, checkpoint, b, x, r, p, q, rz, fresh, scratch = (
+                        active[keep], threshold[keep], checkpoint[keep], b[keep], x[keep], r[keep], p[keep], q[keep],
                         rz[keep], fresh[keep], scratch[keep])
                     if len(active) == 0:
                         return out, iterations
@@ -433,6 +467,16 @@ class ColumnMultigrid:
                 last_log = now
         raise RuntimeError(f"conjugate gradients did not converge in {max_iterations} iterations for "
                            f"{len(active)} of {k} right-hand sides")
+
+
+def _in_sublattice_order(matrix: scipy.sparse.csr_matrix, shape: tuple[int, int, int]) -> scipy.sparse.csr_matrix:
+    """The matrix on the cells of the sublattice layout [nz, 4, h, w] (module docstring): the padding
+    cells' rows and columns are those of the identity, as the V-cycle holds them."""
+    order = to_sublattices(np.arange(matrix.shape[0]).reshape(shape), fill=-1).ravel()
+    real = np.flatnonzero(order >= 0)
+    select = scipy.sparse.csr_matrix((np.ones(len(real)), (real, order[real])), shape=(len(order), matrix.shape[0]))
+    padding = scipy.sparse.diags((order < 0).astype(float))
+    return scipy.sparse.csr_matrix(select @ matrix @ select.T + padding)
 
 
 def _dots(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -39,6 +39,20 @@ of its energy, spread over the windows of j's neighbours: each window takes
 a fraction of ``tolerance`` of a light's energy from each neighbour. The
 solves run to a relative residual of ``SOLVE_FRACTION`` times the tolerance.
 
+Warm starts. Neighbouring offsets hold the same lattice shifted by one pixel,
+so where the volume changes little over a pixel, a pattern's field is close to
+its neighbour's shifted by that pixel. :func:`pattern_runs` orders the offsets
+as a serpentine (rows of offsets left to right, then right to left), each one
+pixel from the one before, and cuts it into runs; the solves of a run start
+from the field of its previous pattern shifted by one pixel
+(:meth:`sssfab.multigrid.ColumnMultigrid.solve`'s ``initial``), which leaves a
+relative residual of about 1e-2 on the benchmark volume's interior offsets
+(1e-1 at the sides, where lights enter and leave) instead of 1. The stopping
+rule is unchanged (relative to the right-hand side), and so is the accuracy.
+Each worker walks ``PATTERNS_PER_SOLVE`` runs in step, solving their next
+patterns together. The adjoint fields, whose sources hold the residuals of
+the windows, start from 0.
+
 Channels. Channels whose kappa and sigma_a are equal everywhere (grey
 materials) have the same operator and sources: their lights' fields are
 solved once (:func:`channel_groups`), and only the adjoint fields, whose
@@ -77,13 +91,13 @@ import numpy as np
 
 from . import diffusion
 from .diffusion import CHANNELS, Boundaries, Grid, Operator
-from .multigrid import Stencil
+from .multigrid import Stencil, shifted
 
 LOG = logging.getLogger(__name__)
 
 TOLERANCE = 1e-3  # energy fraction of a light allowed beyond its window, and the probing error it bounds
 SOLVE_FRACTION = 0.1  # relative residual of the probed solves, as a fraction of the tolerance
-PATTERNS_PER_SOLVE = 4  # patterns whose fields are solved together
+PATTERNS_PER_SOLVE = 4  # patterns whose fields are solved together (runs each worker walks in step)
 MIN_HALF_WIDTH = 16  # smallest half width (pixels) of the grid on which a stack's window is measured
 BISECTION_STEPS = 60
 LOG_EVERY_S = 5.0
@@ -226,9 +240,10 @@ def _pattern_sources(sources: diffusion.ColumnSources, group: list[np.ndarray]) 
     return rhs.reshape(nz * n_pixels, len(group))
 
 
-def _read_windows(emergent: np.ndarray, lights: np.ndarray, flat, inside) -> np.ndarray:
-    """R'_d [n_lights, 2W+1, 2W+1] over the windows of ``lights`` from their pattern's detected field [n_pixels]."""
-    return np.where(inside[lights], emergent[flat[lights]], 0.0)
+def _read_windows(emergent: np.ndarray, flat: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """R'_d [n_lights, 2W+1, 2W+1] over the lights' windows (:func:`sssfab.diffusion._window_gather`) from their
+    pattern's detected field [n_pixels]."""
+    return np.where(inside, emergent[flat], 0.0)
 
 
 class _Progress:
@@ -249,21 +264,69 @@ class _Progress:
                 self.last = now
 
 
-def _groups(items: list, size: int) -> list[list]:
-    return [items[start : start + size] for start in range(0, len(items), size)]
+def serpentine_offsets(shape: tuple[int, int], spacing: int) -> list[tuple[int, int]]:
+    """The offsets (y, x) of the patterns of :func:`patterns`, rows of offsets left to right, then right to
+    left: each one pixel from the one before."""
+    ny, nx = (min(spacing, n) for n in shape)
+    return [(oy, ox if oy % 2 == 0 else nx - 1 - ox) for oy in range(ny) for ox in range(nx)]
 
 
-def _for_each(task, groups: list, workers: int) -> None:
-    """task(group) for every group: the first in this thread (it builds the operator's solver), the rest
-    on ``workers`` threads (NumPy releases the interpreter lock in its loops)."""
-    task(groups[0])
+def pattern_runs(shape: tuple[int, int], spacing: int, count: int) -> list[list[tuple[np.ndarray, tuple | None]]]:
+    """The patterns of ``spacing`` in ``count`` runs of consecutive :func:`serpentine_offsets` (as equal as
+    can be, the longer first); per pattern its lights (flat pixel indices) and its shift (dy, dx) from the
+    previous pattern of its run (None for the first)."""
+    ny, nx = shape
+    index = np.arange(ny * nx).reshape(ny, nx)
+    offsets = serpentine_offsets(shape, spacing)
+    count = max(1, min(count, len(offsets)))
+    bounds = np.linspace(0, len(offsets), count + 1).round().astype(int)
+    runs = []
+    for begin, end in zip(bounds[:-1], bounds[1:]):
+        run = [offsets[i] for i in range(begin, end)]
+        runs.append([(index[oy::spacing, ox::spacing].ravel(),
+                      None if i == 0 else (oy - run[i - 1][0], ox - run[i - 1][1])) for i, (oy, ox) in enumerate(run)])
+    return sorted(runs, key=len, reverse=True)
+
+
+def _warm_start(previous: np.ndarray, shifts: list[tuple[int, int] | None], shape) -> np.ndarray | None:
+    """Initial guesses [n_cells, len(shifts)]: column j of ``previous`` [n_cells, >= len(shifts)] moved by
+    shifts[j] (dy, dx) pixels, 0 where it leaves no value; None if there is no previous step."""
+    if previous is None:
+        return None
+    guesses = [shifted(previous[:, j].reshape(shape), (-dy, -dx)).ravel() for j, (dy, dx) in enumerate(shifts)]
+    return np.stack(guesses, axis=1)
+
+
+def _forward_fields(operator: Operator, sources: diffusion.ColumnSources, step: list, previous, tolerance: float):
+    """The lights of a step's patterns (:func:`_walk`) and their fields [n_cells, len(step)], solved to
+    ``SOLVE_FRACTION`` of the tolerance from the previous step's fields ``previous`` shifted (module
+    docstring, "Warm starts")."""
+    group = [lights for lights, _ in step]
+    initial = _warm_start(previous, [shift for _, shift in step], operator.grid.shape)
+    return group, operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance, initial)
+
+
+def _walk(task, runs: list, workers: int) -> None:
+    """Each worker walks ``PATTERNS_PER_SOLVE`` of the ``runs`` in step: previous = task(step, previous) with
+    step the list of (lights, shift) of their next patterns, previous None at the first step. The first step
+    runs in this thread (it builds the operator's solver), the workers on ``workers`` threads (NumPy
+    releases the interpreter lock in its loops)."""
+    sets = [runs[i : i + PATTERNS_PER_SOLVE] for i in range(0, len(runs), PATTERNS_PER_SOLVE)]
+
+    def walk(chosen, previous=None):
+        steps = [[run[t] for run in chosen if t < len(run)] for t in range(len(chosen[0]))]
+        for step in steps[previous is not None :]:
+            previous = task(step, previous)
+
+    first = task([run[0] for run in sets[0]], None)
     if workers == 1:
-        for group in groups[1:]:
-            task(group)
+        for index, chosen in enumerate(sets):
+            walk(chosen, first if index == 0 else None)
         return
     with ThreadPoolExecutor(workers) as pool:
-        for _ in pool.map(task, groups[1:]):
-            pass
+        futures = [pool.submit(walk, chosen, first if index == 0 else None) for index, chosen in enumerate(sets)]
+        for future in futures:
+            future.result()
 
 
 def channel_groups(kappa: np.ndarray, sigma_a: np.ndarray) -> list[list[int]]:
@@ -298,33 +361,35 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
 
     ``spacing``: of the lights that share a solve (default :func:`probing_spacing`);
     ``tolerance``: the probing error it is chosen for, and the solves' accuracy (module docstring);
-    ``workers``: threads solving patterns at once.
+    ``workers``: threads solving patterns at once (:func:`_walk`).
     """
     _check(kappa, sigma_a, grid, window, workers)
     if spacing is None:
         spacing = probing_spacing(kappa, sigma_a, grid, window, boundaries, tolerance)
     _, ny, nx = grid.shape
-    flat, inside = diffusion._window_gather(grid, window)
-    groups = _groups(patterns((ny, nx), spacing), PATTERNS_PER_SOLVE)
-    out = np.zeros((ny * nx,) + flat.shape[1:] + (CHANNELS,))
+    side = 2 * window + 1
+    runs = pattern_runs((ny, nx), spacing, workers * PATTERNS_PER_SOLVE)
+    out = np.zeros((ny * nx, side, side, CHANNELS))
     channels = channel_groups(kappa, sigma_a)
-    progress = _Progress("probed responses", len(channels) * sum(map(len, groups)))
+    progress = _Progress("probed responses", len(channels) * sum(map(len, runs)))
     for same in channels:
         c = same[0]
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
 
-        def solve(group):
-            phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
+        def solve(step, previous):
+            group, phi = _forward_fields(operator, sources, step, previous, tolerance)
             emergent = diffusion._emergent(sources, phi)
             for column, lights in enumerate(group):
-                out[lights, ..., c] = _read_windows(emergent[:, column], lights, flat, inside)
+                flat, inside = diffusion._window_gather(grid, window, lights)
+                out[lights, ..., c] = _read_windows(emergent[:, column], flat, inside)
             progress.advance(len(group))
+            return phi
 
-        _for_each(solve, groups, workers)
+        _walk(solve, runs, workers)
         for other in same[1:]:
             out[..., other] = out[..., c]
-    return out.reshape(ny, nx, *flat.shape[1:], CHANNELS)
+    return out.reshape(ny, nx, side, side, CHANNELS)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
@@ -348,15 +413,14 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                          "slope at sigma_a = 0)")
     if spacing is None:
         spacing = probing_spacing(kappa, sigma_a, grid, window, boundaries, tolerance)
-    flat, inside = diffusion._window_gather(grid, window)
-    groups = _groups(patterns((ny, nx), spacing), PATTERNS_PER_SOLVE)
+    runs = pattern_runs((ny, nx), spacing, workers * PATTERNS_PER_SOLVE)
     area = grid.pixel_area
     target = target.reshape(ny * nx, side, side, CHANNELS)
     squares = []
     channels = channel_groups(kappa, sigma_a)
     d_kappa = np.zeros(kappa.shape[:-1] + (len(channels) if tied else CHANNELS,))
     d_sigma = np.zeros(d_kappa.shape)
-    progress = _Progress("probed objective and gradient", len(channels) * sum(map(len, groups)))
+    progress = _Progress("probed objective and gradient", len(channels) * sum(map(len, runs)))
     lock = threading.Lock()
     for index, same in enumerate(channels):
         operator = Operator(kappa[..., same[0]], sigma_a[..., same[0]], grid, boundaries)
@@ -364,19 +428,20 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
         adjoints = [same] if tied else [[c] for c in same]  # the channels whose adjoint sources each field sums
         gradients = [diffusion.GradientSum(operator) for _ in adjoints]
 
-        def solve(group):
+        def solve(step, previous):
+            group, phi = _forward_fields(operator, sources, step, previous, tolerance)
             n = len(group)
-            phi = operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance)
             emergent = diffusion._emergent(sources, phi)
             d_response = np.zeros((ny * nx, n * len(adjoints)))  # dE_p/dR' on every pixel, per pattern and adjoint
             for column, lights in enumerate(group):
-                windows = _read_windows(emergent[:, column], lights, flat, inside)  # the same for every channel
+                flat, inside = diffusion._window_gather(grid, window, lights)
+                windows = _read_windows(emergent[:, column], flat, inside)  # the same for every channel
                 for k, summed in enumerate(adjoints):
                     for c in summed:
-                        residual = windows - np.where(inside[lights], target[lights, ..., c], 0.0)
+                        residual = windows - np.where(inside, target[lights, ..., c], 0.0)
                         squares.append(area**2 * float(np.sum(residual**2)))
                         d_response[:, k * n + column] += np.bincount(
-                            flat[lights][inside[lights]], 2.0 * area**2 * residual[inside[lights]], ny * nx)
+                            flat[inside], 2.0 * area**2 * residual[inside], ny * nx)
             adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape[0], -1)
             psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance)
             with lock:
@@ -384,8 +449,9 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                     part = slice(k * n, (k + 1) * n)
                     gradient.add(phi, psi[:, part], d_response[:, part], group)
             progress.advance(n)
+            return phi
 
-        _for_each(solve, groups, workers)
+        _walk(solve, runs, workers)
         for out, gradient in zip([index] if tied else same, gradients):
             d_kappa[..., out], d_sigma[..., out] = gradient.result(sources)
     return math.fsum(squares), d_kappa, d_sigma
