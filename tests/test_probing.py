@@ -104,16 +104,27 @@ def test_pattern_runs_walk_every_pattern_once_one_pixel_at_a_time(shape, spacing
             assert np.array_equal(np.divmod(lights[0], shape[1]), np.add(np.divmod(before[0], shape[1]), shift))
 
 
-def test_a_warm_start_is_the_previous_field_moved_by_its_shift():
-    previous = np.arange(2 * 3 * 4 * 2, dtype=float).reshape(2 * 3 * 4, 2)
-    guess = probing._warm_start(previous, [(0, 1), (-1, 0)], (2, 3, 4))
-    fields = previous.T.reshape(2, 2, 3, 4)
-    moved = guess.T.reshape(2, 2, 3, 4)
-    np.testing.assert_array_equal(moved[0][:, :, 1:], fields[0][:, :, :-1])  # one pixel to +x
-    np.testing.assert_array_equal(moved[0][:, :, 0], 0)
-    np.testing.assert_array_equal(moved[1][:, :-1], fields[1][:, 1:])  # one pixel to -y
-    np.testing.assert_array_equal(moved[1][:, -1], 0)
-    assert probing._warm_start(None, [None], (2, 3, 4)) is None
+def test_a_warm_start_shifts_the_last_field_or_extrapolates_the_last_two():
+    shape = (2, 3, 4)
+    rng = np.random.default_rng(0)
+    older, last = rng.standard_normal((2, np.prod(shape), 2))
+    lights = np.array([0])
+
+    def moved(field, dy, dx):
+        out = np.zeros(shape)
+        out[:, max(dy, 0) : shape[1] + min(dy, 0), max(dx, 0) : shape[2] + min(dx, 0)] = \
+            field.reshape(shape)[:, max(-dy, 0) : shape[1] - max(dy, 0), max(-dx, 0) : shape[2] - max(dx, 0)]
+        return out.ravel()
+
+    step = [(lights, (0, 1)), (lights, (-1, 0))]
+    guess = probing._warm_start([(step, last)], step, shape)
+    np.testing.assert_array_equal(guess[:, 0], moved(last[:, 0], 0, 1))
+    np.testing.assert_array_equal(guess[:, 1], moved(last[:, 1], -1, 0))
+    last_step = [(lights, (0, 1)), (lights, (0, 1))]  # into the last fields the first run moved as now, the second not
+    guess = probing._warm_start([(step, older), (last_step, last)], step, shape)
+    np.testing.assert_allclose(guess[:, 0], 2 * moved(last[:, 0], 0, 1) - moved(moved(older[:, 0], 0, 1), 0, 1))
+    np.testing.assert_array_equal(guess[:, 1], moved(last[:, 1], -1, 0))
+    assert probing._warm_start([], step, shape) is None
 
 
 def test_the_decay_length_is_that_of_a_line_of_light():

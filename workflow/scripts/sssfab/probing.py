@@ -44,11 +44,14 @@ so where the volume changes little over a pixel, a pattern's field is close to
 its neighbour's shifted by that pixel. :func:`pattern_runs` orders the offsets
 as a serpentine (rows of offsets left to right, then right to left), each one
 pixel from the one before, and cuts it into runs; the solves of a run start
-from the field of its previous pattern shifted by one pixel
-(:meth:`sssfab.multigrid.ColumnMultigrid.solve`'s ``initial``), which leaves a
-relative residual of about 1e-2 on the benchmark volume's interior offsets
-(1e-1 at the sides, where lights enter and leave) instead of 1. The stopping
-rule is unchanged (relative to the right-hand side), and so is the accuracy.
+(:meth:`sssfab.multigrid.ColumnMultigrid.solve`'s ``initial``) from the field
+of its previous pattern shifted by one pixel, S(phi_1), or where the two
+previous steps moved the same way, from the linear extrapolation
+2 S(phi_1) - S(S(phi_2)) of the last two fields (phi_1 the last). On the
+benchmark volume's interior offsets the shifted field leaves a relative
+residual of about 1e-2 (1e-1 at the sides, where lights enter and leave)
+instead of 1, and the extrapolation 2e-3 to 4e-3. The stopping rule is
+unchanged (relative to the right-hand side), and so is the accuracy.
 Each worker walks ``PATTERNS_PER_SOLVE`` runs in step, solving their next
 patterns together. The adjoint fields, whose sources hold the residuals of
 the windows, start from 0.
@@ -288,43 +291,52 @@ def pattern_runs(shape: tuple[int, int], spacing: int, count: int) -> list[list[
     return sorted(runs, key=len, reverse=True)
 
 
-def _warm_start(previous: np.ndarray, shifts: list[tuple[int, int] | None], shape) -> np.ndarray | None:
-    """Initial guesses [n_cells, len(shifts)]: column j of ``previous`` [n_cells, >= len(shifts)] moved by
-    shifts[j] (dy, dx) pixels, 0 where it leaves no value; None if there is no previous step."""
-    if previous is None:
+def _warm_start(history: list, step: list, shape) -> np.ndarray | None:
+    """Initial guesses [n_cells, len(step)] for a step's patterns from ``history``, the run's last (at most
+    two) steps as (step, fields [n_cells, >= len(step)]), the last one last (module docstring, "Warm
+    starts"); None without history."""
+    if not history:
         return None
-    guesses = [shifted(previous[:, j].reshape(shape), (-dy, -dx)).ravel() for j, (dy, dx) in enumerate(shifts)]
+    guesses = []
+    for j, (_, (dy, dx)) in enumerate(step):
+        guess = shifted(history[-1][1][:, j].reshape(shape), (-dy, -dx))
+        if len(history) == 2 and history[-1][0][j][1] == (dy, dx):
+            guess = 2.0 * guess - shifted(shifted(history[0][1][:, j].reshape(shape), (-dy, -dx)), (-dy, -dx))
+        guesses.append(guess.ravel())
     return np.stack(guesses, axis=1)
 
 
-def _forward_fields(operator: Operator, sources: diffusion.ColumnSources, step: list, previous, tolerance: float):
+def _forward_fields(operator: Operator, sources: diffusion.ColumnSources, step: list, history: list,
+                    tolerance: float):
     """The lights of a step's patterns (:func:`_walk`) and their fields [n_cells, len(step)], solved to
-    ``SOLVE_FRACTION`` of the tolerance from the previous step's fields ``previous`` shifted (module
-    docstring, "Warm starts")."""
+    ``SOLVE_FRACTION`` of the tolerance from the guesses of :func:`_warm_start`."""
     group = [lights for lights, _ in step]
-    initial = _warm_start(previous, [shift for _, shift in step], operator.grid.shape)
+    initial = _warm_start(history, step, operator.grid.shape)
     return group, operator.solve(_pattern_sources(sources, group), SOLVE_FRACTION * tolerance, initial)
 
 
 def _walk(task, runs: list, workers: int) -> None:
-    """Each worker walks ``PATTERNS_PER_SOLVE`` of the ``runs`` in step: previous = task(step, previous) with
-    step the list of (lights, shift) of their next patterns, previous None at the first step. The first step
-    runs in this thread (it builds the operator's solver), the workers on ``workers`` threads (NumPy
-    releases the interpreter lock in its loops)."""
+    """Each worker walks ``PATTERNS_PER_SOLVE`` of the ``runs`` in step: fields = task(step, history) with
+    step the list of (lights, shift) of their next patterns and history the last two steps as (step,
+    fields), the last one last (empty at the first step). The first step runs in this thread (it builds the
+    operator's solver), the workers on ``workers`` threads (NumPy releases the interpreter lock in its
+    loops)."""
     sets = [runs[i : i + PATTERNS_PER_SOLVE] for i in range(0, len(runs), PATTERNS_PER_SOLVE)]
 
-    def walk(chosen, previous=None):
+    def walk(chosen, history=()):
+        history = list(history)
         steps = [[run[t] for run in chosen if t < len(run)] for t in range(len(chosen[0]))]
-        for step in steps[previous is not None :]:
-            previous = task(step, previous)
+        for step in steps[len(history) :]:
+            history = (history + [(step, task(step, history))])[-2:]
 
-    first = task([run[0] for run in sets[0]], None)
+    first_step = [run[0] for run in sets[0]]
+    first = [(first_step, task(first_step, []))]
     if workers == 1:
         for index, chosen in enumerate(sets):
-            walk(chosen, first if index == 0 else None)
+            walk(chosen, first if index == 0 else ())
         return
     with ThreadPoolExecutor(workers) as pool:
-        futures = [pool.submit(walk, chosen, first if index == 0 else None) for index, chosen in enumerate(sets)]
+        futures = [pool.submit(walk, chosen, first if index == 0 else ()) for index, chosen in enumerate(sets)]
         for future in futures:
             future.result()
 
@@ -377,8 +389,8 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
         sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
 
-        def solve(step, previous):
-            group, phi = _forward_fields(operator, sources, step, previous, tolerance)
+        def solve(step, history):
+            group, phi = _forward_fields(operator, sources, step, history, tolerance)
             emergent = diffusion._emergent(sources, phi)
             for column, lights in enumerate(group):
                 flat, inside = diffusion._window_gather(grid, window, lights)
@@ -428,8 +440,8 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
         adjoints = [same] if tied else [[c] for c in same]  # the channels whose adjoint sources each field sums
         gradients = [diffusion.GradientSum(operator) for _ in adjoints]
 
-        def solve(step, previous):
-            group, phi = _forward_fields(operator, sources, step, previous, tolerance)
+        def solve(step, history):
+            group, phi = _forward_fields(operator, sources, step, history, tolerance)
             n = len(group)
             emergent = diffusion._emergent(sources, phi)
             d_response = np.zeros((ny * nx, n * len(adjoints)))  # dE_p/dR' on every pixel, per pattern and adjoint
