@@ -239,6 +239,18 @@ __kernel void from_cycle(__global const cycle_real *in, __global real *out, long
     if (i < n) out[i] = (real)in[i];
 }
 
+/* The lateral pull (L v) at cell ``at`` of column (y, x), coefficients at ``c``. */
+static cycle_real lateral_pull(__global const cycle_real *v, __global const cycle_real *cy,
+                               __global const cycle_real *cx, long at, long c, int y, int x, int ny, int nx)
+{
+    cycle_real s = 0;
+    if (y > 0) s += cy[c - nx] * v[at - nx];
+    if (y < ny - 1) s += cy[c] * v[at + nx];
+    if (x > 0) s += cx[c - 1] * v[at - 1];
+    if (x < nx - 1) s += cx[c] * v[at + 1];
+    return s;
+}
+
 /* One zebra half-sweep: the columns of ``colour`` (0 red, 1 black) solved exactly with the other colour's
  * values held, v = T^-1 (b + L v) on them (T the column blocks, L the lateral faces' pull); with
  * from_zero the other colour counts as 0 and v need not hold anything. Forward elimination as
@@ -261,12 +273,7 @@ __kernel void zebra_relax(__global const cycle_real *b_vec, __global cycle_real 
     for (int z = 0; z < nz; ++z) {
         const long at = base + z * plane, c = co + z * plane;
         cycle_real s = b_vec[at];
-        if (pull) {
-            if (y > 0) s += cy[c - nx] * v[at - nx];
-            if (y < ny - 1) s += cy[c] * v[at + nx];
-            if (x > 0) s += cx[c - 1] * v[at - 1];
-            if (x < nx - 1) s += cx[c] * v[at + 1];
-        }
+        if (pull) s += lateral_pull(v, cy, cx, at, c, y, x, ny, nx);
         forward = s - factor[c] * forward;  /* factor is 0 in the top cell */
         v[at] = forward;
     }
@@ -277,18 +284,6 @@ __kernel void zebra_relax(__global const cycle_real *b_vec, __global cycle_real 
         value = (v[base + z * plane] + cz[co + z * plane] * value) * inverse_pivot[co + z * plane];
         v[base + z * plane] = value;
     }
-}
-
-/* The lateral pull (L v) at cell ``at`` of column (y, x), coefficients at ``c``. */
-static cycle_real lateral_pull(__global const cycle_real *v, __global const cycle_real *cy,
-                               __global const cycle_real *cx, long at, long c, int y, int x, int ny, int nx)
-{
-    cycle_real s = 0;
-    if (y > 0) s += cy[c - nx] * v[at - nx];
-    if (y < ny - 1) s += cy[c] * v[at + nx];
-    if (x > 0) s += cx[c - 1] * v[at - 1];
-    if (x < nx - 1) s += cx[c] * v[at + 1];
-    return s;
 }
 
 /* The coarse right-hand side after the pre-sweeps (red from zero, then black): the residual b - M v is then
