@@ -146,7 +146,7 @@ def test_multigrid_cg_solves_in_few_iterations_where_column_jacobi_needs_many(do
     solution, iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double).solve(rhs, channels)
     _, column_iterations = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double,
                                                         preconditioner="columns").solve(rhs, channels)
-    assert np.all(iterations <= 12) and np.all(column_iterations > 3 * iterations)  # measured: 9 to 10 and 48 to 70
+    assert np.all(iterations <= 12) and np.all(column_iterations > 3 * iterations)  # measured: 9 to 10 and 48 to 69
     for b, c in enumerate(channels):
         matrix = diffusion.Operator(kappa[..., c], sigma_a[..., c], grid, diffusion.Boundaries()).matrix
         exact = scipy.sparse.linalg.spsolve(matrix.tocsc(), rhs[b].ravel())

@@ -88,7 +88,7 @@ import pyopencl.array as cla
 
 from .diffusion import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
 from .optics import boundary_coefficient
-from .multigrid import Stencil
+from .multigrid import Stencil, column_factors
 from .probing import channel_groups, patterns
 
 LOG = logging.getLogger(__name__)
@@ -589,13 +589,9 @@ class _Level:
             return np.stack([np.pad(getattr(stencil, part), pad) for stencil in stencils])
 
         cz, cy, cx = faces("z", 0), faces("y", 1), faces("x", 2)
-        diagonal = np.stack([stencil.diagonal for stencil in stencils])
-        factor, pivot = np.zeros_like(diagonal), diagonal.copy()
-        for z in range(1, shape[0]):
-            factor[:, z] = -cz[:, z - 1] / pivot[:, z - 1]
-            pivot[:, z] = diagonal[:, z] + factor[:, z] * cz[:, z - 1]
+        gain, pivot = column_factors(np.stack([stencil.diagonal for stencil in stencils], axis=1), cz.swapaxes(0, 1))
         arrays = [cla.to_device(queue, np.ascontiguousarray(a, dtype=CYCLE_PRECISION))
-                  for a in (cz, cy, cx, factor, 1.0 / pivot)]
+                  for a in (cz, cy, cx, -gain.swapaxes(0, 1), 1.0 / pivot.swapaxes(0, 1))]  # factor = -gain
         return cls(shape, *arrays)
 
 

@@ -219,6 +219,19 @@ def shifted(values: np.ndarray, shift: tuple[int, int]) -> np.ndarray:
     return out
 
 
+def column_factors(diagonal: np.ndarray, z_faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Thomas elimination of the z columns of a 7-point matrix, for its diagonal [nz, ...] and z conductances
+    [nz - 1, ...] (the off-diagonal is minus them): (gain, pivot) [nz, ...], the forward sweep adding gain[z]
+    times row z - 1 to row z (gain[0] = 0) and leaving pivot[z] on the diagonal."""
+    pivot = np.empty(diagonal.shape)
+    pivot[0] = diagonal[0]
+    gain = np.zeros(diagonal.shape)
+    for z in range(1, diagonal.shape[0]):
+        gain[z] = z_faces[z - 1] / pivot[z - 1]
+        pivot[z] = diagonal[z] - gain[z] * z_faces[z - 1]
+    return gain, pivot
+
+
 class Level:
     """One grid of the hierarchy in the sublattice layout, in the V-cycle's precision: the columns'
     Thomas factors and, per sublattice, the conductance to each lateral neighbour."""
@@ -242,12 +255,7 @@ class Level:
                 terms.append((source, into, out_of, conductance[(slice(None),) + into].astype(PRECISION)))
             terms.sort(key=lambda term: term[1] != (slice(0, self.h), slice(0, self.w)))
             self.neighbours.append(terms)
-        pivot = np.empty_like(diagonal)
-        pivot[0] = diagonal[0]
-        gain = np.zeros_like(pivot)  # forward elimination: the z coupling over the pivot above
-        for z in range(1, nz):
-            gain[z] = z_faces[z - 1] / pivot[z - 1]
-            pivot[z] = diagonal[z] - gain[z] * z_faces[z - 1]
+        gain, pivot = column_factors(diagonal, z_faces)
         self.z, self.gain, self.inverse_pivot = (a.astype(PRECISION) for a in (z_faces, gain, 1.0 / pivot))
 
     def pull(self, colour: slice, v: np.ndarray) -> np.ndarray:
@@ -404,16 +412,13 @@ class ColumnMultigrid:
             return out, iterations
         threshold = tolerance * norms[active]
         b = to_sublattices(b[active])
-        r = b.copy()
-        x = np.zeros_like(r)
-        if initial is not None:
-            guess = to_sublattices(initial[active])
-            guessed = self._residuals(b, guess)
-            better = np.sqrt(_dots(guessed, guessed)) < norms[active]
-            if np.all(better):
-                x, r = guess, guessed
-            else:
-                x[better], r[better] = guess[better], guessed[better]
+        if initial is None:
+            x, r = np.zeros_like(b), b.copy()
+        else:
+            x = to_sublattices(initial[active])
+            r = self._residuals(b, x)
+            worse = np.flatnonzero(np.sqrt(_dots(r, r)) >= norms[active])  # these start from 0
+            x[worse], r[worse] = 0.0, b[worse]
         start_norms = np.sqrt(_dots(r, r))
         done = np.flatnonzero(start_norms <= threshold)  # the guess already meets the tolerance
         if len(done):

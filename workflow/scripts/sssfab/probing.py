@@ -213,12 +213,12 @@ def volume_window(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries
 
 
 def patterns(shape: tuple[int, int], spacing: int) -> list[np.ndarray]:
-    """The flat pixel indices (y nx + x) of each pattern: the lattice of ``spacing`` at each offset."""
+    """The flat pixel indices (y nx + x) of each pattern: the lattice of ``spacing`` at each offset, in the
+    order of :func:`serpentine_offsets`."""
     if spacing < 1:
         raise ValueError(f"spacing must be at least 1, got {spacing}")
-    ny, nx = shape
-    index = np.arange(ny * nx).reshape(ny, nx)
-    return [index[oy::spacing, ox::spacing].ravel() for oy in range(min(spacing, ny)) for ox in range(min(spacing, nx))]
+    index = np.arange(shape[0] * shape[1]).reshape(shape)
+    return [index[oy::spacing, ox::spacing].ravel() for oy, ox in serpentine_offsets(shape, spacing)]
 
 
 def spacing_of(window: int, tolerance_window: int) -> int:
@@ -268,8 +268,8 @@ class _Progress:
 
 
 def serpentine_offsets(shape: tuple[int, int], spacing: int) -> list[tuple[int, int]]:
-    """The offsets (y, x) of the patterns of :func:`patterns`, rows of offsets left to right, then right to
-    left: each one pixel from the one before."""
+    """The offsets (y, x) of the lattices of ``spacing`` on a grid ``shape``, rows of offsets left to right,
+    then right to left: each one pixel from the one before."""
     ny, nx = (min(spacing, n) for n in shape)
     return [(oy, ox if oy % 2 == 0 else nx - 1 - ox) for oy in range(ny) for ox in range(nx)]
 
@@ -278,16 +278,14 @@ def pattern_runs(shape: tuple[int, int], spacing: int, count: int) -> list[list[
     """The patterns of ``spacing`` in ``count`` runs of consecutive :func:`serpentine_offsets` (as equal as
     can be, the longer first); per pattern its lights (flat pixel indices) and its shift (dy, dx) from the
     previous pattern of its run (None for the first)."""
-    ny, nx = shape
-    index = np.arange(ny * nx).reshape(ny, nx)
-    offsets = serpentine_offsets(shape, spacing)
+    offsets, lattices = serpentine_offsets(shape, spacing), patterns(shape, spacing)
     count = max(1, min(count, len(offsets)))
     bounds = np.linspace(0, len(offsets), count + 1).round().astype(int)
     runs = []
     for begin, end in zip(bounds[:-1], bounds[1:]):
-        run = [offsets[i] for i in range(begin, end)]
-        runs.append([(index[oy::spacing, ox::spacing].ravel(),
-                      None if i == 0 else (oy - run[i - 1][0], ox - run[i - 1][1])) for i, (oy, ox) in enumerate(run)])
+        shifts = [None] + [(offsets[i][0] - offsets[i - 1][0], offsets[i][1] - offsets[i - 1][1])
+                           for i in range(begin + 1, end)]
+        runs.append(list(zip(lattices[begin:end], shifts)))
     return sorted(runs, key=len, reverse=True)
 
 
