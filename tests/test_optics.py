@@ -10,7 +10,9 @@
 
 import numpy as np
 import pytest
+import scipy.integrate
 import scipy.linalg
+import scipy.special
 
 from sssfab import bssrdf, optics
 
@@ -51,19 +53,24 @@ def test_a_thick_slab_is_the_dipole(material, thickness):
     np.testing.assert_allclose(total, optics.dipole_total_reflectance(sigma_a, sigma_s, 1.5), rtol=1e-9)
 
 
-def finite_difference_slab(sigma_a, sigma_s_prime, thickness, k, a_top, a_bottom, n=20000):
+def first_interactions(sigma_t, thickness, density):
+    """Mean depth (mm) and fraction of the first interactions within a slab, by quadrature of their density."""
+    inside = scipy.integrate.quad(density, 0.0, thickness, limit=200)[0]
+    moment = scipy.integrate.quad(lambda z: z * density(z), 0.0, thickness, limit=200)[0]
+    return moment / inside, inside
+
+
+def finite_difference_slab(sigma_a, sigma_s_prime, thickness, k, a_top, a_bottom, depth, fraction, n=20000):
     """The 1D two-point problem of one channel solved on a fine grid: (R, T, absorbed) per unit entering power.
 
     -D phi'' + (sigma_a + D k^2) phi = sources, phi = 0 at the extrapolated boundaries
-    (z_b = 2 A D outside each face); the source is the slab's first-scatter point source.
-    Fluxes are D phi'(0) and -D phi'(d) by one-sided second-order differences.
+    (z_b = 2 A D outside each face); the source, of strength alpha' ``fraction``, lies
+    at ``depth`` (mm). Fluxes are D phi'(0) and -D phi'(d) by one-sided second-order differences.
     """
     sigma_t = sigma_a + sigma_s_prime
     albedo = sigma_s_prime / sigma_t
     diffusion = 1 / (3 * sigma_t)
-    tau = sigma_t * thickness
-    depth = 1 / sigma_t - thickness * np.exp(-tau) / (1 - np.exp(-tau))
-    strength = albedo * (1 - np.exp(-tau))
+    strength = albedo * fraction
     z_top, z_bottom = -2 * a_top * diffusion, thickness + 2 * a_bottom * diffusion
     z = np.linspace(z_top, z_bottom, n)
     h = z[1] - z[0]
@@ -83,38 +90,50 @@ def finite_difference_slab(sigma_a, sigma_s_prime, thickness, k, a_top, a_bottom
     transmit = -diffusion * np.interp(thickness, z, derivative)
     inside = (z >= 0) & (z <= thickness)
     absorbed = sigma_a * np.trapezoid(phi[inside], z[inside])
-    return reflect, transmit, absorbed, np.exp(-tau), (1 - albedo) * (1 - np.exp(-tau))
+    return reflect, transmit, absorbed
 
 
 @pytest.mark.parametrize("k", [0.0, 0.3, 2.0])
 @pytest.mark.parametrize("thickness", [0.3, 2.0, 8.0])
 def test_the_closed_form_slab_solves_its_diffusion_problem(k, thickness):
-    """The slab lit from above (air face near) and from below (air face far).
+    """The slab with an air face on top, lit by the beam and by diffuse light from above and below.
 
-    From below, the unscattered light meeting the air face is reflected back with
-    F and then responds as light entering from the top; the expected values are
-    assembled from the two finite-difference solutions in the same way."""
+    The sources lie at the mean depth of the first interactions: e^{-sigma_t z} for the
+    beam, 2 E_2(sigma_t z) for Lambertian light. From below, the diffuse light crossing
+    unscattered to the air face is reflected back with F_dr and then responds as diffuse
+    light entering the top; the expected values are assembled from the finite-difference
+    solutions in the same way."""
     sigma_s, sigma_a = np.array([1.5, 0.8, 3.0]), np.array([0.01, 0.2, 0.05])
     a_air = optics.boundary_coefficient(1.5)
-    f_air = optics.unscattered_internal_reflectance(a_air)
-    spectra = optics.slab_spectra(sigma_a, sigma_s, thickness, np.array([k]), a_air, 1.0)
+    f_air = optics.diffuse_fresnel_reflectance(1.5)
+    spectra = optics.slab_spectra(sigma_a, sigma_s, thickness, np.array([k]), a_air)
     for c in range(3):
-        r_down, t_down, absorbed_down, ballistic, first_down = finite_difference_slab(
-            sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0)
-        r_up, t_up, absorbed_up, _, first_up = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, 1.0, a_air)
-        bounced = f_air * ballistic
+        sigma_t = sigma_a[c] + sigma_s[c]
+        first_loss = 1 - sigma_s[c] / sigma_t  # absorbed at the first interaction, per interacting unit
+        beam = first_interactions(sigma_t, thickness, lambda z: sigma_t * np.exp(-sigma_t * z))
+        diffuse = first_interactions(sigma_t, thickness, lambda z: 2 * sigma_t * scipy.special.expn(2, sigma_t * z))
+        through = 1 - diffuse[1]
+        r_beam, t_beam, absorbed_beam = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0, *beam)
+        r_down, t_down, absorbed_down = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, a_air, 1.0, *diffuse)
+        # From below: the same problem with the index-matched face first and the air face last.
+        r_up, t_up, absorbed_up = finite_difference_slab(sigma_a[c], sigma_s[c], thickness, k, 1.0, a_air, *diffuse)
+        bounced = f_air * through
+        assert spectra.r_beam[0, c] == pytest.approx(r_beam, rel=2e-3)
+        assert spectra.t_beam[0, c] == pytest.approx(t_beam, rel=2e-3)
+        assert spectra.unscattered[0, c] == pytest.approx(1 - beam[1], rel=1e-9)
         assert spectra.r_down[0, c] == pytest.approx(r_down, rel=2e-3)
-        assert spectra.t_down[0, c] == pytest.approx(t_down + ballistic, rel=2e-3)
-        assert spectra.r_up[0, c] == pytest.approx(r_up + bounced * (t_down + ballistic), rel=2e-3)
-        assert spectra.t_up[0, c] == pytest.approx(t_up + ballistic * (1 - f_air) + bounced * r_down, rel=2e-3)
+        assert spectra.t_down[0, c] == pytest.approx(t_down + through, rel=2e-3)
+        assert spectra.r_up[0, c] == pytest.approx(r_up + bounced * (t_down + through), rel=2e-3)
+        assert spectra.t_up[0, c] == pytest.approx(t_up + through * (1 - f_air) + bounced * r_down, rel=2e-3)
         if k == 0.0:
             # Energy: reflected + transmitted + absorbed (diffuse and at first interaction) = entering.
-            total_down = spectra.r_down[0, c] + spectra.t_down[0, c] + absorbed_down + first_down
-            total_up = (spectra.r_up[0, c] + spectra.t_up[0, c] + absorbed_up + first_up
-                        + bounced * (absorbed_down + first_down))
-            assert total_down == pytest.approx(1.0, abs=2e-3)
-            assert total_up == pytest.approx(1.0, abs=2e-3)
-            assert spectra.r_down[0, c] + spectra.t_down[0, c] < 1.0
+            total_beam = (spectra.r_beam[0, c] + spectra.t_beam[0, c] + spectra.unscattered[0, c]
+                          + absorbed_beam + first_loss * beam[1])
+            total_down = spectra.r_down[0, c] + spectra.t_down[0, c] + absorbed_down + first_loss * diffuse[1]
+            total_up = (spectra.r_up[0, c] + spectra.t_up[0, c] + absorbed_up + first_loss * diffuse[1]
+                        + bounced * (absorbed_down + first_loss * diffuse[1]))
+            for total in (total_beam, total_down, total_up):
+                assert total == pytest.approx(1.0, abs=2e-3)
 
 
 def test_totals_with_absorption_are_below_one_and_fall_with_absorption():

@@ -17,11 +17,6 @@ from sssfab import optics
 
 DATA = np.load(Path(__file__).parent / "data" / "mc_layered_stacks.npz")
 STACKS = [str(name) for name in DATA["stacks"]]
-KNOWN_GAPS = {
-    # Diffusion adding over-predicts a thin absorbing middle layer between translucent ones:
-    # measured +2.1, +2.7, +3.6 percent (R, G, B) against 0.2 percent Monte Carlo error.
-    "three_layer_b": "blue total 3.6 percent above Monte Carlo (thin absorbing middle layer)",
-}
 
 
 def stack(name):
@@ -39,9 +34,7 @@ def annulus_means(name, rule):
     return np.diff(power, axis=0) / (np.pi * np.diff(edges**2))[:, None]
 
 
-@pytest.mark.parametrize(
-    "name", [pytest.param(n, marks=pytest.mark.xfail(strict=True, reason=KNOWN_GAPS[n])) if n in KNOWN_GAPS else n for n in STACKS]
-)
+@pytest.mark.parametrize("name", STACKS)
 def test_total_reflectance_is_within_three_percent_of_monte_carlo(name):
     sigma_a, sigma_s, thickness = stack(name)
     reference = DATA[f"{name}.R_total"]

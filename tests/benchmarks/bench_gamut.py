@@ -72,7 +72,7 @@ def main():
               f"{len(g.final_layouts)} realised layouts")
         print(f"{name}: profile computations {computed:,} ({g.counts}) against {brute:,} layouts by brute force")
         sigma_a, sigma_s = target_field(materials)
-        spectra = g.space.embed(optics.slab_spectra(sigma_a, sigma_s, np.inf, g.space.k, optics.boundary_coefficient(g.eta), 1.0).r_down)
+        spectra = g.space.embed(optics.slab_spectra(sigma_a, sigma_s, np.inf, g.space.k, optics.boundary_coefficient(g.eta)).r_beam)
         start = time.perf_counter()
         _, errors = g.query(spectra, n_probe=4, n_starts=3)
         mapping = time.perf_counter() - start

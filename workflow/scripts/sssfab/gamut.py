@@ -19,8 +19,8 @@ Construction, bottom to top (Sec. 4.1):
   materials at the junction and room left is a *group*; its reflectance is
   Eq. 6 applied to the two representatives (cluster means), once per group
   rather than once per layout. Groups are clustered again, per top material,
-  on their reflectance as seen through an index-matched top (the quantity the
-  next layer on top needs);
+  on their two reflectances as seen through an index-matched top, of the
+  unscattered beam and of diffuse light (what the next layer on top needs);
 * the final set: the groups (and single slabs) that contain a layout of
   thickness exactly N, with the reflectance seen through the air-facing top,
   clustered once more. Each final group is realised by one concrete layout
@@ -129,10 +129,10 @@ def cluster_by_tolerance(
 
 @dataclass
 class _Slabs:
-    """Exact spectra of every single slab, indexed [material, thickness in steps]: [n_mat, N+1, n_k, 3]."""
+    """Adding terms of every single slab (:func:`sssfab.optics.adding_terms`), [material, steps, term, n_k, 3]."""
 
-    air: optics.SlabSpectra  # top layer: air above, index-matched below
-    buried: optics.SlabSpectra  # inner layer: index-matched on both sides
+    air: np.ndarray  # top layer: air above, index-matched below; the four terms an air face needs
+    buried: np.ndarray  # inner layer: index-matched on both sides
 
     @classmethod
     def compute(cls, materials, hardware: Hardware, space: SpectralSpace, eta: float) -> "_Slabs":
@@ -143,14 +143,9 @@ class _Slabs:
         shape = (len(materials), len(thickness), 3)
         sa, ss = np.broadcast_to(sigma_a, shape), np.broadcast_to(sigma_s, shape)
         th = np.broadcast_to(thickness, shape[:2])
-        air = optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta), 1.0)
-        buried = optics.slab_spectra(sa, ss, th, space.k, 1.0, 1.0)
-        return cls(air=air, buried=buried)
-
-
-def _buried_over(top_r, top_t, below):
-    """Eq. 6 for an inner layer (index-matched on both sides, so R and T are the same both ways)."""
-    return top_r + top_t**2 * below / (1.0 - top_r * below)
+        air = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta)))
+        buried = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, 1.0))
+        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried)
 
 
 def _dilate(sets: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -173,7 +168,7 @@ class _Level:
 
     top_material: np.ndarray  # [C]
     sets: np.ndarray  # [C, N+1] bool: thicknesses (steps) that members have
-    buried: np.ndarray  # [C, n_k, 3] representative reflectance through an index-matched top
+    buried: np.ndarray  # [C, 2, n_k, 3] representative reflectances (beam, diffuse) through an index-matched top
     group_top: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     group_base: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     group_cluster: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
@@ -207,8 +202,10 @@ class Gamut:
         """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads.
 
         With ``below``, ``depth`` and ``first``: the spectra of layers first .. depth-1
-        over a base of reflectance ``below`` [n, n_k, 3] (None: the black backing);
-        layer 0 faces the air, the others are inner layers.
+        over a base of reflectances ``below`` [n, 2, n_k, 3] (None: the black backing);
+        layer 0 faces the air, the others are inner layers. With ``first`` > 0
+        the result is such a base's pair of reflectances (beam, diffuse)
+        (:func:`sssfab.optics.add_layer`).
         """
         layouts = np.asarray(layouts)
         depth = layouts.shape[1] if depth is None else depth
@@ -218,15 +215,11 @@ class Gamut:
             if not present.any():
                 continue
             m, s = np.where(present, mat, 0), np.where(present, steps, 1)
-            if layer == 0:
-                air = self.slabs.air
-                top = optics.SlabSpectra(air.r_down[m, s], air.t_down[m, s], air.r_up[m, s], air.t_up[m, s])
-                new = top.r_down if below is None else optics.add_layer(top, below, "directional")
-            else:
-                r, t = self.slabs.buried.r_down[m, s], self.slabs.buried.t_down[m, s]
-                new = r if below is None else _buried_over(r, t, below)
+            slabs = self.slabs.air if layer == 0 else self.slabs.buried
+            new = optics.add_layer(slabs[m, s], below, air_facing=layer == 0)
             if not present.all():
-                new = np.where(present[:, None, None], new, 0.0 if below is None else below)
+                keep = present.reshape((-1,) + (1,) * (new.ndim - 1))
+                new = np.where(keep, new, 0.0 if below is None else below)
             below = new
         return below
 
@@ -261,7 +254,7 @@ class Gamut:
         steps = np.arange(hw.min_steps, hw.total_steps + 1)
         mats, los, his = [], [], []
         for mat in range(len(self.materials)):
-            vectors = self.space.embed(self.slabs.buried.r_down[mat, steps])
+            vectors = self._base_vectors(optics.add_layer(self.slabs.buried[mat, steps]))
             labels = cluster_by_tolerance(vectors, tol, seed)
             # Cut clusters into runs of consecutive thickness: each cluster is then (material, lo..hi).
             run_start = np.flatnonzero(np.r_[True, labels[1:] != labels[:-1]])
@@ -273,14 +266,14 @@ class Gamut:
         sets = np.zeros((len(lo), hw.total_steps + 1), dtype=bool)
         for c, (a, b) in enumerate(zip(lo, hi)):
             sets[c, a : b + 1] = True
-        level = _Level(top_material=np.array(mats), sets=sets, buried=np.zeros((len(lo),) + self.slabs.buried.r_down.shape[2:]), lo=lo, hi=hi)
-        self._reps = {}
-        for name in ("r_down", "t_down", "r_up", "t_up"):
-            self._reps["air_" + name] = self._mean_over_runs(getattr(self.slabs.air, name), level)
-        self._reps["buried_r"] = self._mean_over_runs(self.slabs.buried.r_down, level)
-        self._reps["buried_t"] = self._mean_over_runs(self.slabs.buried.t_down, level)
-        level.buried = self._reps["buried_r"]
+        level = _Level(top_material=np.array(mats), sets=sets, buried=np.zeros(0), lo=lo, hi=hi)
+        self._buried_reps = self._mean_over_runs(self.slabs.buried, level)
+        level.buried = optics.add_layer(self._buried_reps)
         return level
+
+    def _base_vectors(self, bases: np.ndarray) -> np.ndarray:
+        """Bases' reflectance pairs [n, 2, n_k, 3] as vectors [n, 6 n_k] whose squared distances are Eq. 3 summed."""
+        return self.space.embed(bases).reshape(len(bases), -1)
 
     @staticmethod
     def _mean_over_runs(table, level: _Level) -> np.ndarray:
@@ -303,8 +296,7 @@ class Gamut:
             return None, None
         top, base_index = np.concatenate(tops), np.concatenate(bases)
         group_sets = np.concatenate(sets)
-        below = base.buried[base_index]
-        buried = _buried_over(self._reps["buried_r"][top], self._reps["buried_t"][top], below)
+        buried = optics.add_layer(self._buried_reps[top], base.buried[base_index])
         self.counts["group_spectra"] += len(top)
         # Cluster per top material on the reflectance the next layer up will see.
         extendable = group_sets[:, : n - hw.min_steps + 1].any(axis=1)
@@ -316,14 +308,14 @@ class Gamut:
             if members.size == 0:
                 continue
             share = max(1, int(self._cap * members.size / extendable.sum()))
-            labels = cluster_by_tolerance(self.space.embed(buried[members]), tol, seed, share)
+            labels = cluster_by_tolerance(self._base_vectors(buried[members]), tol, seed, share)
             group_cluster[members] = labels + offset
             offset += labels.max() + 1
         clustered = group_cluster >= 0
         counts = np.bincount(group_cluster[clustered], minlength=offset)
         cluster_buried = np.zeros((offset,) + buried.shape[1:])
         np.add.at(cluster_buried, group_cluster[clustered], buried[clustered])
-        cluster_buried /= np.maximum(counts, 1)[:, None, None]
+        cluster_buried /= np.maximum(counts, 1)[:, None, None, None]
         cluster_sets = np.zeros((offset, n + 1), dtype=bool)
         np.logical_or.at(cluster_sets, group_cluster[clustered], group_sets[clustered])
         cluster_top = np.zeros(offset, dtype=np.int64)
@@ -439,9 +431,12 @@ class Gamut:
         return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
 
     def _bases(self, layouts: np.ndarray) -> list:
-        """bases[l]: spectra [n, n_k, 3] of layers l .. N_l-1 of ``layouts`` (None where nothing is below)."""
+        """bases[l] for l >= 2: reflectance pairs [n, 2, n_k, 3] of layers l .. N_l-1 of ``layouts``.
+
+        None where nothing is below; bases[0] and bases[1] are not needed by :meth:`refine`.
+        """
         bases = [None] * (layouts.shape[1] + 1)
-        for layer in range(layouts.shape[1] - 1, 0, -1):
+        for layer in range(layouts.shape[1] - 1, 1, -1):
             bases[layer] = self.layout_spectra(layouts, bases[layer + 1], depth=layer + 1, first=layer)
         return bases
 
@@ -467,15 +462,16 @@ class Gamut:
                 cand[:, j, boundary + 1, 1] -= sign * step[idx]
             present, steps = cand[..., 0] >= 0, cand[..., 1]
             valid = np.all(np.where(present, steps >= hw.min_steps, steps == 0), axis=-1)
-            safe = cand.reshape(-1, hw.n_layers, 2).copy()
-            safe[..., 1] = np.clip(safe[..., 1], 1, hw.total_steps)
-            spectra = np.empty(cand.shape[:2] + (targets.shape[1],))
+            err = np.full(valid.shape, np.inf)
             bases = self._bases(layouts[idx])
             for j, (boundary, _) in enumerate(moves):
+                rows = np.flatnonzero(valid[:, j])
+                if rows.size == 0:
+                    continue
                 depth = boundary + 2
-                layers = safe.reshape(cand.shape)[:, j]
-                spectra[:, j] = self.space.embed(self.layout_spectra(layers, bases[depth], depth))[:, dims]
-            err = np.where(valid, relative_errors(targets[idx][:, None, :], spectra), np.inf)
+                base = None if bases[depth] is None else bases[depth][rows]
+                spectra = self.space.embed(self.layout_spectra(cand[rows, j], base, depth))[:, dims]
+                err[rows, j] = relative_errors(targets[idx[rows]], spectra)
             pick = np.argmin(err, axis=1)
             best = err[np.arange(idx.size), pick]
             improved = best < errors[idx] * (1.0 - 1e-12)

@@ -36,28 +36,53 @@ inverse transform is exactly the dipole of Jensen et al. (2001) when
 z_s = 1/sigma_t' and s = alpha' (using FT_2D[z (1 + sigma d) e^{-sigma d} / d^3]
 = 2 pi sign(z) e^{-|z| beta}).
 
-Thin layers. For a slab thinner than a few transport mean free paths the point
-source at z_r = 1/sigma_t' would lie near or below the bottom face. We place
-the source at the mean depth of the first interaction *within* the slab,
-z_s = 1/sigma_t' - d e^{-sigma_t' d} / (1 - e^{-sigma_t' d}), with strength
-s = alpha' (1 - e^{-sigma_t' d}), and add the unscattered (ballistic) part
-e^{-sigma_t' d} to the transmission (a delta at r = 0, constant in k). Both
-reduce to the dipole's values for a thick slab.
+Sources. The light entering a slab is replaced by a point source at the mean
+depth of its first interaction *within* the slab, of strength alpha' times the
+fraction that interacts there; the fraction crossing unscattered is carried on
+as such (a delta at r = 0, constant in k). Two kinds of light enter a slab:
 
-Unscattered light meeting the air face from inside is partly reflected back
-(:func:`unscattered_internal_reflectance`, derived there).
+* the collimated, normally incident beam (from the air into the top layer,
+  and its unscattered remainder into the layers below): first interactions
+  at density sigma_t' e^{-sigma_t' z}, so with tau = sigma_t' d
+  z_s = 1/sigma_t' - d e^{-tau} / (1 - e^{-tau}), s = alpha' (1 - e^{-tau}),
+  unscattered e^{-tau}; for a thick slab the dipole's z_r = 1/sigma_t';
+* diffuse light (what crosses an inner face, up or down): for a Lambertian
+  flux the first interactions lie at density 2 sigma_t' E_2(sigma_t' z)
+  (E_n the exponential integrals), so
+  z_s = (2/sigma_t') (1/3 - E_4(tau) - tau E_3(tau)) / (1 - 2 E_3(tau)),
+  s = alpha' (1 - 2 E_3(tau)), unscattered 2 E_3(tau); for a thick slab
+  z_s = 2 / (3 sigma_t').
+
+Diffuse light that crosses the top layer unscattered from below meets the air
+face and is reflected back with F_dr. That this is the right value follows
+from a vanishing top film over a semi-infinite base, which must give the base's
+own reflectance with an air face. With the film's unscattered light reflected
+with F and the rest leaving, adding gives R = (1 - F) R_c / (1 - F R_d), where
+R_c and R_d are the base's beam and diffuse reflectances under an
+index-matched face. With x = sqrt(3 (1 - alpha')) and, to first order in x,
+1 - R = x sigma_t' (z_s + z_b) for a source at z_s under an extrapolation
+distance z_b: 1 - R_c = 5x/3, 1 - R_d = 4x/3, and the base with an air face has
+1 - R = x (3 + 2A)/3. Then 1 - R = x (5/3 + (4/3) F / (1 - F)) requires
+F / (1 - F) = (A - 1)/2, i.e. F = (A - 1)/(A + 1) = F_dr.
 
 Adding layers (paper Eq. 6, Donner and Jensen 2005, Kubelka-Munk in the
-frequency domain). Going up from the backing,
+frequency domain). A base (the layers below an inner face) is described by
+two reflectances, R_c for the collimated beam and R_d for diffuse light.
+Going up from the black backing (R_c = R_d = 0),
 
-    R_stack_j = R_j + T_j^down T_j^up R_stack_{j+1} / (1 - R_j^up R_stack_{j+1}),
+    M   = T_j^up / (1 - R_j^up R_d'),
+    R_c = R_j^beam + (T_j^beam R_d' + U_j R_c') M,
+    R_d = R_j^down + T_j^down R_d' M,
 
-where R_j^up and T_j^up are layer j's reflectance and transmittance for light
-arriving *from below*, computed with its own boundary conditions (for the top
-layer the source then sits near the index-matched face and the air face is on
-the far side). The classical rule uses the from-above R_j and T_j for light
-from below too; it is kept (``rule="classical"``) for comparison, since Monte
-Carlo shows it over-predicts stacks whose top layer faces air.
+where R_j^beam, T_j^beam are layer j's scattered reflectance and
+transmittance of the beam and U_j its unscattered transmission, R_j^down,
+T_j^down those of diffuse light from above and R_j^up, T_j^up of diffuse
+light from below, each computed with the layer's own boundary conditions (for
+the top layer lit from below the source lies near the index-matched face and
+the air face is on the far side). The stack's reflectance is the top layer's
+R_c. The classical rule (``rule="classical"``) uses the beam's R and T for all
+light, from above and from below; it is kept for comparison, since Monte Carlo
+shows that it over-predicts stacks whose top layer faces air.
 """
 
 from __future__ import annotations
@@ -67,6 +92,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.fft
 import scipy.interpolate
+import scipy.special
 
 CHANNELS = 3
 
@@ -128,27 +154,45 @@ def dipole_total_reflectance(sigma_a, sigma_s_prime, eta: float = 1.5) -> np.nda
 class SlabSpectra:
     """Frequency-domain response of one slab, each [..., n_k, 3] (dimensionless).
 
-    ``r_down``/``t_down``: reflectance and transmittance for light entering the
-    top face; ``r_up``/``t_up``: the same for light entering the bottom face.
+    ``r_beam``/``t_beam``: scattered light reflected and transmitted of a
+    normally incident collimated beam entering the top face, ``unscattered``
+    the part of the beam crossing it unscattered; ``r_down``/``t_down``: the
+    same (unscattered part included) for diffuse light entering the top face;
+    ``r_up``/``t_up``: for diffuse light entering the bottom face.
     """
 
+    r_beam: np.ndarray
+    t_beam: np.ndarray
+    unscattered: np.ndarray
     r_down: np.ndarray
     t_down: np.ndarray
     r_up: np.ndarray
     t_up: np.ndarray
 
 
-def _source(sigma_t, albedo, thickness):
-    """Depth (mm), strength and ballistic transmission of a slab's equivalent point source."""
+def _beam_source(sigma_t, albedo, thickness):
+    """Depth (mm), strength and unscattered transmission of a collimated beam's point source."""
     with np.errstate(over="ignore", invalid="ignore"):
         tau = sigma_t * thickness
-        ballistic = np.exp(-tau)
+        unscattered = np.exp(-tau)
         finite = np.isfinite(tau)
         # d e^{-tau} / (1 - e^{-tau}) = d / expm1(tau); -> 0 for a thick slab.
         shift = np.where(finite, thickness / np.expm1(np.where(finite, tau, 1.0)), 0.0)
     depth = 1.0 / sigma_t - shift
-    strength = albedo * (1.0 - ballistic)
-    return depth, strength, ballistic
+    strength = albedo * (1.0 - unscattered)
+    return depth, strength, unscattered
+
+
+def _diffuse_source(sigma_t, albedo, thickness):
+    """Depth (mm), strength and unscattered transmission of diffuse (Lambertian) light's point source."""
+    tau = sigma_t * thickness
+    finite = np.isfinite(tau)
+    tau_f = np.where(finite, tau, 0.0)
+    e3 = np.where(finite, scipy.special.expn(3, tau_f), 0.0)
+    e4 = np.where(finite, scipy.special.expn(4, tau_f), 0.0)
+    unscattered = 2.0 * e3
+    depth = 2.0 * (1.0 / 3.0 - e4 - tau_f * e3) / (1.0 - unscattered) / sigma_t
+    return depth, albedo * (1.0 - unscattered), unscattered
 
 
 def _ratio(beta, numerator_length, total_length):
@@ -172,61 +216,85 @@ def _one_sided(beta, depth, strength, thickness, zb_near, zb_far):
     return reflect, transmit
 
 
-def unscattered_internal_reflectance(a: float) -> float:
-    """Reflectance of an air face for diffuse light that reaches it unscattered from inside a layer.
+def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float) -> SlabSpectra:
+    """Frequency-domain responses of slabs whose bottom face is index-matched (module docstring).
 
-    Derivation: a vanishing film on top of a semi-infinite base must give the
-    base's own reflectance with an air boundary. With the film's unscattered
-    light reflected back with F and the rest leaving, adding gives
-    R = (1 - F) R_b / (1 - F R_b), where R_b is the base under an index-matched
-    face; for small absorption 1 - R ~ (1 - R_b) / (1 - F). The dipole's
-    reflectance is 1 - R ~ x (1 + 2A/3) (x = sqrt(3 (1 - alpha'))), so
-    (1 - R_air) / (1 - R_matched) = (3 + 2A) / 5 and F = 1 - 5 / (3 + 2A):
-    0.542 at eta = 1.5 (A = 3.96), below F_dr = 0.597 because light leaving a diffusing
-    medium is not Lambertian. For an index-matched face (A = 1) F = 0.
-    """
-    return 1.0 - 5.0 / (3.0 + 2.0 * a)
-
-
-def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float, a_bottom: float) -> SlabSpectra:
-    """Frequency-domain R and T of slabs (module docstring gives the model).
-
-    The unscattered light that crosses the slab and meets an air face is
-    partly reflected back into it (:func:`unscattered_internal_reflectance`);
-    that light is accounted for once, as light entering from that face.
+    Diffuse light from below that crosses unscattered to an air face (a_top > 1)
+    is reflected back with F_dr and then responds as diffuse light entering
+    the top face; that light is accounted for once.
 
     sigma_a, sigma_s_prime: [..., 3] mm^-1; thickness: [...] mm (may be inf);
-    k: [n_k] spatial frequency in rad/mm; a_top, a_bottom: boundary coefficients
-    A of the two faces (1 for an index-matched face). Returns arrays [..., n_k, 3].
+    k: [n_k] spatial frequency in rad/mm; a_top: boundary coefficient A of the
+    top face (1 where it is index-matched). Returns arrays [..., n_k, 3].
     """
     sigma_t, albedo, diffusion, sigma_tr = _coefficients(sigma_a, sigma_s_prime)
     thickness = np.asarray(thickness, dtype=float)[..., None]
-    depth, strength, ballistic = _source(sigma_t, albedo, thickness)
     expand = (Ellipsis, None, slice(None))
     beta = np.sqrt(sigma_tr[expand] ** 2 + np.asarray(k, dtype=float)[:, None] ** 2)
-    d, s, b, th = depth[expand], strength[expand], ballistic[expand], thickness[expand]
-    zb_top = 2.0 * a_top * diffusion[expand]
-    zb_bottom = 2.0 * a_bottom * diffusion[expand]
-    r_down, t_down = _one_sided(beta, d, s, th, zb_top, zb_bottom)
-    r_up, t_up = _one_sided(beta, d, s, th, zb_bottom, zb_top)
-    f_top, f_bottom = unscattered_internal_reflectance(a_top), unscattered_internal_reflectance(a_bottom)
-    t_down_all = t_down + b * (1.0 - f_bottom) + f_bottom * b * r_up
-    t_up_all = t_up + b * (1.0 - f_top) + f_top * b * r_down
+    th = thickness[expand]
+    zb_top, zb_bottom = 2.0 * a_top * diffusion[expand], 2.0 * diffusion[expand]
+    depth, strength, unscattered = (x[expand] for x in _beam_source(sigma_t, albedo, thickness))
+    r_beam, t_beam = _one_sided(beta, depth, strength, th, zb_top, zb_bottom)
+    depth, strength, through = (x[expand] for x in _diffuse_source(sigma_t, albedo, thickness))
+    r_down, t_down = _one_sided(beta, depth, strength, th, zb_top, zb_bottom)
+    r_up, t_up = _one_sided(beta, depth, strength, th, zb_bottom, zb_top)
+    bounced = (a_top - 1.0) / (a_top + 1.0) * through  # F_dr of the face, from A = (1 + F_dr) / (1 - F_dr)
     return SlabSpectra(
-        r_down=r_down + f_bottom * b * (t_up + b),
-        t_down=t_down_all,
-        r_up=r_up + f_top * b * (t_down + b),
-        t_up=t_up_all,
+        r_beam=r_beam, t_beam=t_beam, unscattered=np.broadcast_to(unscattered, beta.shape),
+        r_down=r_down, t_down=t_down + through,
+        r_up=r_up + bounced * (t_down + through), t_up=t_up + through - bounced + bounced * r_down,
     )
 
 
-def add_layer(top: SlabSpectra, below_r: np.ndarray, rule: str = "directional") -> np.ndarray:
-    """Reflectance of ``top`` over a base of reflectance ``below_r`` (paper Eq. 6), per frequency."""
-    if rule == "directional":
-        return top.r_down + top.t_down * top.t_up * below_r / (1.0 - top.r_up * below_r)
-    if rule == "classical":
-        return top.r_down + top.t_down**2 * below_r / (1.0 - top.r_down * below_r)
-    raise ValueError(f"unknown adding rule {rule!r}; expected 'directional' or 'classical'")
+ADDING_TERMS = ("r_beam", "beam_through", "unscattered_through", "r_up", "r_down", "diffuse_through")
+"""Axis -3 of :func:`adding_terms`; an air-facing layer needs only the first four."""
+
+
+def adding_terms(layer: SlabSpectra) -> np.ndarray:
+    """What Eq. 6 needs of a layer, packed [..., 6, n_k, 3] in the order of :data:`ADDING_TERMS`.
+
+    The transmissions enter the adding only as products with T^up (module
+    docstring): R^beam, T^beam T^up, U T^up, R^up, R^down, T^down T^up.
+    """
+    return np.stack([
+        layer.r_beam, layer.t_beam * layer.t_up, layer.unscattered * layer.t_up,
+        layer.r_up, layer.r_down, layer.t_down * layer.t_up,
+    ], axis=-3)
+
+
+def add_layer(terms: np.ndarray, below: np.ndarray | None = None, air_facing: bool = False) -> np.ndarray:
+    """Eq. 6: a layer (its :func:`adding_terms`) over a base of reflectances ``below`` [..., 2, n_k, 3].
+
+    ``below`` holds the base's (beam, diffuse) reflectances, None the black
+    backing. Returns the same pair for the new base, or, with ``air_facing``,
+    the stack's reflectance of the beam [..., n_k, 3]. Evaluated in place: the
+    gamut calls this for millions of layouts.
+    """
+    if below is None:
+        return terms[..., 0, :, :] if air_facing else terms[..., [0, 4], :, :]
+    beam, diffuse = below[..., 0, :, :], below[..., 1, :, :]
+    echo = np.multiply(terms[..., 3, :, :], diffuse)  # 1 / (1 - R^up R_d'): light bouncing between layer and base
+    np.subtract(1.0, echo, out=echo)
+    np.reciprocal(echo, out=echo)
+    shape = np.broadcast_shapes(echo.shape, beam.shape, terms.shape[:-3] + terms.shape[-2:])
+    result = np.empty(shape if air_facing else shape[:-2] + (2,) + shape[-2:])
+    r_beam = result if air_facing else result[..., 0, :, :]
+    np.multiply(terms[..., 1, :, :], diffuse, out=r_beam)
+    r_beam += terms[..., 2, :, :] * beam
+    r_beam *= echo
+    r_beam += terms[..., 0, :, :]
+    if not air_facing:
+        r_diffuse = result[..., 1, :, :]
+        np.multiply(terms[..., 5, :, :], diffuse, out=r_diffuse)
+        r_diffuse *= echo
+        r_diffuse += terms[..., 4, :, :]
+    return result
+
+
+def _classical_over(layer: SlabSpectra, below: np.ndarray) -> np.ndarray:
+    """The classical adding rule: the beam's R and T for light from both sides."""
+    transmit = layer.t_beam + layer.unscattered
+    return layer.r_beam + transmit**2 * below / (1.0 - layer.r_beam * below)
 
 
 def _validate_stack(sigma_a, sigma_s_prime, thickness):
@@ -250,11 +318,16 @@ def layered_spectrum(sigma_a, sigma_s_prime, thickness, k, eta: float = 1.5, rul
     Arguments as :func:`layered_profile`; k in rad/mm.
     """
     sigma_a, sigma_s_prime, thickness = _validate_stack(sigma_a, sigma_s_prime, thickness)
+    if rule not in ("directional", "classical"):
+        raise ValueError(f"unknown adding rule {rule!r}; expected 'directional' or 'classical'")
     a_air = boundary_coefficient(eta)
-    below = np.zeros((len(k), CHANNELS))
+    below = None if rule == "directional" else np.zeros((len(k), CHANNELS))
     for j in range(len(thickness) - 1, -1, -1):
-        layer = slab_spectra(sigma_a[j], sigma_s_prime[j], thickness[j], k, a_air if j == 0 else 1.0, 1.0)
-        below = add_layer(layer, below, rule)
+        layer = slab_spectra(sigma_a[j], sigma_s_prime[j], thickness[j], k, a_air if j == 0 else 1.0)
+        if rule == "directional":
+            below = add_layer(adding_terms(layer), below, air_facing=j == 0)
+        else:
+            below = _classical_over(layer, below)
     return below
 
 
@@ -327,5 +400,5 @@ def layered_total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.
 
 def slab_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5):
     """Total reflectance and transmittance [3] each of one slab with air above, black backing below."""
-    spectra = slab_spectra(sigma_a, sigma_s_prime, thickness, np.zeros(1), boundary_coefficient(eta), 1.0)
-    return spectra.r_down[0], spectra.t_down[0]
+    spectra = slab_spectra(sigma_a, sigma_s_prime, thickness, np.zeros(1), boundary_coefficient(eta))
+    return spectra.r_beam[0], spectra.t_beam[0] + spectra.unscattered[0]
