@@ -197,8 +197,9 @@ def test_objective_and_gradient_agree_with_the_reference(double, z_cells):
     np.testing.assert_allclose(d_sigma, reference_sigma, rtol=1e-4)  # measured: 2.4e-8 per entry
 
 
+@pytest.mark.parametrize("per_batch", [1, 7])  # 7: the last of the batches of 30 patterns is smaller
 @pytest.mark.parametrize("spacing", [None, 2])
-def test_patterns_split_over_many_batches_give_the_same_results(double, monkeypatch, spacing):
+def test_patterns_split_over_many_batches_give_the_same_results(double, monkeypatch, spacing, per_batch):
     rng, grid, kappa, sigma_a = heterogeneous(5, shape=(4, 5, 6))
     target = noisy_target(rng, kappa, sigma_a, grid, 1)
     whole = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
@@ -207,9 +208,13 @@ def test_patterns_split_over_many_batches_give_the_same_results(double, monkeypa
         monkeypatch.setattr(diffusion_cl, "CPU_PATTERNS_PER_BATCH", 30)
     assert whole._patterns_per_batch(5, 30) == 30
     one_batch = whole.responses(1, spacing), whole.objective_and_gradient(target, spacing)
-    monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one pattern (of each channel) per batch
+    if per_batch == 1:
+        monkeypatch.setattr(diffusion_cl, "MEMORY_FRACTION", 1e-12)  # one pattern (of each channel) per batch
+    else:
+        monkeypatch.setattr(diffusion_cl.DiffusionSolver, "_patterns_per_batch",
+                            lambda self, vectors, n_patterns: min(n_patterns, per_batch))
     split = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)
-    assert split._patterns_per_batch(5, 30) == 1
+    assert split._patterns_per_batch(5, 30) == per_batch
     np.testing.assert_allclose(split.responses(1, spacing), one_batch[0], rtol=1e-12)
     total, d_kappa, d_sigma = split.objective_and_gradient(target, spacing)
     assert total == pytest.approx(one_batch[1][0], rel=1e-12)

@@ -281,7 +281,7 @@ class DiffusionSolver:
         (:meth:`sssfab.multigrid.Stencil.coarsened` of the device's coefficients, per group of equal
         channels) down to one column."""
         shape = tuple(self.grid.shape)
-        fields = [array.get().astype(np.float64).reshape((CHANNELS,) + shape)
+        fields = [array.get().astype(np.float64, copy=False).reshape((CHANNELS,) + shape)
                   for array in (self.diagonal, self.cz, self.cy, self.cx)]
         stencils = [Stencil(fields[0][c], fields[1][c][:-1], fields[2][c][:, :-1], fields[3][c][..., :-1])
                     for c in (group[0] for group in self.channel_groups)]
@@ -461,8 +461,15 @@ class DiffusionSolver:
             cl.enqueue_copy(c.queue, phi.data, phi.data, byte_count=block, src_offset=origin * block,
                             dst_offset=copy * block)
 
-    def _vectors(self, n_batch: int, count: int):
-        return [self.compute.zeros(n_batch * self.n_cells) for _ in range(count)]
+    def _with_vectors(self, batches, count: int):
+        """(batch, ``count`` work vectors of its size) for each of ``batches``: the vectors are allocated once,
+        for the first batch (the largest), and smaller batches take their leading parts."""
+        pool = None
+        for batch in batches:
+            size = batch.channel.size * self.n_cells
+            if pool is None:
+                pool = [self.compute.zeros(size) for _ in range(count)]
+            yield batch, [vector[:size] for vector in pool]
 
     # ----------------------------------------------------------------- host interface
 
@@ -473,14 +480,14 @@ class DiffusionSolver:
         out = self.compute.zeros(x.shape)
         active = cla.zeros(self.compute.queue, n_batch, np.int32) + 1
         self._apply(x, out, self.compute.integers(channels), active)
-        return out.get().astype(np.float64)
+        return out.get().astype(np.float64, copy=False)
 
     def solve(self, rhs: np.ndarray, channels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """M^-1 b for rhs [n_batch, nz, ny, nx] (channel per vector as :meth:`apply`), and the iterations of each."""
         r = self.compute.to_device(rhs)
         x, p, w = (self.compute.zeros(r.shape) for _ in range(3))
         iterations = self._pcg(x, r, p, w, self.compute.integers(channels))
-        return x.get().astype(np.float64), iterations
+        return x.get().astype(np.float64, copy=False), iterations
 
     def responses(self, window: int, spacing: int | None = None) -> np.ndarray:
         """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses` for
@@ -493,14 +500,13 @@ class DiffusionSolver:
         side = 2 * window + 1
         out = self.compute.zeros(ny * nx * side * side * CHANNELS)
         progress = _Progress("responses", ny * nx)
-        for batch in self._batches(spacing, vectors=4):
-            phi, r, p, w = self._vectors(batch.channel.size, 4)
+        for batch, (phi, r, p, w) in self._with_vectors(self._batches(spacing, vectors=4), 4):
             self._solve_patterns(batch, phi, r, p, w)
             self.compute.run("gather_responses", (ny * nx, batch.channel.size), phi.data, out.data,
                              batch.channel.data, batch.offset.data, batch.spacing, self.source.data,
                              np.int64(self.n_cells), np.int32(ny), np.int32(nx), np.int32(window))
             progress.advance(batch.lights)
-        return out.get().astype(np.float64).reshape(ny, nx, side, side, CHANNELS)
+        return out.get().astype(np.float64, copy=False).reshape(ny, nx, side, side, CHANNELS)
 
     def objective_and_gradient(self, target: np.ndarray, spacing: int | None = None, tied: bool = False):
         """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`
@@ -522,15 +528,14 @@ class DiffusionSolver:
         grad_kappa, grad_sigma = c.zeros(CHANNELS * self.n_cells), c.zeros(CHANNELS * self.n_cells)
         total = 0.0
         progress = _Progress("objective and gradient", pixels)
-        for batch in self._batches(spacing, vectors=5):
+        for batch, (phi, psi, r, p, w) in self._with_vectors(self._batches(spacing, vectors=5), 5):
             n_batch = batch.channel.size
-            phi, psi, r, p, w = self._vectors(n_batch, 5)
             self._solve_patterns(batch, phi, r, p, w)
             squares, d_response = c.zeros(n_batch * pixels), c.zeros(n_batch * pixels)
             c.run("window_residuals", (pixels, n_batch), phi.data, target_device.data, batch.channel.data,
                   batch.offset.data, batch.spacing, self.source.data, squares.data, d_response.data, r.data,
                   np.int64(self.n_cells), np.int32(ny), np.int32(nx), np.int32(window), c.real(area))
-            total += area**2 * float(np.sum(squares.get().astype(np.float64)))
+            total += area**2 * float(np.sum(squares.get().astype(np.float64, copy=False)))
             solved = batch.channel
             if tied:  # each group's adjoint sources and detector weights, summed into its first block
                 cells, columns = batch.patterns * self.n_cells, batch.patterns * pixels
@@ -550,7 +555,7 @@ class DiffusionSolver:
         kept = [group[0] for group in self.channel_groups] if tied else list(range(CHANNELS))
 
         def to_host(gradient):
-            return np.moveaxis(gradient.get().astype(np.float64).reshape(shape)[kept], 0, -1)
+            return np.moveaxis(gradient.get().astype(np.float64, copy=False).reshape(shape)[kept], 0, -1)
 
         return total, to_host(grad_kappa), to_host(grad_sigma)
 
