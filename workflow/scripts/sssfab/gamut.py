@@ -129,10 +129,13 @@ def cluster_by_tolerance(
 
 @dataclass
 class _Slabs:
-    """Adding terms of every single slab (:func:`sssfab.optics.adding_terms`), [material, steps, term, n_k, 3]."""
+    """Adding terms of every single slab (:func:`sssfab.optics.adding_terms`), [material, steps, term, n_k, 3],
+    and what a slab on the black backing reflects (:func:`sssfab.optics.add_layer` with nothing below)."""
 
     air: np.ndarray  # top layer: air above, index-matched below; the four terms an air face needs
     buried: np.ndarray  # inner layer: index-matched on both sides
+    air_backed: np.ndarray  # [material, steps, n_k, 3]
+    buried_backed: np.ndarray  # [material, steps, 2, n_k, 3]: (beam, diffuse)
 
     @classmethod
     def compute(cls, materials, hardware: Hardware, space: SpectralSpace, eta: float) -> "_Slabs":
@@ -145,7 +148,8 @@ class _Slabs:
         th = np.broadcast_to(thickness, shape[:2])
         air = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta)))
         buried = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, 1.0))
-        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried)
+        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried,
+                   air_backed=optics.add_layer(air, air_facing=True).copy(), buried_backed=optics.add_layer(buried))
 
 
 def _dilate(sets: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -215,8 +219,11 @@ class Gamut:
             if not present.any():
                 continue
             m, s = np.where(present, mat, 0), np.where(present, steps, 1)
-            slabs = self.slabs.air if layer == 0 else self.slabs.buried
-            new = optics.add_layer(slabs[m, s], below, air_facing=layer == 0)
+            if below is None:  # the first layer up from the backing: tabulated
+                new = (self.slabs.air_backed if layer == 0 else self.slabs.buried_backed)[m, s]
+            else:
+                new = optics.add_layer((self.slabs.air if layer == 0 else self.slabs.buried)[m, s], below,
+                                       air_facing=layer == 0)
             if not present.all():
                 keep = present.reshape((-1,) + (1,) * (new.ndim - 1))
                 new = np.where(keep, new, 0.0 if below is None else below)
@@ -419,13 +426,18 @@ class Gamut:
             items = items[np.argsort(np.sum((exact[items] - targets[q]) ** 2, axis=1))]
             _, first = np.unique(sequence[items], return_index=True)
             starts[q] = np.resize(items[np.sort(first)[:n_starts]], n_starts)
+        # Where fewer than n_starts sequences were found, a start repeats: it is refined once.
+        first_time = np.ones(starts.shape, dtype=bool)
+        for j in range(1, n_starts):
+            first_time[:, j] = np.all(starts[:, :j] != starts[:, j : j + 1], axis=1)
         layouts = self.final_layouts[starts].reshape(-1, self.hardware.n_layers, 2)
         repeated = np.repeat(targets, n_starts, axis=0)
         errors = relative_errors(repeated, exact[starts.ravel()])
         if refine:
-            for chunk in np.array_split(np.arange(len(repeated)), max(1, len(repeated) // REFINE_CHUNK)):
+            todo = np.flatnonzero(first_time.ravel())
+            for chunk in np.array_split(todo, max(1, len(todo) // REFINE_CHUNK)):
                 layouts[chunk], errors[chunk] = self.refine(repeated[chunk], layouts[chunk], errors[chunk], dims)
-        errors = errors.reshape(len(targets), n_starts)
+        errors = np.where(first_time, errors.reshape(len(targets), n_starts), np.inf)
         pick = np.argmin(errors, axis=1)
         layouts = layouts.reshape(len(targets), n_starts, self.hardware.n_layers, 2)
         return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
