@@ -129,13 +129,10 @@ def cluster_by_tolerance(
 
 @dataclass
 class _Slabs:
-    """Adding terms of every single slab (:func:`sssfab.optics.adding_terms`), [material, steps, term, n_k, 3],
-    and what a slab on the black backing reflects (:func:`sssfab.optics.add_layer` with nothing below)."""
+    """Adding terms of every single slab (:func:`sssfab.optics.adding_terms`), [material, steps, term, n_k, 3]."""
 
     air: np.ndarray  # top layer: air above, index-matched below; the four terms an air face needs
     buried: np.ndarray  # inner layer: index-matched on both sides
-    air_backed: np.ndarray  # [material, steps, n_k, 3]
-    buried_backed: np.ndarray  # [material, steps, 2, n_k, 3]: (beam, diffuse)
 
     @classmethod
     def compute(cls, materials, hardware: Hardware, space: SpectralSpace, eta: float) -> "_Slabs":
@@ -148,8 +145,7 @@ class _Slabs:
         th = np.broadcast_to(thickness, shape[:2])
         air = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta)))
         buried = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, 1.0))
-        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried,
-                   air_backed=optics.add_layer(air, air_facing=True).copy(), buried_backed=optics.add_layer(buried))
+        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried)
 
 
 def _dilate(sets: np.ndarray, lo: int, hi: int) -> np.ndarray:
@@ -219,11 +215,8 @@ class Gamut:
             if not present.any():
                 continue
             m, s = np.where(present, mat, 0), np.where(present, steps, 1)
-            if below is None:  # the first layer up from the backing: tabulated
-                new = (self.slabs.air_backed if layer == 0 else self.slabs.buried_backed)[m, s]
-            else:
-                new = optics.add_layer((self.slabs.air if layer == 0 else self.slabs.buried)[m, s], below,
-                                       air_facing=layer == 0)
+            slabs = self.slabs.air if layer == 0 else self.slabs.buried
+            new = optics.add_layer(slabs[m, s], below, air_facing=layer == 0)
             if not present.all():
                 keep = present.reshape((-1,) + (1,) * (new.ndim - 1))
                 new = np.where(keep, new, 0.0 if below is None else below)
