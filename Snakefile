@@ -1,6 +1,6 @@
 # sssfab: fabricate a layered volume of basis materials whose diffuse BSSRDF matches a target.
-# The stages, their keys and the config are described in workflow/rules/common.smk and
-# workflow/schemas/config.schema.yaml (the reference of every config key).
+# The stages are declared in workflow/stages.py (the stage table), their shared helpers in
+# workflow/rules/common.smk, and every config key in workflow/schemas/config.schema.yaml.
 
 from snakemake.utils import min_version, validate
 
@@ -17,13 +17,13 @@ report: "workflow/report/workflow.rst"
 
 
 include: "workflow/rules/common.smk"
-include: "workflow/rules/calibrate.smk"
-include: "workflow/rules/gamut.smk"
-include: "workflow/rules/homogeneous.smk"
-include: "workflow/rules/split.smk"
-include: "workflow/rules/cad.smk"
-include: "workflow/rules/film.smk"
-include: "workflow/rules/package.smk"
+
+
+for rule_file in stage_rule_files():
+
+    include: rule_file
+
+
 include: "workflow/rules/runs.smk"
 
 

@@ -44,7 +44,7 @@ target:
   preset: marble
   preset_table: config/reference/jensen2001.csv
 
-mapping:
+homogeneous:
   n_probe: 4
   n_starts: 3
 

@@ -6,7 +6,7 @@ interpreter (segmentation fault); the other order works. So the tests that
 run pmcxcl go before all others.
 """
 
-MONTE_CARLO_MODULES = ("test_validate.py",)
+MONTE_CARLO_MODULES = ("test_montecarlo.py",)
 
 
 def pytest_collection_modifyitems(session, config, items):

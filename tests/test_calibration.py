@@ -1,14 +1,21 @@
 """Calibration of basis materials from spot measurements: synthetic images of the fit's own model
 (the machinery recovers what it models), and the shipped Monte Carlo samples (the physics)."""
 
-import numpy as np
-import pytest
-
 import importlib.util
 from pathlib import Path
 
+import numpy as np
+import pytest
 from sssfab import io, render
-from sssfab.materials import CalibrationResult, Material, calibrate, materials_from_config, spot_profile
+from sssfab.calibration import (
+    BasisMaterials,
+    CalibrationResult,
+    CalibrationSettings,
+    calibrate,
+    calibrate_materials,
+    spot_profile,
+)
+from sssfab.material import Material
 
 # Jensen et al. (2001), measured coefficients (mm^-1, R G B) and the eta used with them
 # (/work/shared/reference/jensen2001.csv); pitch (mm) chosen so that a 96 x 96 image spans
@@ -152,7 +159,8 @@ def test_materials_from_config(tmp_path):
         {"name": "fruit", "measurement": str(spot.path), "sigma_a": None, "sigma_s_prime": None},
         {"name": "glass", "sigma_a": [0.0, 0.0, 0.0], "sigma_s_prime": [0.1, 0.1, 0.1], "eta": 1.4},
     ]
-    materials, results = materials_from_config(entries, {"r_min_mfp": 1.0, "r_max_mm": None, "eta": 1.45})
+    settings = CalibrationSettings.from_config({"r_min_mfp": 1.0, "r_max_mm": None})
+    materials, results = calibrate_materials(BasisMaterials.from_config(entries), settings, eta=1.45)
     assert [m.name for m in materials] == ["given", "fruit", "glass"]
     assert materials[0] == Material("given", [0.01, 0.02, 0.03], [1.0, 1.1, 1.2], 1.45, "config")
     assert materials[2].eta == 1.4
@@ -160,7 +168,7 @@ def test_materials_from_config(tmp_path):
     assert materials[1].eta == truth["eta"] and materials[1].source == f"measured {spot.path}"
     scattering_error, absorption_error = relative_errors(materials[1], truth)
     assert np.all(scattering_error < 0.05) and np.all(absorption_error < 0.10)
-    assert materials_from_config(entries[:1], {})[0][0].eta == 1.5
+    assert calibrate_materials(BasisMaterials.from_config(entries[:1]), CalibrationSettings(), eta=1.5)[0][0].eta == 1.5
 
 
 @pytest.mark.parametrize(
@@ -178,7 +186,8 @@ def test_materials_from_config(tmp_path):
 )
 def test_materials_from_config_errors(entries, settings, words):
     with pytest.raises(io.InputError) as error:
-        materials_from_config(entries, settings)
+        BasisMaterials.from_config(entries)
+        CalibrationSettings.from_config(settings)
     for word in words:
         assert word in str(error.value)
 
@@ -231,7 +240,7 @@ def test_undetermined_absorption_is_reported(tmp_path, caplog):
     sigma_s_prime = [11.6, 20.4, 14.9]
     image = synthetic_spot([0.0, 0.0, 0.0], sigma_s_prime, 1.3, 0.2)
     spot = io.SpotMeasurement(tmp_path / "spectralon.exr", image, 0.2, POWER, 1.3, "spectralon")
-    with caplog.at_level("WARNING", logger="sssfab.materials"):
+    with caplog.at_level("WARNING", logger="sssfab.calibration"):
         material = calibrate(spot).material
     assert np.all(material.sigma_a < 1e-4)
     assert "sigma_a" in caplog.text and "does not determine it" in caplog.text

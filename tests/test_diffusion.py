@@ -3,10 +3,10 @@ consistency with the layered optics (the source and detector of the module docst
 
 import numpy as np
 import pytest
-
-from sssfab import diffusion, optics
-from sssfab.engine import Engine
-from sssfab.materials import Material
+from sssfab import optics
+from sssfab.diffusion import reference as diffusion
+from sssfab.diffusion.engine import Engine
+from sssfab.material import Material
 from sssfab.volume import LayeredVolume, boundary_gradient, voxelise
 
 MATERIALS = [
@@ -155,14 +155,10 @@ def test_the_total_reflectance_converges_with_the_depth_step():
 
 
 def test_implementations_share_one_interface():
-    from sssfab import diffusion_cl
+    from sssfab.diffusion import opencl as diffusion_cl
 
-    assert diffusion.implementation("reference") is diffusion
-    assert diffusion.implementation("opencl") is diffusion_cl
     for name in ("responses", "objective_and_gradient"):
-        assert callable(getattr(diffusion_cl, name))
-    with pytest.raises(ValueError, match="reference"):
-        diffusion.implementation("cuda")
+        assert callable(getattr(diffusion, name)) and callable(getattr(diffusion_cl, name))
 
 
 # --------------------------------------------------------------------------- consistency with the layered optics

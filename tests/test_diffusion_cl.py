@@ -5,8 +5,9 @@ import pyopencl as cl
 import pytest
 import scipy.sparse
 import scipy.sparse.linalg
-
-from sssfab import diffusion, diffusion_cl, multigrid, probing
+from sssfab.diffusion import multigrid, probing
+from sssfab.diffusion import opencl as diffusion_cl
+from sssfab.diffusion import reference as diffusion
 
 
 def _has_platform() -> bool:
@@ -111,7 +112,7 @@ def _cycle(solver, vectors, channels):
 
 @pytest.mark.parametrize("shape", [(8, 16, 13), (5, 1, 7), (6, 11, 1), (4, 1, 1)])
 def test_the_opencl_v_cycle_equals_the_reference_cycle_down_to_one_column(double, shape, monkeypatch):
-    """The same cycle as sssfab.multigrid's (float32, zebra sweeps, 2 x 2 coarsening), when that one too
+    """The same cycle as sssfab.diffusion.multigrid's (float32, zebra sweeps, 2 x 2 coarsening), when that one too
     recurses down to a single column instead of solving a coarse grid directly; odd sizes and thin grids."""
     rng, grid, kappa, sigma_a = heterogeneous(4, shape=shape, spacing=(0.1, 1.0, 1.0))
     solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, precision=double)

@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
-from sssfab import diffusion
+from sssfab.diffusion import reference as diffusion
 
 DATA = np.load(Path(__file__).parent / "data" / "mc_step.npz")
 WINDOW = int(DATA["window"])

@@ -6,10 +6,10 @@ import jsonschema
 import numpy as np
 import pytest
 import yaml
-
-from sssfab import diffusion, probing
-from sssfab.engine import Engine
-from sssfab.materials import Material
+from sssfab.diffusion import probing
+from sssfab.diffusion import reference as diffusion
+from sssfab.diffusion.engine import Engine
+from sssfab.material import Material
 from sssfab.volume import LayeredVolume, boundary_gradient
 
 SCHEMA = Path(__file__).parents[1] / "workflow" / "schemas" / "config.schema.yaml"
@@ -75,7 +75,7 @@ def test_the_reference_engine_probes_to_its_tolerance():
 def double_device():
     """Skips where no OpenCL device with double precision is found."""
     pytest.importorskip("pyopencl")
-    from sssfab import diffusion_cl
+    from sssfab.diffusion import opencl as diffusion_cl
 
     try:
         device = diffusion_cl.opencl_device()

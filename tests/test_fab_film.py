@@ -8,7 +8,6 @@ import numpy as np
 import pytest
 import scipy.optimize
 from PIL import Image
-
 from sssfab import io
 from sssfab.fab import film
 

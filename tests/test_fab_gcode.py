@@ -10,25 +10,34 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from sssfab.fab import gcode, machining, toolpath
 from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.machining import Stock
+from sssfab.fab.mill import MillSettings
 from sssfab.fab.tools import Tool, tool_table
 
 LINUXCNC = Path(__file__).parent / "data" / "linuxcnc"
 PITCH = 0.02  # simulation pitch of the verification (mm)
-TOOLS = tool_table([
+TOOL_TABLE = [
     {"number": 1, "kind": "flat", "diameter_mm": 6.0, "flute_length_mm": 30.0},
     {"number": 2, "kind": "flat", "diameter_mm": 3.0, "flute_length_mm": 15.0},
     {"number": 3, "kind": "ball", "diameter_mm": 2.0, "flute_length_mm": 10.0},
     {"number": 4, "kind": "ball", "diameter_mm": 1.0, "flute_length_mm": 5.0},
-])
+]
+TOOLS = tool_table(TOOL_TABLE)
 PARAMS = {
     "roughing_tool": 1, "rest_tools": [2], "finishing_tool": 3, "stepdown_mm": 1.0, "roughing_stepover": 0.4,
     "finish_allowance_mm": 0.2, "finishing_stepover_mm": 0.2, "safe_height_mm": 5.0, "work_offset": "G54",
-    "cutting": {"spindle_rpm": 12000, "feed_mm_min": 1200, "plunge_mm_min": 300},
+    "cutting": {"default": {"spindle_rpm": 12000, "feed_mm_min": 1200, "plunge_mm_min": 300}}, "tools": TOOL_TABLE,
 }
+
+
+def mill(**changes) -> MillSettings:
+    """The milling settings of ``PARAMS`` with ``changes``."""
+    return MillSettings.from_config(dict(PARAMS, **changes))
+
+
+MILL = mill()
 
 
 def heterogeneous_piece(flat="bottom") -> Piece:
@@ -47,9 +56,9 @@ def job(tmp_path_factory):
     piece = heterogeneous_piece()
     stock = Stock.for_piece(piece, 1.0)
     path = tmp_path_factory.mktemp("gcode") / "middle-a.ngc"
-    stats = gcode.write_program(path, piece, stock, TOOLS, PARAMS)
+    stats = gcode.write_program(path, piece, stock, MILL)
     moves = gcode.parse_program(path.read_text())
-    report = machining.verify(piece, moves, TOOLS, stock, PARAMS, PITCH)
+    report = machining.verify(piece, moves, stock, MILL, PITCH)
     return piece, stock, path, stats, moves, report
 
 
@@ -236,7 +245,7 @@ def _path_above_drop_cutter(surface, moves, samples=12):
 def test_finishing_moves_do_not_cut_through_walls(job):
     piece, _, _, _, moves, _ = job
     lowest, highest = _path_above_drop_cutter(piece.machining_heights(), _finishing_moves(moves))
-    assert lowest >= -(toolpath.CHORD_TOLERANCE_MM + 2e-4)  # the proven chord bound, plus G-code rounding
+    assert lowest >= -(MILL.chord_tolerance_mm + 2e-4)  # the proven chord bound, plus G-code rounding
     assert highest < 0.05
 
 
@@ -306,12 +315,12 @@ def test_flat_top_piece_verifies(tmp_path):
     """A piece turned over for milling (flat side up in the stack) verifies too, with coolant and G55."""
     piece = heterogeneous_piece(flat="top")
     stock = Stock.for_piece(piece, 0.5)
-    params = dict(PARAMS, work_offset="G55", coolant=True, rest_tools=[])
+    params = mill(work_offset="G55", coolant=True, rest_tools=[])
     path = tmp_path / "turned.ngc"
-    gcode.write_program(path, piece, stock, TOOLS, params)
+    gcode.write_program(path, piece, stock, params)
     text = path.read_text()
     assert "G55" in text.splitlines() and "M8" in text and "M9" in text
-    report = machining.verify(piece, gcode.parse_program(text), TOOLS, stock, params, 0.05)
+    report = machining.verify(piece, gcode.parse_program(text), stock, params, 0.05)
     assert report["ok"], report["problems"]
 
 
@@ -320,7 +329,7 @@ def test_a_slab_is_faced_with_the_flat_end_mill_instead_of_finished(tmp_path):
     finishing; the simulated part has neither overcut nor undercut beyond the verification's tolerances."""
     piece = Piece("slab", 2, "marble", "bottom", 5.0, Heightfield(np.full((13, 17), 1.5), (1.0, 1.0)))
     stock = Stock.for_piece(piece, 0.5)
-    operations = toolpath.plan(piece, stock, TOOLS, PARAMS)
+    operations = toolpath.plan(piece, stock, MILL)
     assert [op.name for op in operations] == ["roughing", "facing"]
     facing = operations[-1]
     assert facing.tool.number == PARAMS["roughing_tool"] and facing.tool.kind == "flat"
@@ -330,8 +339,8 @@ def test_a_slab_is_faced_with_the_flat_end_mill_instead_of_finished(tmp_path):
     assert rows[0] == 0.0 and rows[-1] == 12.0
     assert np.max(np.diff(rows)) <= PARAMS["roughing_stepover"] * facing.tool.diameter_mm + 1e-12
     path = tmp_path / "slab.ngc"
-    gcode.write_program(path, piece, stock, TOOLS, PARAMS)
-    report = machining.verify(piece, gcode.parse_program(path.read_text()), TOOLS, stock, PARAMS, 0.05)
+    gcode.write_program(path, piece, stock, MILL)
+    report = machining.verify(piece, gcode.parse_program(path.read_text()), stock, MILL, 0.05)
     assert report["ok"], report["problems"]
     assert report["undercut_mm"]["max"] < 1e-6
 
@@ -373,16 +382,16 @@ def test_broken_program_is_caught(job, breakage):
     piece, stock, path, _, _, _ = job
     lines = path.read_text().splitlines()
     expected = breakage(lines)
-    report = machining.verify(piece, gcode.parse_program("\n".join(lines)), TOOLS, stock, PARAMS, 0.05)
+    report = machining.verify(piece, gcode.parse_program("\n".join(lines)), stock, MILL, 0.05)
     assert not report["ok"]
     assert any(expected in problem for problem in report["problems"]), report["problems"]
 
 
 def test_too_deep_pass_is_caught(job):
     piece, stock, _, _, moves, report = job
-    shallow = dict(PARAMS, stepdown_mm=0.3)
+    shallow = mill(stepdown_mm=0.3)
     assert report["depth_of_cut_mm"][1] > 0.3
-    result = machining.verify(piece, moves, TOOLS, stock, shallow, 0.05)
+    result = machining.verify(piece, moves, stock, shallow, 0.05)
     assert any("more than stepdown_mm = 0.3" in problem for problem in result["problems"])
 
 
@@ -440,17 +449,17 @@ def test_params_are_checked():
     stock = Stock.for_piece(piece, 1.0)
     for change, words in [({"stepdown_mm": -1}, ["stepdown_mm"]), ({"rest_tools": [9]}, ["rest_tools[0]", "9"]),
                           ({"roughing_tool": 3}, ["roughing_tool", "flat"]), ({"work_offset": "G92"}, ["work_offset"]),
-                          ({"cutting": {"spindle_rpm": 1}}, ["cutting.feed_mm_min"])]:
+                          ({"cutting": {"default": {"spindle_rpm": 1}}}, ["cutting.default", "feed_mm_min"])]:
         with pytest.raises(ValueError) as error:
-            toolpath.plan(piece, stock, TOOLS, dict(PARAMS, **change))
+            toolpath.plan(piece, stock, mill(**change))
         for word in words:
             assert word in str(error.value)
     with pytest.raises(ValueError, match="ball end mill"):  # a flat finisher follows the slopes only in tiny steps
-        toolpath.plan(piece, stock, TOOLS, dict(PARAMS, finishing_tool=2, chord_tolerance_mm=1e-6))
-    with pytest.raises(ValueError, match="missing"):
-        toolpath.plan(piece, stock, TOOLS, {k: v for k, v in PARAMS.items() if k != "safe_height_mm"})
+        toolpath.plan(piece, stock, mill(finishing_tool=2, chord_tolerance_mm=1e-6))
+    with pytest.raises(ValueError, match="unknown"):  # a key the schema does not have (absent ones take its defaults)
+        toolpath.plan(piece, stock, mill(safe_height=5.0))
     with pytest.raises(ValueError, match="footprint"):
-        toolpath.plan(piece, Stock((9.0, 6.0), 4.0), TOOLS, PARAMS)
+        toolpath.plan(piece, Stock((9.0, 6.0), 4.0), MILL)
 
 
 # --- LinuxCNC ----------------------------------------------------------------------------------------
@@ -468,9 +477,9 @@ def test_rs274_reads_the_same_moves(tmp_path, offset):
     layer, which rs274 reports beside them), are the parser's to 1e-6 mm."""
     piece = heterogeneous_piece()
     stock = Stock.for_piece(piece, 1.0)
-    params = dict(PARAMS, work_offset=offset)
+    params = mill(work_offset=offset)
     program = tmp_path / "piece.ngc"
-    gcode.write_program(program, piece, stock, TOOLS, params)
+    gcode.write_program(program, piece, stock, params)
     output = tmp_path / "canon.txt"
     offsets = shutil.copy(LINUXCNC / "offsets.var", tmp_path)  # rs274 writes its parameters back on exit
     run = subprocess.run([RS274, "-g", "-t", str(LINUXCNC / "tools.tbl"), "-v", str(offsets), str(program),

@@ -15,13 +15,15 @@ import numpy as np
 import pytest
 import trimesh
 from PIL import Image
-
-from sssfab.fab import package, split
+from sssfab.fab import archive as job_archive
+from sssfab.fab import manifest as job_manifest
+from sssfab.fab import reassembly, split
+from sssfab.fab import sheet as setup_sheet
 from sssfab.fab.colours import material_colours
 from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.tools import tool_table
 from sssfab.io import InputError
-from sssfab.materials import Material
+from sssfab.material import Material
 from sssfab.volume import Hardware, LayeredVolume
 
 PITCH = (1.0, 0.9)
@@ -87,7 +89,7 @@ def piece_roles(pieces):
 def mill_manifest(pieces, hardware, stock_z=4.0):
     tools = tool_table([{"number": 1, "kind": "flat", "diameter_mm": 6.0, "flute_length_mm": 20.0},
                         {"number": 4, "kind": "ball", "diameter_mm": 1.0, "flute_length_mm": 8.0}])
-    return package.build_manifest(
+    return job_manifest.build_manifest(
         "mill", hardware, pieces,
         stock_sizes={p.name: (p.extent_mm[0] + 1.0, p.extent_mm[1] + 1.0, stock_z) for p in pieces},
         tools={p.name: [tools[1], tools[4]] for p in pieces},
@@ -117,9 +119,9 @@ def packaged(directory, pieces, volume, hardware):
     files = write_job_files(directory, pieces, volume)
     manifest = mill_manifest(pieces, hardware)
     sheet = directory / "setup.html"
-    package.write_setup_sheet(sheet, manifest, pieces, material_colours(MATERIALS))
+    setup_sheet.write_setup_sheet(sheet, manifest, pieces, material_colours(MATERIALS))
     archive = directory / "job.zip"
-    package.write_package(archive, manifest, files, sheet)
+    job_archive.write_package(archive, manifest, files, sheet)
     return {"dir": directory, "pieces": pieces, "volume": volume, "hardware": hardware, "files": files,
             "manifest": manifest, "sheet": sheet, "archive": archive}
 
@@ -136,7 +138,7 @@ def tiled_job(tmp_path_factory):
 
 def repackage(job, manifest, name):
     path = job["dir"] / name
-    package.write_package(path, manifest, job["files"], job["sheet"])
+    job_archive.write_package(path, manifest, job["files"], job["sheet"])
     return path
 
 
@@ -151,7 +153,7 @@ def rewrite_zip(source, target, change):
 
 def test_manifest_follows_the_schema_and_the_pieces(job):
     manifest, pieces = job["manifest"], job["pieces"]
-    jsonschema.validate(json.loads(json.dumps(manifest)), package.manifest_schema())
+    jsonschema.validate(json.loads(json.dumps(manifest)), job_manifest.manifest_schema())
     assert manifest["assembly_order"] == BOTTOM_FIRST
     assert manifest["block"]["size_mm"] == [9.0, 7 * 0.9, THICKNESS]
     for entry, piece in zip(manifest["pieces"], pieces):
@@ -175,22 +177,22 @@ def test_missing_required_field_is_named(job, path, named):
         holder = holder[key]
     del holder[path[-1]]
     with pytest.raises(ValueError, match=named):
-        package.validate_manifest(manifest)
+        job_manifest.validate_manifest(manifest)
 
 
 def test_inconsistent_manifest_is_rejected(job):
     unknown_tool = copy.deepcopy(job["manifest"])
     unknown_tool["pieces"][2]["tools"] = [1, 9]
     with pytest.raises(ValueError, match=r"\$\.pieces\[2\]\.tools: tool 9 is not in \$\.tools"):
-        package.validate_manifest(unknown_tool)
+        job_manifest.validate_manifest(unknown_tool)
     mirrored = copy.deepcopy(job["manifest"])
     mirrored["pieces"][0]["to_stack"][1][1] = 1.0  # a mirror in z only: not a rigid motion
     with pytest.raises(ValueError, match=r"\$\.pieces\[0\]\.to_stack: .* is not a rotation"):
-        package.validate_manifest(mirrored)
+        job_manifest.validate_manifest(mirrored)
     bad_row = copy.deepcopy(job["manifest"])
     bad_row["pieces"][0]["to_stack"][3] = [0, 0, 1, 1]
     with pytest.raises(ValueError, match=r"\$\.pieces\[0\]\.to_stack\[3\]: .* was expected"):
-        package.validate_manifest(bad_row)
+        job_manifest.validate_manifest(bad_row)
 
 
 def test_stock_lower_than_the_piece_is_rejected(job):
@@ -200,7 +202,7 @@ def test_stock_lower_than_the_piece_is_rejected(job):
 
 
 def test_package_checksums_verify_with_sha256sum(job, tmp_path):
-    assert package.verify_package(job["archive"]) == job["manifest"]
+    assert job_archive.verify_package(job["archive"]) == job["manifest"]
     with zipfile.ZipFile(job["archive"]) as archive:
         names = set(archive.namelist())
         archive.extractall(tmp_path)
@@ -218,14 +220,14 @@ def test_package_holds_exactly_the_named_files(job):
     files = dict(job["files"])
     del files["stl/layer2.stl"]
     with pytest.raises(ValueError, match=r"named but not given \['stl/layer2\.stl'\]"):
-        package.write_package(job["dir"] / "short.zip", job["manifest"], files, job["sheet"])
+        job_archive.write_package(job["dir"] / "short.zip", job["manifest"], files, job["sheet"])
     assert not (job["dir"] / "short.zip").exists()
 
 
 def test_installed_versions():
-    assert package.installed_versions(["numpy", "trimesh"]) == {"numpy": np.__version__, "trimesh": trimesh.__version__}
+    assert job_manifest.installed_versions(["numpy", "trimesh"]) == {"numpy": np.__version__, "trimesh": trimesh.__version__}
     with pytest.raises(ValueError, match="'no-such-package' is not installed"):
-        package.installed_versions(["no-such-package"])
+        job_manifest.installed_versions(["no-such-package"])
 
 
 def test_package_is_reproducible(job):
@@ -238,13 +240,13 @@ def test_tampered_member_is_named(job, tmp_path):
     rewrite_zip(job["archive"], tampered,
                 lambda name, data: data.replace(b"G0 Z5", b"G0 Z0") if name == "gcode/layer1-lower.nc" else data)
     with pytest.raises(InputError, match=r"member gcode/layer1-lower\.nc: sha256 .* differs"):
-        package.verify_package(tampered)
+        job_archive.verify_package(tampered)
     unlisted = tmp_path / "unlisted.zip"
     rewrite_zip(job["archive"], unlisted, lambda name, data: data)
     with zipfile.ZipFile(unlisted, "a") as archive:
         archive.writestr("notes.txt", "stray")
     with pytest.raises(InputError, match=r"member notes\.txt: no checksum"):
-        package.verify_package(unlisted)
+        job_archive.verify_package(unlisted)
     invalid = tmp_path / "invalid.zip"
     manifest = copy.deepcopy(job["manifest"])
     del manifest["config_hash"]
@@ -253,15 +255,15 @@ def test_tampered_member_is_named(job, tmp_path):
         rb"[0-9a-f]{64}(?=  manifest.json)", hashlib.sha256(text).hexdigest().encode(), data)
         if name == "SHA256SUMS" else data)
     with pytest.raises(InputError, match=r"member manifest\.json: manifest: \$: 'config_hash' is a required"):
-        package.verify_package(invalid)
+        job_archive.verify_package(invalid)
     dropped = tmp_path / "dropped.zip"
     rewrite_zip(job["archive"], dropped, lambda name, data: None if name == "stl/layer0.stl" else data)
     with pytest.raises(InputError, match=r"member stl/layer0\.stl: missing"):
-        package.verify_package(dropped)
+        job_archive.verify_package(dropped)
 
 
 def test_reassembly_gives_the_block_back_exactly(job):
-    report = package.reassemble(job["archive"])
+    report = reassembly.reassemble(job["archive"])
     assert report.ok, report.failures
     block = 9.0 * 7 * 0.9 * THICKNESS
     assert abs(report.pieces_volume_mm3 - block) <= 1e-9 * block
@@ -285,7 +287,7 @@ def test_a_piece_left_unflipped_fails_reassembly(job):
     offset = np.eye(4)
     offset[2, 3] = -(entry["flat_depth_mm"] + entry["max_height_mm"])  # inside the block's depth, not turned over
     entry["to_stack"] = offset.tolist()
-    report = package.reassemble(repackage(job, manifest, "unflipped.zip"))
+    report = reassembly.reassemble(repackage(job, manifest, "unflipped.zip"))
     assert not report.ok
     assert report.overlap_mm3 > 0.01
     assert any(re.search(r"pieces .*layer1-lower.* overlap", failure) for failure in report.failures)
@@ -296,7 +298,7 @@ def test_a_piece_left_unflipped_fails_reassembly(job):
 def test_a_piece_of_the_wrong_material_fails_reassembly(job):
     manifest = copy.deepcopy(job["manifest"])
     manifest["pieces"][0]["material"] = "wax"
-    report = package.reassemble(repackage(job, manifest, "wrong-material.zip"))
+    report = reassembly.reassemble(repackage(job, manifest, "wrong-material.zip"))
     assert report.failures == [f"piece layer0: the volume holds 'marble' at {report.pieces[0].sample_point}, "
                                "the piece is 'wax'"]
 
@@ -308,7 +310,7 @@ def test_tiled_pieces_reassemble_into_the_block_exactly(tiled_job):
     for entry, piece in zip(manifest["pieces"], pieces):
         assert entry["origin_mm"] == list(piece.origin_mm)
         np.testing.assert_array_equal(np.array(entry["to_stack"]), piece.to_stack())
-    report = package.reassemble(tiled_job["archive"])
+    report = reassembly.reassemble(tiled_job["archive"])
     assert report.ok, report.failures
     size = 8 * PITCH[0], 6 * PITCH[1], TILED_THICKNESS
     block = float(np.prod(size))
@@ -332,14 +334,14 @@ def test_a_wrong_origin_fails_reassembly(tiled_job):
     manifest = copy.deepcopy(tiled_job["manifest"])
     entry = next(p for p in manifest["pieces"] if p["origin_mm"][0] > 0)
     entry["origin_mm"] = [entry["origin_mm"][0] - PITCH[0], entry["origin_mm"][1]]
-    report = package.reassemble(repackage(tiled_job, manifest, "wrong-origin.zip"))
+    report = reassembly.reassemble(repackage(tiled_job, manifest, "wrong-origin.zip"))
     assert len(report.failures) == 1  # the pieces themselves still tile the block
     assert re.fullmatch(rf"piece {entry['name']}: its STL placed by to_stack starts at \[.*\] mm, "
                         rf"the manifest's origin_mm is \[{entry['origin_mm'][0]}, {entry['origin_mm'][1]}\] mm",
                         report.failures[0])
     # Moved with its origin, the piece overlaps its neighbour and leaves its own place uncovered.
     entry["to_stack"][0][3] -= PITCH[0]
-    report = package.reassemble(repackage(tiled_job, manifest, "moved.zip"))
+    report = reassembly.reassemble(repackage(tiled_job, manifest, "moved.zip"))
     assert not report.ok and report.overlap_mm3 > 0.01 and report.uncovered_volume_mm3 > 0.01
     assert all(entry["name"] in pair for pair in report.overlapping_pairs_mm3)
 
@@ -377,24 +379,24 @@ def test_printer_job_has_no_pieces_and_a_cap_note(job, tmp_path):
              "slices": [f"slices/{k:03d}.png" for k in range(30)]}
     cap = {"material": "marble", "thickness_mm": 0.3}
     marble = Material("marble", np.array([0.0021, 0.0041, 0.0071]), np.array([2.19, 2.62, 3.00]))  # Jensen 2001
-    manifest = package.build_manifest("printer", hardware, [], {}, {}, [marble, "jade", "wax"], files, HASH,
+    manifest = job_manifest.build_manifest("printer", hardware, [], {}, {}, [marble, "jade", "wax"], files, HASH,
                                       VERSIONS, extra={"cap": cap})
-    jsonschema.validate(manifest, package.manifest_schema())
+    jsonschema.validate(manifest, job_manifest.manifest_schema())
     assert manifest["printer"]["cap"] == cap and "pieces" not in manifest
     assert manifest["materials"][0] == {"name": "marble", "sigma_a": [0.0021, 0.0041, 0.0071],
                                         "sigma_s_prime": [2.19, 2.62, 3.0], "eta": 1.5}
     sheet = tmp_path / "setup.html"
-    package.write_setup_sheet(sheet, manifest, [], material_colours(MATERIALS), volume=volume)
+    setup_sheet.write_setup_sheet(sheet, manifest, [], material_colours(MATERIALS), volume=volume)
     text = sheet.read_text()
     assert len(embedded_images(text)) == 1
     assert "The top 0.3 mm of marble is a cap added for printing only" in text
     assert "sigma_s' = 2.19, 2.62, 3 mm^-1" in text
     with pytest.raises(ValueError, match="a printer job has no pieces to re-assemble"):
-        package.write_package(tmp_path / "printer.zip", manifest, {name: sheet for name in package.manifest_files(
+        job_archive.write_package(tmp_path / "printer.zip", manifest, {name: sheet for name in job_manifest.manifest_files(
             manifest)}, sheet)
-        package.reassemble(tmp_path / "printer.zip")
+        reassembly.reassemble(tmp_path / "printer.zip")
     with_pieces = dict(manifest, pieces=job["manifest"]["pieces"])
     with pytest.raises(ValueError, match=r"\$\.pieces: a printer job has no pieces"):
-        package.validate_manifest(with_pieces)
+        job_manifest.validate_manifest(with_pieces)
     with pytest.raises(ValueError, match=r"\$\.printer: material 'wood' is not in \$\.materials"):
-        package.validate_manifest(dict(manifest, printer=dict(manifest["printer"], cap={**cap, "material": "wood"})))
+        job_manifest.validate_manifest(dict(manifest, printer=dict(manifest["printer"], cap={**cap, "material": "wood"})))

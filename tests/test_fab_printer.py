@@ -4,14 +4,13 @@ Every volume is checked against an independent voxelisation: each column's layer
 written into a z-step array by plain loops.
 """
 
-import zipfile
 import xml.etree.ElementTree as ElementTree
+import zipfile
 
 import numpy as np
 import pytest
 import trimesh
 from PIL import Image
-
 from sssfab.fab import printer
 from sssfab.fab.colours import material_colours
 from sssfab.volume import Hardware, LayeredVolume

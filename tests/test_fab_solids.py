@@ -17,7 +17,6 @@ from OCP.TopAbs import TopAbs_SHELL
 from OCP.TopExp import TopExp_Explorer
 from OCP.TopoDS import TopoDS
 from OCP.TopTools import TopTools_ListOfShape
-
 from sssfab.fab import solids
 from sssfab.fab.colours import material_colours
 from sssfab.fab.heightfield import Heightfield, Piece

@@ -5,9 +5,7 @@ import re
 import numpy as np
 import pytest
 import scipy.ndimage
-
 from PIL import Image
-
 from sssfab import render
 from sssfab.fab import boundaries, split
 from sssfab.fab.heightfield import Heightfield, Piece

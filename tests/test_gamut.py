@@ -4,9 +4,8 @@ import itertools
 
 import numpy as np
 import pytest
-
 from sssfab import bssrdf, gamut, optics, targets
-from sssfab.materials import Material
+from sssfab.material import Material
 from sssfab.volume import Hardware, LayeredVolume, check_layout
 
 MATERIALS = [
@@ -14,7 +13,7 @@ MATERIALS = [
     Material("translucent", [0.004, 0.006, 0.008], [0.9, 1.0, 1.1]),
     Material("red", [0.015, 0.20, 0.30], [1.8, 1.2, 1.0]),
 ]
-SETTINGS = {"cluster_tolerance": 0.01, "max_clusters": 2000, "n_k": 64, "seed": 0}
+SETTINGS = gamut.GamutSettings.from_config({"cluster_tolerance": 0.01, "max_clusters": 2000, "n_k": 64})
 MAPPING = {"n_probe": 4, "n_starts": 3}
 JENSEN = {  # Jensen et al. (2001): sigma_s', sigma_a (mm^-1), eta
     "marble": ([2.19, 2.62, 3.00], [0.0021, 0.0041, 0.0071], 1.5),
@@ -31,10 +30,14 @@ def hardware(thickness_mm, min_layer_mm, n_layers=3, z_mm=0.1):
             "voxel_mm": [1.0, 1.0, z_mm], "volume_mm": [4.0, 4.0, thickness_mm]}
 
 
+def build(section) -> gamut.Gamut:
+    return gamut.build_gamut(MATERIALS, Hardware.from_config(section), SETTINGS, seed=0)
+
+
 @pytest.fixture(scope="module")
 def small():
     """3 materials, 3 layers, 5 mm at 0.1 mm steps: small enough to enumerate every layout."""
-    return gamut.build_gamut(MATERIALS, hardware(5.0, 0.1), SETTINGS)
+    return build(hardware(5.0, 0.1))
 
 
 def all_layouts(hw: Hardware, n_materials: int) -> np.ndarray:
@@ -118,9 +121,9 @@ def test_queries_are_within_ten_percent_of_brute_force(small):
 
 
 def test_a_homogeneous_target_maps_to_a_valid_volume(tmp_path):
-    g = gamut.build_gamut(MATERIALS, hardware(20.0, 1.0), SETTINGS)
+    g = build(hardware(20.0, 1.0))
     target = targets.HomogeneousTarget.from_coefficients("marble", *np.array(JENSEN["marble"][1::-1]), 1.5)
-    result = gamut.map_homogeneous(g, target, MAPPING)
+    result = gamut.map_homogeneous(g, target, gamut.HomogeneousSettings(**MAPPING))
     check_layout(result.layout, g.hardware, len(MATERIALS))
     # Eq. 5 over r agrees with the frequency-domain search's value (Parseval).
     assert result.relative_error == pytest.approx(result.spectral_relative_error, rel=0.02)
@@ -145,11 +148,11 @@ def test_a_saved_gamut_answers_queries_as_the_built_one(small, tmp_path):
 
 def test_the_gamut_map_contains_the_basis_materials():
     """A grey material equal to a basis material's channel is reproduced by a thick slab of it."""
-    g = gamut.build_gamut(MATERIALS, hardware(40.0, 1.0), SETTINGS)
+    g = build(hardware(40.0, 1.0))
     white = MATERIALS[0]
     grid = {"sigma_s_prime": [white.sigma_s_prime[0], 10.0], "sigma_a": [white.sigma_a[0], 1.0], "n": 2,
             "log_spacing": True, "max_relative_error": 1e-4}
-    result = gamut.gamut_map(g, grid)
+    result = gamut.gamut_map(g, gamut.GamutMapSettings(**grid))
     assert result.inside[0, 0, 0]  # red channel of white: sigma_s' 3.0, sigma_a 0.010
     assert result.errors.shape == (3, 2, 2) and np.all(result.errors >= 0)
     assert result.radius_mm[1, 1] < 1.0 < result.radius_mm[0, 0]

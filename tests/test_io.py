@@ -5,9 +5,8 @@ import json
 import numpy as np
 import OpenEXR
 import pytest
-
 from sssfab import io
-from sssfab.materials import Material
+from sssfab.material import Material
 
 SIZE = 48
 ATTRIBUTES = {"pitch_mm": 0.1, "power_r": 1.5, "power_g": 2.0, "power_b": 0.5, "eta": 1.5, "material": "wax"}

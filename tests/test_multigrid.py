@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 import scipy.sparse
 import scipy.sparse.linalg
-
-from sssfab import diffusion, multigrid
+from sssfab.diffusion import multigrid
+from sssfab.diffusion import reference as diffusion
 
 BOUNDARIES = [diffusion.Boundaries(), diffusion.Boundaries(1.4, bottom="air", sides="air")]
 

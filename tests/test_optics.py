@@ -13,7 +13,6 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 import scipy.special
-
 from sssfab import bssrdf, optics
 
 # Jensen et al. (2001) measured coefficients (mm^-1): sigma_s', sigma_a per channel.

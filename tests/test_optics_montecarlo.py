@@ -12,7 +12,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from sssfab import optics
 
 DATA = np.load(Path(__file__).parent / "data" / "mc_layered_stacks.npz")

@@ -2,9 +2,9 @@
 
 import numpy as np
 import pytest
-
-from sssfab import diffusion, probing
-from sssfab.materials import Material
+from sssfab.diffusion import probing
+from sssfab.diffusion import reference as diffusion
+from sssfab.material import Material
 from sssfab.volume import LayeredVolume, voxelise
 
 MATERIALS = [

@@ -37,7 +37,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from test_workflow_dag import STAGES, TINY, copy_workflow, run_index, snakemake
 
 pytest.importorskip("snakemake_executor_plugin_slurm", reason="snakemake-executor-plugin-slurm is not installed")

@@ -5,7 +5,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from sssfab import transport
 
 DATA = Path(__file__).parent / "data" / "mc_layered_stacks.npz"

@@ -8,6 +8,7 @@ scripts, library and Snakemake bookkeeping in seconds), so a later dry run
 plans exactly the jobs Snakemake would rerun under its default rerun triggers.
 """
 
+import importlib.util
 import json
 import os
 import re
@@ -18,14 +19,31 @@ from pathlib import Path
 
 import pytest
 import yaml
-
+from sssfab import config
 from sssfab.gamut import Gamut
 from sssfab.volume import LayeredVolume
 
 REPO = Path(__file__).resolve().parents[1]
 TINY = "tests/configs/tiny.yaml"
-STAGES = ("calibrate", "gamut", "homogeneous", "cad", "package")  # the tiny config is a printer
-MILL_STAGES = STAGES + ("split",)
+
+
+def stage_table(root: Path = REPO):
+    """The stage table module of the workflow under ``root`` (workflow/stages.py)."""
+    spec = importlib.util.spec_from_file_location(f"stages_{abs(hash(str(root)))}", root / "workflow" / "stages.py")
+    table = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = table
+    spec.loader.exec_module(table)
+    return table
+
+
+def stages_of(*configfiles: str, root: Path = REPO) -> tuple[str, ...]:
+    """The stages the table runs for the config files (merged onto config/config.yaml as Snakemake does)."""
+    return tuple(stage_table(root).stages_of(config.load([root / "config" / "config.yaml",
+                                                           *(root / name for name in configfiles)])))
+
+
+STAGES = stages_of(TINY)  # the tiny config is a printer
+MILL_STAGES = stages_of("config/mill.yaml")
 JOB = re.compile(r"^(?:local)?rule (\w+):\n((?:    .*\n?)*)", re.MULTILINE)
 KEY = re.compile(r"^    wildcards: key=(\w+)$", re.MULTILINE)
 NOTHING_TO_DO = "Nothing to be done"
@@ -125,7 +143,7 @@ def test_a_made_config_plans_nothing(made):
 
 
 def test_changing_a_mapping_setting_reruns_the_mapping_and_what_follows_only(made):
-    jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"mapping": {"n_probe": 8}})))
+    jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"homogeneous": {"n_probe": 8}})))
     assert set(jobs) == {"homogeneous", "cad", "package", "all"}
     assert jobs["homogeneous"].isdisjoint({keys_of(made, "tiny")["homogeneous"]})
 
@@ -142,7 +160,7 @@ def test_spelling_the_same_settings_differently_keeps_every_key(made):
     respelled["hardware"] = {"volume_mm": [4, 4, 4], "voxel_mm": [0.5, 0.5, 0.5], "min_layer_mm": 0.5,
                              "n_layers": 2, "kind": "printer", "name": "tiny"}
     respelled["gamut"] = {"map": {"n": 4.0, "log_spacing": True}, "n_k": 16.0, "cluster_tolerance": 0.01}
-    respelled["mapping"] = {"n_probe": 4}
+    respelled["homogeneous"] = {"n_probe": 4}
     respelled["materials"][0]["measurement"] = None
     path = made / "overrides" / "respelled.yaml"
     path.parent.mkdir(exist_ok=True)
@@ -155,7 +173,7 @@ def test_switching_back_to_an_earlier_config_reruns_nothing(tmp_path):
     snakemake(workdir, TINY, dry_run=False)
     first = keys_of(workdir, "tiny")
     made_first = {path: path.stat().st_mtime_ns for stage in STAGES for path in (workdir / "results" / stage).glob("*/*")}
-    more_probes = overrides(workdir, "more-probes", {"mapping": {"n_probe": 8}})
+    more_probes = overrides(workdir, "more-probes", {"homogeneous": {"n_probe": 8}})
     snakemake(workdir, TINY, more_probes, dry_run=False)
     assert keys_of(workdir, "tiny")["homogeneous"] != first["homogeneous"]
 
@@ -188,7 +206,7 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     [
         (["config/config.yaml"], dict.fromkeys(MILL_STAGES, 1)),
         (["config/mill.yaml"], dict.fromkeys(MILL_STAGES, 1)),
-        (["config/printer.yaml"], dict.fromkeys(STAGES, 1)),
+        (["config/printer.yaml"], dict.fromkeys(stages_of("config/printer.yaml"), 1)),
         (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"],
          {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4}),
     ],
@@ -229,7 +247,8 @@ def test_the_calibrate_key_follows_the_measurement_and_sidecar_content_not_times
 INVALID = [
     ("wrong type", {"hardware": {"n_layers": "three"}}, ["'three' is not of type 'integer'", "['hardware']['n_layers']"]),
     ("unknown key", {"hardware": {"n_layer": 3}}, ["'n_layer' was unexpected", "['hardware']"]),
-    ("negative thickness", {"hardware": {"min_layer_mm": -1}}, ["-1 is less than or equal to the minimum of 0", "['min_layer_mm']"]),
+    ("negative thickness", {"hardware": {"min_layer_mm": -1}},
+     ["-1 is less than or equal to the minimum of 0", "['min_layer_mm']"]),
     ("zero volume", {"hardware": {"volume_mm": [4, 4, 0]}}, ["0 is less than or equal to the minimum of 0", "['volume_mm']"]),
     ("thickness not a whole number of voxels", {"hardware": {"volume_mm": [4, 4, 4.25]}},
      ["hardware.volume_mm[2] = 4.25 mm is not a whole number of z steps hardware.voxel_mm[2] = 0.5 mm"]),
@@ -238,10 +257,12 @@ INVALID = [
     ("one material, two layers",
      {"materials": [{"name": "white", "sigma_a": [0.01, 0.01, 0.02], "sigma_s_prime": [2, 2, 2]}]},
      ["hardware.n_layers = 2 cannot be filled with the single material 'white'"]),
-    ("material without values", {"materials": [{"name": "white"}, {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
+    ("material without values",
+     {"materials": [{"name": "white"}, {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
      ["materials[0] ('white'): give a measurement, or both sigma_a and sigma_s_prime"]),
     ("missing measurement",
-     {"materials": [{"name": "white", "measurement": "nowhere/white.exr"}, {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
+     {"materials": [{"name": "white", "measurement": "nowhere/white.exr"},
+                    {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
      ["materials[0].measurement: file 'nowhere/white.exr' does not exist"]),
     ("unknown preset", {"target": {"preset": "marbel"}}, ["target.preset: 'marbel' is not in config/reference/jensen2001.csv"]),
     ("two targets", {"target": {"sigma_a": [0.1, 0.1, 0.1], "sigma_s_prime": [1, 1, 1], "eta": 1.5}},

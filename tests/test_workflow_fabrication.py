@@ -4,9 +4,9 @@ import json
 
 import numpy as np
 import pytest
-
 from sssfab import io
-from sssfab.fab import gcode, package
+from sssfab.fab import archive as job_archive
+from sssfab.fab import gcode, reassembly
 from test_workflow_dag import SnakemakeFailed, copy_workflow, keys_of, overrides, planned, snakemake
 
 TINY_MILL = "tests/configs/tiny_mill.yaml"
@@ -32,11 +32,11 @@ def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     keys = keys_of(workdir, "tiny-mill")
     assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package"}
     archive = workdir / f"results/package/{keys['package']}/job.zip"
-    manifest = package.verify_package(archive)
+    manifest = job_archive.verify_package(archive)
     assert manifest["kind"] == "mill" and manifest["config_hash"] == keys["package"]
     assert manifest["film"] == "film.png" and manifest["assembly_step"] == "assembly.step"
     assert [piece["name"] for piece in manifest["pieces"]] == list(reversed(manifest["assembly_order"]))
-    assert package.reassemble(archive).ok
+    assert reassembly.reassemble(archive).ok
     cad = json.loads((workdir / f"results/cad/{keys['cad']}/cad.json").read_text())
     for piece in cad["pieces"]:
         assert piece["verification"]["ok"] and piece["verification"]["overcut_mm"] <= 0.005

@@ -25,7 +25,7 @@ about 3 / sigma_tr of the most translucent channel (sigma_tr = sqrt(3 sigma_a (s
 
 How each image is made.
 
-1. Light transport: :func:`sssfab.validate.simulate_spot_image`, Monte Carlo (pmcxcl) of a
+1. Light transport: :func:`sssfab.montecarlo.simulate_spot_image`, Monte Carlo (pmcxcl) of a
    normally incident pencil beam into the centre of a 100 x 100 x 64 mm block of the material
    (laterally infinite, black below, air above), ``N`` photons per channel; the result is the
    exitance per pixel per unit power entering the block (mm^-2). Its relative Monte Carlo noise
@@ -69,8 +69,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from sssfab import io, validate
+from sssfab import io, montecarlo
 
 ETA = 1.5
 SIZE_PX = 128
@@ -108,7 +107,7 @@ def camera(exitance: np.ndarray, pitch_mm: float, rng: np.random.Generator) -> n
 def make(name: str, index: int, n_photons: int, seed: int, output: Path) -> Path:
     sigma_s, sigma_a, pitch_mm, _ = MATERIALS[name]
     start = time.perf_counter()
-    exitance = validate.simulate_spot_image(np.array(sigma_a), np.array(sigma_s), ETA, pitch_mm, SIZE_PX,
+    exitance = montecarlo.simulate_spot_image(np.array(sigma_a), np.array(sigma_s), ETA, pitch_mm, SIZE_PX,
                                             n_photons=n_photons, seed=seed * 100 + index)
     rng = np.random.default_rng([seed, index])
     image = camera(exitance * POWER, pitch_mm, rng)

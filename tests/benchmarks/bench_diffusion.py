@@ -5,7 +5,7 @@ Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_diffusion.py [--quick]
 [--workers N] [--steps forward opencl-forward gradient channel-gradient] [--no-opencl] [--z-mm Z] [--z-accuracy Z ...]``
 (prints figures; asserts nothing). ``--quick``, a smoke test of a minute: 40 x 40 columns of 0.3 mm cells in
 z, windows for 1e-2, the reference set unless ``--sets`` names others. A simulation grid Z over the same
-volume is "HZ" (equal cells, mm) or "TOP:GROWTH:MAX" (graded, :meth:`sssfab.engine.Engine.z_cells`):
+volume is "HZ" (equal cells, mm) or "TOP:GROWTH:MAX" (graded, :meth:`sssfab.diffusion.engine.Engine.z_cells`):
 ``--z-mm`` for the timings, ``--z-accuracy 0.05 0.1 0.2 0.05:1.15:0.3``: what each grid costs, as Eq. 5
 against the first (no timings).
 Channels of equal coefficients (both sets are grey) share their forward solves, and for the gradient with
@@ -14,9 +14,9 @@ respect to the boundary depths (what an optimiser needs) also their adjoint solv
 The volume has three layers whose thicknesses vary smoothly across it (1 to 2 mm, 2 to 3 mm, the rest of
 6 mm), of one of two material sets (sigma_s' / sigma_a in mm^-1, top first, the same in every channel):
 reference 2 / 0.02, 1 / 0.005, 4 / 0.3 and translucent 0.5 / 0.002, 0.3 / 0.001, 1 / 0.05. The window
-holds all but 1e-3 of every light's energy (:func:`sssfab.probing.volume_window`); the forward evaluation is
-:func:`sssfab.probing.responses` (all lights, all channels), the gradient
-:func:`sssfab.probing.objective_and_gradient` against the forward responses perturbed by 5 %: tied and
+holds all but 1e-3 of every light's energy (:func:`sssfab.diffusion.probing.volume_window`); the forward evaluation is
+:func:`sssfab.diffusion.probing.responses` (all lights, all channels), the gradient
+:func:`sssfab.diffusion.probing.objective_and_gradient` against the forward responses perturbed by 5 %: tied and
 chained to the depths (:func:`sssfab.volume.boundary_gradient`), or per channel.
 Peak memory: the resident peak during each step (sampled), and that of the whole process.
 """
@@ -29,10 +29,10 @@ import threading
 import time
 
 import numpy as np
-
-from sssfab import diffusion, probing
-from sssfab.engine import Engine
-from sssfab.materials import Material
+from sssfab.diffusion import probing
+from sssfab.diffusion import reference as diffusion
+from sssfab.diffusion.engine import Engine
+from sssfab.material import Material
 from sssfab.volume import LayeredVolume, boundary_gradient
 
 THICKNESS_MM = 6.0
@@ -129,7 +129,7 @@ def stencil_reference(kappa, sigma_a, grid, memory: float):
 
 def stencil_opencl(shape, memory: float):
     try:
-        from sssfab import diffusion_cl
+        from sssfab.diffusion import opencl as diffusion_cl
 
         figures = diffusion_cl.stencil_throughput(shape, n_batch=6, repeats=10)
     except Exception as error:  # no OpenCL platform or device: say so and go on
@@ -185,7 +185,7 @@ def opencl_forward(kappa, sigma_a, grid, window: int, spacing: int, tolerance: f
     """The probed forward evaluation by the OpenCL solver (multigrid-preconditioned, solved to the reference
     probing's accuracy), and how far it is from the reference's ``reference`` responses (if given)."""
     try:
-        from sssfab import diffusion_cl
+        from sssfab.diffusion import opencl as diffusion_cl
 
         solver = diffusion_cl.DiffusionSolver(kappa, sigma_a, grid, tolerance=probing.SOLVE_FRACTION * tolerance)
     except Exception as error:  # no OpenCL platform or device: say so and go on
@@ -232,7 +232,8 @@ def main():
     parser.add_argument("--workers", type=int, default=1, help="threads solving patterns at once")
     parser.add_argument("--steps", nargs="+", choices=("forward", "opencl-forward", "gradient", "channel-gradient"),
                         default=["forward", "gradient"],
-                        help="opencl-forward: the forward evaluation by the OpenCL solver; gradient: with respect to the boundary depths, the grey channels tied (one adjoint "
+                        help="opencl-forward: the forward evaluation by the OpenCL solver; gradient: with respect to "
+                             "the boundary depths, the grey channels tied (one adjoint "
                              "solve per pattern); channel-gradient: dE/dkappa, dE/dsigma_a per channel (three); "
                              "a gradient alone takes a zero target")
     parser.add_argument("--no-opencl", action="store_true", help="skip the OpenCL stencil throughput")

@@ -14,9 +14,8 @@ import resource
 import time
 
 import numpy as np
-
 from sssfab import gamut, optics
-from sssfab.materials import Material
+from sssfab.material import Material
 from sssfab.volume import Hardware
 
 MILL = [
@@ -28,7 +27,7 @@ PRINTER = [
     Material("resin", [0.010, 0.014, 0.020], [1.2, 1.3, 1.4]),
     Material("support", [0.006, 0.008, 0.010], [3.5, 3.6, 3.7]),
 ]
-SETTINGS = {"cluster_tolerance": 0.01, "max_clusters": 2000, "n_k": 64, "seed": 0}
+SETTINGS = gamut.GamutSettings.from_config({"cluster_tolerance": 0.01, "max_clusters": 2000, "n_k": 64})
 MACHINES = {
     "mill": (MILL, {"name": "mill", "kind": "mill", "n_layers": 3, "min_layer_mm": 1.0,
                     "voxel_mm": [1.0, 1.0, 0.1], "volume_mm": [130.0, 130.0, 130.0]}),
@@ -64,7 +63,7 @@ def main():
     print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
     for name, (materials, section) in MACHINES.items():
         start = time.perf_counter()
-        g = gamut.build_gamut(materials, section, SETTINGS)
+        g = gamut.build_gamut(materials, Hardware.from_config(section), SETTINGS, seed=0)
         build = time.perf_counter() - start
         computed = g.counts["slab_spectra"] + g.counts["group_spectra"] + g.counts["final_spectra"]
         brute = brute_force_count(g.hardware, len(materials))
@@ -72,7 +71,8 @@ def main():
               f"{len(g.final_layouts)} realised layouts")
         print(f"{name}: profile computations {computed:,} ({g.counts}) against {brute:,} layouts by brute force")
         sigma_a, sigma_s = target_field(materials)
-        spectra = g.space.embed(optics.slab_spectra(sigma_a, sigma_s, np.inf, g.space.k, optics.boundary_coefficient(g.eta)).r_beam)
+        a_air = optics.boundary_coefficient(g.eta)
+        spectra = g.space.embed(optics.slab_spectra(sigma_a, sigma_s, np.inf, g.space.k, a_air).r_beam)
         start = time.perf_counter()
         _, errors = g.query(spectra, n_probe=4, n_starts=3)
         mapping = time.perf_counter() - start

@@ -19,28 +19,17 @@ import time
 from pathlib import Path
 
 import numpy as np
-import yaml
-
 from sssfab import io
-from sssfab.fab import cad, jobs, split
-from sssfab.materials import Material
+from sssfab.fab import cad, package, split
+from sssfab.fab.mill import MillSettings
+from sssfab.material import Material
 from sssfab.volume import Hardware, LayeredVolume
 
-REPO = Path(__file__).resolve().parents[2]
 MATERIALS = [
     Material("white", [0.010, 0.012, 0.015], [3.0, 3.1, 3.2]),
     Material("translucent", [0.004, 0.006, 0.008], [0.9, 1.0, 1.1]),
     Material("red", [0.015, 0.05, 0.07], [1.8, 1.5, 1.4]),
 ]
-
-
-def mill_defaults() -> dict:
-    """The schema's defaults of fabrication.mill."""
-    schema = yaml.safe_load((REPO / "workflow" / "schemas" / "config.schema.yaml").read_text())
-    properties = schema["properties"]["fabrication"]["properties"]["mill"]["properties"]
-    defaults = {key: value["default"] for key, value in properties.items() if "default" in value}
-    defaults["cutting"] = {"default": properties["cutting"]["properties"]["default"]["default"], "materials": {}}
-    return defaults
 
 
 def heterogeneous_volume(columns: int, seed: int = 0) -> LayeredVolume:
@@ -56,23 +45,23 @@ def heterogeneous_volume(columns: int, seed: int = 0) -> LayeredVolume:
 
 def main(columns: int) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s", stream=sys.stdout)
-    mill = mill_defaults()
+    mill = MillSettings.from_config({})  # the schema's defaults
     volume = heterogeneous_volume(columns)
     hardware = Hardware("mill", "mill", 3, 1.0, (1.0, 1.0, 0.1), (float(columns), float(columns), 130.0))
     timings = {}
     with tempfile.TemporaryDirectory() as work:
         work = Path(work)
         start = time.perf_counter()
-        pieces, as_made, report = split.split_for_mill(volume, hardware.min_layer_mm, mill)
+        pieces, as_made, report = split.split_volume(volume, hardware.min_layer_mm, mill.split)
         as_made.save(work / "volume.npz")
         timings["split"] = time.perf_counter() - start
         mark = time.perf_counter()
-        cad_report = cad.mill_job(pieces, volume.material_names, mill, work / "files", workers=2)
+        cad_report = cad.make_job_files(mill, volume, pieces, work / "files", workers=2)
         timings["cad"] = time.perf_counter() - mark
         mark = time.perf_counter()
         io.write_json(work / "cad.json", cad_report)
-        jobs.package_job(hardware, mill, MATERIALS, cad_report, work / "files", work / "volume.npz", pieces, None,
-                         "0" * 12, work / "job.zip", work / "manifest.json", work / "setup.html")
+        package.package_job(hardware, mill, MATERIALS, cad_report, work / "files", work / "volume.npz", pieces, None,
+                            "0" * 12, work / "job.zip", work / "manifest.json", work / "setup.html")
         timings["package"] = time.perf_counter() - mark
         total = time.perf_counter() - start
         archive_mb = (work / "job.zip").stat().st_size / 2**20
@@ -89,8 +78,8 @@ def main(columns: int) -> None:
               f"overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm, "
               f"made in {piece['seconds']:.1f} s")
     print("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + f", total {total:.1f}")
-    print(f"archive {archive_mb:.0f} MB; peak RSS of this process {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB,"
-          f" of the workers {resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024:.0f} MB")
+    own, workers = (resource.getrusage(who).ru_maxrss / 1024 for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
+    print(f"archive {archive_mb:.0f} MB; peak RSS of this process {own:.0f} MB, of the workers {workers:.0f} MB")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,6 @@ import tempfile
 import time
 
 import numpy as np
-
 from sssfab.fab.printer import PrinterParams, write_printer_job
 from sssfab.volume import LayeredVolume
 

@@ -9,10 +9,11 @@ seeds the photons are split into, default 4), ``--seed S`` (default 20261212), `
 ``--only NAME`` (repeatable; others are skipped), ``--quick`` (20000 photons, to try it out; writes
 nothing unless --output is given).
 
-What it makes. For each stack below, :func:`sssfab.validate.simulate_layered_reflectance`
+What it makes. For each stack below, :func:`sssfab.montecarlo.simulate_layered_reflectance`
 (isotropic scattering, all layers eta = 1.5, air above, black index-matched backing below,
 normally incident pencil beam, laterally infinite) is run ``B`` times with seeds s*1000 + k
-(k = 0 .. B-1, s = S + the stack's index in the list below) for ``N / B`` photons each; the stored values are the means over the batches.
+(k = 0 .. B-1, s = S + the stack's index in the list below) for ``N / B`` photons each; the stored
+values are the means over the batches.
 Their standard errors come from the spread of the independent photons (the wrapper's per-photon
 estimate: launched photons are independent and each leaves at most once, so this is the batch
 estimate with batches of one photon, and smooth); the estimate from the spread of the B batch
@@ -62,8 +63,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from sssfab import validate
+from sssfab import montecarlo, opencl_runtime
 
 ETA = 1.5
 R_EDGES = np.unique(np.round(np.concatenate([
@@ -115,7 +115,7 @@ def simulate_stack(layers, n_photons: int, n_batches: int, seed: int) -> dict:
     per_batch = n_photons // n_batches
     runs = []
     for k in range(n_batches):
-        runs.append(validate.simulate_layered_reflectance(sigma_a, sigma_s, thickness, R_EDGES, eta=ETA,
+        runs.append(montecarlo.simulate_layered_reflectance(sigma_a, sigma_s, thickness, R_EDGES, eta=ETA,
                                                           n_photons=per_batch, seed=seed * 1000 + k,
                                                           energy_check=True, return_details=True))
     profiles = np.stack([run[0] for run in runs])
@@ -197,11 +197,11 @@ def main(argv=None) -> None:
         sys.stdout.flush()
         data[f"{name}.description"] = np.array(description)
         data.update({f"{name}.{key}": value for key, value in result.items() if not key.startswith("_")})
-    pmcxcl = validate._load_pmcxcl()
-    with validate._captured_output():  # both print MCX's banner
+    pmcxcl = opencl_runtime.load_pmcxcl()
+    with opencl_runtime.captured_output():  # both print MCX's banner
         version, devices = pmcxcl.version(), pmcxcl.gpuinfo()
-    data["software"] = np.array(f"pmcxcl {version} on {devices[0]['name']}; sssfab.validate, "
-                                f"MAX_PHOTONS_PER_RUN={validate.MAX_PHOTONS_PER_RUN}")
+    data["software"] = np.array(f"pmcxcl {version} on {devices[0]['name']}; sssfab.montecarlo, "
+                                f"MAX_PHOTONS_PER_RUN={montecarlo.MAX_PHOTONS_PER_RUN}")
     print(f"total {time.perf_counter() - start:.0f} s")
     if output is not None:
         temporary = output.with_name(output.name + ".tmp.npz")

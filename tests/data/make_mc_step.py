@@ -21,7 +21,7 @@ normal incidence, the entry Fresnel loss excluded), the pixel centred at (x, y) 
 photon leaving the top face with its exit position and partial path lengths; its weight is
 exp(-sum sigma_a L). The image of a light is the weight leaving each pixel of the
 (2 WINDOW + 1)^2 pixels around the lit one, per unit area (mm^-2, the normalisation of
-:func:`sssfab.diffusion.point_response`), and its standard error is the per-photon one
+:func:`sssfab.diffusion.reference.point_response`), and its standard error is the per-photon one
 (launched photons are independent and each leaves at most once).
 
 Keys of the npz: ``images``, ``images_stderr`` [n_lights, 2W+1, 2W+1] (mm^-2; row dy + W, column
@@ -41,8 +41,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-
-from sssfab import validate
+from sssfab import montecarlo, opencl_runtime
 from sssfab.io import atomic_path
 
 ETA = 1.5
@@ -68,7 +67,7 @@ def step_volume() -> np.ndarray:
 
 def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dict:
     """Image, total and their standard errors of one light (module docstring)."""
-    pmcxcl = validate._load_pmcxcl()
+    pmcxcl = opencl_runtime.load_pmcxcl()
     side = 2 * WINDOW + 1
     edges_x = light_x + np.arange(-WINDOW - 0.5, WINDOW + 1.0)
     edges_y = 0.5 + np.arange(-WINDOW - 0.5, WINDOW + 1.0)
@@ -76,10 +75,10 @@ def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dic
     top_w = top_w2 = 0.0
     done, run, runtime = 0, 0, 0.0
     while done < n_photons:
-        batch = min(validate.MAX_PHOTONS_PER_RUN, n_photons - done)
-        cfg = validate._mcx_config(np.array([TOP[0], BASE[0]]), np.array([TOP[1], BASE[1]]),
+        batch = min(montecarlo.MAX_PHOTONS_PER_RUN, n_photons - done)
+        cfg = montecarlo._mcx_config(np.array([TOP[0], BASE[0]]), np.array([TOP[1], BASE[1]]),
                                    np.array([THIN_MM, THICKNESS_MM - THIN_MM]), ETA, VOXEL_MM, LATERAL_MM, batch,
-                                   validate._mcx_seed(seed, light, run), False)
+                                   montecarlo._mcx_seed(seed, light, run), False)
         corner = LATERAL_MM / 2 + light_x - 0.5
         cfg.update({
             "vol": step_volume(),
@@ -90,7 +89,7 @@ def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dic
             "bc": "aaraaa001001",  # -x -y -z +x +y +z: absorbing, absorbing, Fresnel (air), ...; detect top and bottom
         })
         start = time.perf_counter()
-        with validate._captured_output() as log:
+        with opencl_runtime.captured_output() as log:
             try:
                 result = pmcxcl.run(cfg)
             except Exception as error:  # pmcxcl raises plain exceptions with MCX's message
@@ -110,8 +109,8 @@ def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dic
         top_w2 += float(np.square(weight[top]).sum())
         done += batch
         run += 1
-    image, image_err = validate._mean_and_stderr(sums, squares, n_photons)
-    total, total_err = validate._mean_and_stderr(top_w, top_w2, n_photons)
+    image, image_err = montecarlo._mean_and_stderr(sums, squares, n_photons)
+    total, total_err = montecarlo._mean_and_stderr(top_w, top_w2, n_photons)
     return {"image": image / PIXEL_MM**2, "image_stderr": image_err / PIXEL_MM**2, "total": float(total),
             "total_stderr": float(total_err), "runtime_s": runtime}
 
@@ -138,8 +137,8 @@ def main(argv=None) -> None:
               f"pixels with >= 1% of the largest off-lit weight {np.max(err[heavy] / image[heavy]):.3f}, "
               f"MCX {result['runtime_s']:.0f} s", flush=True)
         results.append(result)
-    pmcxcl = validate._load_pmcxcl()
-    with validate._captured_output():  # both print MCX's banner
+    pmcxcl = opencl_runtime.load_pmcxcl()
+    with opencl_runtime.captured_output():  # both print MCX's banner
         version, devices = pmcxcl.version(), pmcxcl.gpuinfo()
     data = {
         "images": np.stack([r["image"] for r in results]),

@@ -1,22 +1,15 @@
 rule calibrate:
     """Fit sigma_a and sigma_s' of each measured basis material (Jensen et al. 2001); pass given ones through."""
     input:
-        measurements=stage_files("calibrate"),
+        unpack(stage_rule_inputs("calibrate")),
     output:
-        materials="results/calibrate/{key}/materials.json",
-        plot=report(
-            "results/calibrate/{key}/calibration.png",
-            caption="../report/calibration.rst",
-            category="Calibration",
-        ),
+        **stage_rule_outputs("calibrate"),
     params:
-        materials=stage_params("calibrate", "materials"),
-        calibration=stage_params("calibrate", "calibration"),
-        eta=stage_params("calibrate", "eta"),
+        **stage_rule_params("calibrate"),
     log:
-        "logs/calibrate/{key}.log",
+        stage_log("calibrate"),
     benchmark:
-        "benchmarks/calibrate/{key}.tsv"
+        stage_benchmark("calibrate")
     threads: 1
     resources:
         mem_mb=1000,

@@ -1,18 +1,15 @@
 rule film:
     """The texture as an ink image for the transparent film, from the measured ink transmission (paper Sec. 5)."""
     input:
-        texture=lambda wildcards: stage_params("film", "film")(wildcards)["texture"],
-        calibration=lambda wildcards: stage_params("film", "film")(wildcards)["ink_calibration"],
+        unpack(stage_rule_inputs("film")),
     output:
-        image="results/film/{key}/film.png",
-        report="results/film/{key}/film.json",
+        **stage_rule_outputs("film"),
     params:
-        film=stage_params("film", "film"),
-        hardware=stage_params("film", "hardware"),
+        **stage_rule_params("film"),
     log:
-        "logs/film/{key}.log",
+        stage_log("film"),
     benchmark:
-        "benchmarks/film/{key}.tsv"
+        stage_benchmark("film")
     threads: 1
     resources:
         mem_mb=2000,

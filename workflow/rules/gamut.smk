@@ -1,23 +1,15 @@
 rule gamut:
     """The layouts the hardware can make of the materials, clustered (paper Sec. 4.1), and the gamut map (Figure 4)."""
     input:
-        materials=upstream_output("gamut", "calibrate", "materials"),
+        unpack(stage_rule_inputs("gamut")),
     output:
-        gamut="results/gamut/{key}/gamut.npz",
-        map_data="results/gamut/{key}/gamut_map.npz",
-        map_plot=report(
-            "results/gamut/{key}/gamut_map.png",
-            caption="../report/gamut_map.rst",
-            category="Gamut",
-        ),
+        **stage_rule_outputs("gamut"),
     params:
-        hardware=stage_params("gamut", "hardware"),
-        gamut=stage_params("gamut", "gamut"),
-        seed=stage_params("gamut", "seed"),
+        **stage_rule_params("gamut"),
     log:
-        "logs/gamut/{key}.log",
+        stage_log("gamut"),
     benchmark:
-        "benchmarks/gamut/{key}.tsv"
+        stage_benchmark("gamut")
     threads: 2
     resources:
         mem_mb=4000,

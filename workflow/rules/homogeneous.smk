@@ -1,23 +1,15 @@
 rule homogeneous:
     """Map the homogeneous target to the nearest layout of the gamut (paper Sec. 4.1, Eq. 3)."""
     input:
-        gamut=upstream_output("homogeneous", "gamut", "gamut"),
-        target_files=stage_files("homogeneous"),
+        unpack(stage_rule_inputs("homogeneous")),
     output:
-        volume="results/homogeneous/{key}/volume.npz",
-        metrics="results/homogeneous/{key}/metrics.json",
-        plot=report(
-            "results/homogeneous/{key}/profiles.png",
-            caption="../report/homogeneous.rst",
-            category="Homogeneous mapping",
-        ),
+        **stage_rule_outputs("homogeneous"),
     params:
-        target=stage_params("homogeneous", "target"),
-        mapping=stage_params("homogeneous", "mapping"),
+        **stage_rule_params("homogeneous"),
     log:
-        "logs/homogeneous/{key}.log",
+        stage_log("homogeneous"),
     benchmark:
-        "benchmarks/homogeneous/{key}.tsv"
+        stage_benchmark("homogeneous")
     threads: 1
     resources:
         mem_mb=2000,

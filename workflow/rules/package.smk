@@ -1,41 +1,15 @@
-def package_input(wildcards):
-    """What goes into the job: the machine's files, the materials, the volume as it will be made, the film."""
-    upstream = stage_record("package", wildcards.key)["upstream"]
-    files = {
-        "cad_files": stage_outputs("cad", upstream["cad"])["files"],
-        "cad_report": stage_outputs("cad", upstream["cad"])["report"],
-        "materials": stage_outputs("calibrate", upstream["calibrate"])["materials"],
-    }
-    if "split" in upstream:
-        files["pieces"] = stage_outputs("split", upstream["split"])["pieces"]
-        files["volume"] = stage_outputs("split", upstream["split"])["volume"]
-    else:
-        files["volume"] = stage_outputs("homogeneous", upstream["homogeneous"])["volume"]
-    if "film" in upstream:
-        files["film"] = stage_outputs("film", upstream["film"])["image"]
-    return files
-
-
 rule package:
     """One job archive for the machine: manifest, setup sheet, files and checksums."""
     input:
-        unpack(package_input),
+        unpack(stage_rule_inputs("package")),
     output:
-        archive="results/package/{key}/job.zip",
-        manifest="results/package/{key}/manifest.json",
-        setup=report(
-            "results/package/{key}/setup.html",
-            caption="../report/package.rst",
-            category="Fabrication",
-        ),
+        **stage_rule_outputs("package"),
     params:
-        hardware=stage_params("package", "hardware"),
-        machine=stage_params("package", "machine"),
-        config_key=lambda wildcards: wildcards.key,
+        **stage_rule_params("package"),
     log:
-        "logs/package/{key}.log",
+        stage_log("package"),
     benchmark:
-        "benchmarks/package/{key}.tsv"
+        stage_benchmark("package")
     threads: 1
     resources:
         mem_mb=4000,

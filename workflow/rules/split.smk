@@ -1,23 +1,15 @@
 rule split:
     """Layer boundaries made cuttable by the finishing tool, and the layers split into pieces with one flat side (paper Sec. 5)."""
     input:
-        volume=upstream_output("split", "homogeneous", "volume"),
+        unpack(stage_rule_inputs("split")),
     output:
-        pieces="results/split/{key}/pieces.npz",
-        volume="results/split/{key}/volume.npz",
-        report="results/split/{key}/split.json",
-        plot=report(
-            "results/split/{key}/pieces.png",
-            caption="../report/split.rst",
-            category="Fabrication",
-        ),
+        **stage_rule_outputs("split"),
     params:
-        hardware=stage_params("split", "hardware"),
-        mill=stage_params("split", "mill"),
+        **stage_rule_params("split"),
     log:
-        "logs/split/{key}.log",
+        stage_log("split"),
     benchmark:
-        "benchmarks/split/{key}.tsv"
+        stage_benchmark("split")
     threads: 1
     resources:
         mem_mb=2000,

@@ -90,6 +90,7 @@ properties:
             power_r, power_g, power_b, eta, material) fitted by the calibrate
             stage; null when sigma_a and sigma_s_prime are given.
           type: [string, "null"]
+          format: measurement
           minLength: 1
           default: null
         sigma_a:
@@ -99,6 +100,12 @@ properties:
         sigma_s_prime:
           description: Reduced scattering coefficient per channel (mm^-1); null when measured.
           oneOf: [{$ref: "#/$defs/rgb_coefficients"}, {type: "null"}]
+          default: null
+        eta:
+          description: >
+            Refractive index of a material given by its coefficients; null
+            takes the top-level eta (a measured material's is in its file).
+          oneOf: [{type: number, minimum: 1.0}, {type: "null"}]
           default: null
 
   calibration:
@@ -240,6 +247,7 @@ properties:
       preset_table:
         description: CSV of preset coefficients (the Jensen et al. 2001 table shipped with the repository).
         type: string
+        format: file
         minLength: 1
         default: config/reference/jensen2001.csv
       sigma_a:
@@ -259,10 +267,11 @@ properties:
       measurement:
         description: A measured spot profile of the target (EXR, same format as a material's).
         type: [string, "null"]
+        format: measurement
         minLength: 1
         default: null
 
-  mapping:
+  homogeneous:
     description: Homogeneous mapping of the target to a layout (paper Sec. 4.1).
     type: object
     additionalProperties: false
@@ -284,7 +293,7 @@ properties:
   diffusion:
     description: >
       The diffusion engine of the heterogeneous stages
-      (sssfab.engine.Engine.from_config): which implementation solves,
+      (sssfab.diffusion.engine.Engine.from_config): which implementation solves,
       where, and how finely.
     type: object
     additionalProperties: false
@@ -326,7 +335,7 @@ properties:
           1 for equal cells; above 1 a graded grid whose top cell is
           simulation_z_mm deep and each cell below this many times deeper
           than the one above, up to simulation_z_max_mm
-          (sssfab.engine.Engine.z_cells): fine where the light enters,
+          (sssfab.diffusion.engine.Engine.z_cells): fine where the light enters,
           coarse where the field is smooth. On the benchmark volume (6 mm)
           0.1 mm, 1.15 and 0.4 mm make 20 cells instead of 60; against
           0.05 mm cells they give Eq. 5 errors of 3e-6 and totals within
@@ -463,6 +472,22 @@ properties:
             description: Work coordinate system of the programs; its origin is the stock's corner x = y = 0 on the table.
             enum: [G54, G55, G56, G57, G58, G59]
             default: G54
+          chord_tolerance_mm:
+            description: >
+              Largest distance between a straight finishing move and the
+              drop-cutter surface it follows (mm): sets the finishing sample spacing.
+            type: number
+            exclusiveMinimum: 0
+            default: 0.002
+          rapid_mm_min:
+            description: Rapid traverse speed of the machine (mm/min), for the machining-time estimate.
+            type: number
+            exclusiveMinimum: 0
+            default: 5000.0
+          coolant:
+            description: Command flood coolant (M8) while cutting.
+            type: boolean
+            default: false
           verify_pitch_mm:
             description: >
               Grid pitch of the material-removal simulation that checks each
@@ -528,6 +553,7 @@ properties:
               volume). Null: no film (the paper's homogeneous results carry no
               texture).
             type: [string, "null"]
+            format: file
             minLength: 1
             default: null
           ink_calibration:
@@ -535,6 +561,7 @@ properties:
               Measured ink transmission: a CSV of printed patches, their ink
               coverages and their transmission under back light.
             type: string
+            format: file
             minLength: 1
             default: config/samples/film/ink_calibration.csv
 

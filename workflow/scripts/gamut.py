@@ -1,17 +1,14 @@
 """Stage gamut: the clustered layouts of the basis materials and the gamut map."""
 
-import logging
-import sys
+from sssfab import gamut, io, logs, render
+from sssfab.volume import Hardware
 
-sys.stderr = open(snakemake.log[0], "w", buffering=1)
-logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-from sssfab import gamut, io, render
-
+logs.to_file(snakemake.log[0])
 params = snakemake.params
-mats = io.read_materials(snakemake.input.materials)
-g = gamut.build_gamut(mats, params["hardware"], dict(params["gamut"], seed=params["seed"]))
-g.save(snakemake.output.gamut)
-gm = gamut.gamut_map(g, params["gamut"]["map"])
-gm.save(snakemake.output.map_data)
-render.plot_gamut_map(gm, mats, snakemake.output.map_plot)
+materials = io.read_materials(snakemake.input.materials)
+settings = gamut.GamutSettings.from_config(params.gamut)
+built = gamut.build_gamut(materials, Hardware.from_config(params.hardware), settings, params.seed)
+built.save(snakemake.output.gamut)
+gamut_map = gamut.gamut_map(built, settings.map)
+gamut_map.save(snakemake.output.map_data)
+render.plot_gamut_map(gamut_map, materials, snakemake.output.map_plot)

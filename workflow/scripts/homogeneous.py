@@ -1,17 +1,13 @@
 """Stage homogeneous: the layout of the gamut nearest to a homogeneous target."""
 
-import logging
-import sys
+from sssfab import gamut, io, logs, render
+from sssfab.targets import TargetSpec
 
-sys.stderr = open(snakemake.log[0], "w", buffering=1)
-logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-from sssfab import gamut, io, render, targets
-
+logs.to_file(snakemake.log[0])
 params = snakemake.params
-g = gamut.Gamut.load(snakemake.input.gamut)
-target = targets.load_target(params["target"])
-result = gamut.map_homogeneous(g, target, params["mapping"])
+built = gamut.Gamut.load(snakemake.input.gamut)
+target = TargetSpec.from_config(params.target).load()
+result = gamut.map_homogeneous(built, target, gamut.HomogeneousSettings.from_config(params.homogeneous))
 result.volume.save(snakemake.output.volume)
 io.write_json(snakemake.output.metrics, result.to_dict())
 title = f"{target.name}: relative error (Eq. 5) {result.relative_error:.3g}"

@@ -1,27 +1,22 @@
 """Stage package: one job archive for the machine (manifest, setup sheet, files, checksums)."""
 
-import logging
-import sys
-
-sys.stderr = open(snakemake.log[0], "w", buffering=1)
-logging.basicConfig(stream=sys.stderr, level=logging.INFO, format="%(asctime)s %(name)s %(levelname)s %(message)s")
-
-from sssfab import io
-from sssfab.fab import jobs, split
+from sssfab import io, logs
+from sssfab.fab import machine_settings, package, split
 from sssfab.volume import Hardware
 
+logs.to_file(snakemake.log[0])
 inputs, params, output = snakemake.input, snakemake.params, snakemake.output
-pieces = split.load_pieces(inputs.pieces)[0] if "pieces" in inputs.keys() else []
-jobs.package_job(
-    Hardware.from_config(params["hardware"]),
-    params["machine"],
+hardware = Hardware.from_config(params.hardware)
+package.package_job(
+    hardware,
+    machine_settings(hardware.kind, params.machine),
     io.read_materials(inputs.materials),
     io.read_json(inputs.cad_report),
     inputs.cad_files,
     inputs.volume,
-    pieces,
+    split.load_pieces(inputs.pieces)[0] if "pieces" in inputs.keys() else [],
     inputs.film if "film" in inputs.keys() else None,
-    params["config_key"],
+    snakemake.wildcards.key,
     output.archive,
     output.manifest,
     output.setup,

@@ -22,7 +22,6 @@ import itertools
 from pathlib import Path
 
 import numpy as np
-
 from sssfab import io
 
 DENSITY = np.array([[1.60, 0.35, 0.10], [0.15, 1.40, 0.35], [0.03, 0.12, 1.30]])

@@ -37,19 +37,70 @@ from __future__ import annotations
 import heapq
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 
 import numpy as np
 from sklearn.cluster import KMeans
 
-from . import io, optics
+from . import config, io, optics
 from .bssrdf import RadialProfile, relative_error
-from .materials import Material
+from .material import Material
 from .volume import Hardware, LayeredVolume, Layout, check_layout
 
 log = logging.getLogger(__name__)
 
 REFINE_CHUNK = 512  # targets refined together: bounds the candidate spectra held at once (~100 MB)
+
+
+@dataclass(frozen=True)
+class GamutMapSettings:
+    """The config's ``gamut.map`` section: the grid of grey materials the map is drawn over (mm^-1)."""
+
+    sigma_s_prime: tuple[float, float]
+    sigma_a: tuple[float, float]
+    n: int
+    log_spacing: bool
+    max_relative_error: float
+
+    def __post_init__(self):
+        for axis in ("sigma_s_prime", "sigma_a"):
+            object.__setattr__(self, axis, tuple(float(v) for v in getattr(self, axis)))
+        problems = [f"gamut.map.{axis}: the range [{low}, {high}] must have min < max"
+                    for axis, (low, high) in (("sigma_s_prime", self.sigma_s_prime), ("sigma_a", self.sigma_a))
+                    if low >= high]
+        if problems:
+            raise config.ConfigError(problems)
+
+
+@dataclass(frozen=True)
+class GamutSettings:
+    """The config's ``gamut`` section: the clustering of the layouts (Sec. 4.1) and the map (Figure 4)."""
+
+    cluster_tolerance: float
+    max_clusters: int
+    n_k: int
+    map: GamutMapSettings
+
+    @classmethod
+    def from_config(cls, section: dict) -> "GamutSettings":
+        values = config.with_defaults("gamut", section)
+        return cls(**dict(values, map=GamutMapSettings(**values["map"])))
+
+    def to_config(self) -> dict:
+        return dict(asdict(self), map=dict(asdict(self.map), sigma_s_prime=list(self.map.sigma_s_prime),
+                                           sigma_a=list(self.map.sigma_a)))
+
+
+@dataclass(frozen=True)
+class HomogeneousSettings:
+    """The config's ``homogeneous`` section: how the query searches the gamut (:meth:`Gamut.query`)."""
+
+    n_probe: int
+    n_starts: int
+
+    @classmethod
+    def from_config(cls, section: dict) -> "HomogeneousSettings":
+        return cls(**config.with_defaults("homogeneous", section))
 
 
 @dataclass(frozen=True)
@@ -80,6 +131,11 @@ class SpectralSpace:
         """[..., n_k, 3] spectra to [..., 3 n_k] vectors whose squared distances are Eq. 3."""
         weighted = spectrum * self.weights[:, None]
         return weighted.reshape(weighted.shape[:-2] + (-1,))
+
+
+def material_sequences(layouts: np.ndarray, n_materials: int) -> np.ndarray:
+    """One integer per layout [..., N_l, 2] that is the same exactly when their materials, top to bottom, are."""
+    return np.sum((layouts[..., 0] + 1) * (n_materials + 1) ** np.arange(layouts.shape[-2]), axis=-1)
 
 
 def relative_errors(target: np.ndarray, candidates: np.ndarray) -> np.ndarray:
@@ -182,12 +238,12 @@ class _Level:
 class Gamut:
     """The precomputed gamut of one machine and material set (see module docstring)."""
 
-    def __init__(self, materials, hardware: Hardware, settings: dict, eta: float):
+    def __init__(self, materials, hardware: Hardware, settings: GamutSettings, seed: int, eta: float):
         self.materials = list(materials)
         self.hardware = hardware
-        self.settings = dict(settings)
+        self.settings = dict(settings.to_config(), seed=int(seed))  # as built, kept in the gamut's file
         self.eta = eta
-        self.space = SpectralSpace.for_materials(self.materials, hardware, int(settings["n_k"]))
+        self.space = SpectralSpace.for_materials(self.materials, hardware, settings.n_k)
         self.slabs = _Slabs.compute(self.materials, hardware, self.space, eta)
         self.levels: list[_Level] = []
         self.final_layouts = np.zeros((0, hardware.n_layers, 2), dtype=np.int32)
@@ -413,7 +469,7 @@ class Gamut:
         starts = np.empty((len(targets), n_starts), dtype=np.int64)
         # Refinement moves boundaries but never changes materials: start from the best
         # layout of each of the n_starts best material sequences.
-        sequence = np.sum((self.final_layouts[:, :, 0] + 1) * (len(self.materials) + 1) ** np.arange(self.hardware.n_layers), axis=1)
+        sequence = material_sequences(self.final_layouts, len(self.materials))
         for q, clusters in enumerate(probed):
             items = np.concatenate([order[bounds[c] : bounds[c + 1]] for c in clusters])
             items = items[np.argsort(np.sum((exact[items] - targets[q]) ** 2, axis=1))]
@@ -491,7 +547,7 @@ class Gamut:
     def save(self, path) -> None:
         header = {
             "materials": [m.to_dict() for m in self.materials],
-            "hardware": self.hardware.__dict__,
+            "hardware": self.hardware.to_config(),
             "settings": self.settings,
             "eta": self.eta,
             "counts": self.counts,
@@ -510,9 +566,10 @@ class Gamut:
                 arrays = {name: data[name] for name in ("final_layouts", "final_labels", "final_centres")}
         except (OSError, KeyError, ValueError) as error:
             raise io.InputError(f"{path}: not a gamut file ({error})") from error
-        hardware = dict(header["hardware"])
-        hardware["voxel_mm"], hardware["volume_mm"] = tuple(hardware["voxel_mm"]), tuple(hardware["volume_mm"])
-        gamut = cls([Material.from_dict(m) for m in header["materials"]], Hardware(**hardware), header["settings"], header["eta"])
+        settings = dict(header["settings"])
+        seed = settings.pop("seed")
+        gamut = cls([Material.from_dict(m) for m in header["materials"]], Hardware(**header["hardware"]),
+                    GamutSettings.from_config(settings), seed, header["eta"])
         gamut.final_layouts = arrays["final_layouts"]
         gamut.final_labels = arrays["final_labels"]
         gamut.final_centres = arrays["final_centres"]
@@ -521,12 +578,12 @@ class Gamut:
         return gamut
 
 
-def build_gamut(materials, hardware_section: dict, settings: dict) -> Gamut:
-    """The gamut of ``materials`` on the machine of a config's ``hardware`` section."""
+def build_gamut(materials, hardware: Hardware, settings: GamutSettings, seed: int) -> Gamut:
+    """The gamut of ``materials`` on ``hardware``; ``seed`` seeds the k-means."""
     etas = {float(m.eta) for m in materials}
     if len(etas) != 1:
         raise ValueError(f"the basis materials must share one refractive index, got {sorted(etas)}")
-    return Gamut(materials, Hardware.from_config(hardware_section), settings, etas.pop()).build()
+    return Gamut(materials, hardware, settings, seed, etas.pop()).build()
 
 
 @dataclass(frozen=True)
@@ -544,13 +601,14 @@ class HomogeneousResult:
         names = self.volume.material_names
         return {
             "target": self.target.name,
-            "layout": [{"material": names[m], "thickness_mm": round(steps * self.volume.voxel_mm[2], 9)} for m, steps in self.layout],
+            "layout": [{"material": names[m], "thickness_mm": round(steps * self.volume.voxel_mm[2], 9)}
+                       for m, steps in self.layout],
             "relative_error": self.relative_error,
             "spectral_relative_error": self.spectral_relative_error,
         }
 
 
-def map_homogeneous(gamut: Gamut, target, settings: dict) -> HomogeneousResult:
+def map_homogeneous(gamut: Gamut, target, settings: HomogeneousSettings) -> HomogeneousResult:
     """Map a homogeneous target (:class:`sssfab.targets.HomogeneousTarget`) to its best layout.
 
     The returned ``relative_error`` is Eq. 5 on the target's r grid, computed
@@ -558,7 +616,7 @@ def map_homogeneous(gamut: Gamut, target, settings: dict) -> HomogeneousResult:
     of the frequency-domain search (whose own value is ``spectral_relative_error``).
     """
     spectrum = gamut.space.embed(target.spectrum(gamut.space.k))
-    layouts, errors = gamut.query(spectrum[None], int(settings["n_probe"]), int(settings["n_starts"]))
+    layouts, errors = gamut.query(spectrum[None], settings.n_probe, settings.n_starts)
     layout = tuple((int(m), int(steps)) for m, steps in layouts[0] if m >= 0)
     check_layout(layout, gamut.hardware, len(gamut.materials))
     mats = [gamut.materials[m] for m, _ in layout]
@@ -584,7 +642,8 @@ def scattering_radius(sigma_a, sigma_s_prime, eta: float, fraction: float = 0.9)
     r = np.geomspace(1e-4, 1.0, 2000)[:, None] * (50.0 / np.sqrt(3.0 * sigma_a * sigma_t) + 50.0 / sigma_t)
     profile = np.stack([optics.dipole_profile(np.full(3, a), np.full(3, s), r[:, i], eta)[:, 0]
                         for i, (a, s) in enumerate(zip(sigma_a, sigma_s_prime))], axis=1)
-    cumulative = np.concatenate([np.zeros((1, r.shape[1])), np.cumsum(np.diff(r, axis=0) * np.pi * (r[1:] * profile[1:] + r[:-1] * profile[:-1]), axis=0)])
+    rings = np.diff(r, axis=0) * np.pi * (r[1:] * profile[1:] + r[:-1] * profile[:-1])  # trapezoids of 2 pi r R(r)
+    cumulative = np.concatenate([np.zeros((1, r.shape[1])), np.cumsum(rings, axis=0)])
     return np.array([np.interp(fraction * cumulative[-1, i], cumulative[:, i], r[:, i]) for i in range(r.shape[1])])
 
 
@@ -615,11 +674,11 @@ class GamutMap:
             np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.__dataclass_fields__})
 
 
-def gamut_map(gamut: Gamut, settings: dict) -> GamutMap:
-    """Map a grid of grey homogeneous materials per channel (``settings``: the config's gamut.map)."""
-    space = np.geomspace if settings["log_spacing"] else np.linspace
-    sigma_s = space(*settings["sigma_s_prime"], int(settings["n"]))
-    sigma_a = space(*settings["sigma_a"], int(settings["n"]))
+def gamut_map(gamut: Gamut, settings: GamutMapSettings) -> GamutMap:
+    """Map a grid of grey homogeneous materials per channel."""
+    space = np.geomspace if settings.log_spacing else np.linspace
+    sigma_s = space(*settings.sigma_s_prime, settings.n)
+    sigma_a = space(*settings.sigma_a, settings.n)
     grid_s, grid_a = np.meshgrid(sigma_s, sigma_a, indexing="ij")
     grey = np.repeat(np.stack([grid_a.ravel(), grid_s.ravel()], axis=1)[:, :, None], 3, axis=2)
     spectra = np.stack([
@@ -627,9 +686,10 @@ def gamut_map(gamut: Gamut, settings: dict) -> GamutMap:
         for a, s in grey
     ])
     errors = np.stack([gamut.query(spectra, channel=c)[1] for c in range(3)]).reshape(3, *grid_s.shape)
-    log.info("gamut map: %d of %d grid points inside per channel", int((errors < settings["max_relative_error"]).sum() / 3), grid_s.size)
+    log.info("gamut map: %d of %d grid points inside per channel", int((errors < settings.max_relative_error).sum() / 3),
+             grid_s.size)
     return GamutMap(
-        sigma_s_prime=sigma_s, sigma_a=sigma_a, errors=errors, max_relative_error=float(settings["max_relative_error"]),
+        sigma_s_prime=sigma_s, sigma_a=sigma_a, errors=errors, max_relative_error=settings.max_relative_error,
         radius_mm=scattering_radius(grid_a.ravel(), grid_s.ravel(), gamut.eta).reshape(grid_s.shape),
         basis_sigma_s_prime=np.array([m.sigma_s_prime for m in gamut.materials]),
         basis_sigma_a=np.array([m.sigma_a for m in gamut.materials]),

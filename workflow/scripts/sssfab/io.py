@@ -35,15 +35,14 @@ import os
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Iterator
+from typing import Any, Iterator
 
 import numpy as np
 import OpenEXR
 import scipy.ndimage
 import yaml
 
-if TYPE_CHECKING:
-    from .materials import Material
+from .material import Material, check_unique_names
 
 CHANNELS = 3
 CHANNEL_NAMES = ("R", "G", "B")
@@ -331,8 +330,14 @@ def _from_float32(value):
     return value
 
 
+def spot_sidecar_paths(path) -> list[Path]:
+    """The sidecar files of a spot measurement that exist: ``<file>.yaml`` and ``<stem>.yaml`` (at most one may)."""
+    path = Path(path)
+    return [p for p in (path.with_name(path.name + ".yaml"), path.with_suffix(".yaml")) if p.is_file()]
+
+
 def _spot_sidecar(path: Path) -> Path | None:
-    candidates = [p for p in (path.with_name(path.name + ".yaml"), path.with_suffix(".yaml")) if p.is_file()]
+    candidates = spot_sidecar_paths(path)
     if len(candidates) > 1:
         raise InputError(f"{path}: two sidecar files {[str(p) for p in candidates]}: expected at most one")
     return candidates[0] if candidates else None
@@ -419,16 +424,13 @@ def read_json(path) -> Any:
         raise InputError(f"{path}: not valid JSON: {error}") from error
 
 
-def write_materials(path, materials: "list[Material]") -> None:
+def write_materials(path, materials: list[Material]) -> None:
     """Write basis materials as {"materials": [Material.to_dict(), ...]}."""
     write_json(path, {"materials": [material.to_dict() for material in materials]})
 
 
-def read_materials(path) -> "list[Material]":
+def read_materials(path) -> list[Material]:
     """Read and validate a materials file written by :func:`write_materials`."""
-    # materials imports this module's readers; importing it here keeps that direction at import time.
-    from .materials import Material, check_unique_names
-
     path = Path(path)
     data = read_json(path)
     if not isinstance(data, dict) or set(data) != {"materials"} or not isinstance(data["materials"], list):
@@ -439,5 +441,8 @@ def read_materials(path) -> "list[Material]":
             materials.append(Material.from_dict(entry))
         except ValueError as error:
             raise InputError(f"{path}: materials[{i}]: {error}") from error
-    check_unique_names(materials, f"{path}: materials")
+    try:
+        check_unique_names(materials, f"{path}: materials")
+    except ValueError as error:
+        raise InputError(str(error)) from error
     return materials

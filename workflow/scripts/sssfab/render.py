@@ -66,7 +66,7 @@ def _lowest_value_in_fit_range(result) -> float:
 def plot_calibration(results, path) -> None:
     """Measured and fitted R(r) per channel of each calibrated material, one panel each.
 
-    ``results``: a list of :class:`sssfab.materials.CalibrationResult`. The
+    ``results``: a list of :class:`sssfab.calibration.CalibrationResult`. The
     fitted curve is solid over its channel's fit range and dotted outside it;
     the shading spans the fit ranges of all channels; the legend gives the
     fitted coefficients. With no results the figure says there are no measured

@@ -15,9 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import io, optics
+from . import config, io, optics
 from .bssrdf import RadialProfile
-from .materials import measured_profile
+from .calibration import measured_profile
 
 PROFILE_SAMPLES = 4001
 
@@ -51,33 +51,83 @@ class HomogeneousTarget:
 
 def read_preset(table_path, name: str):
     """(sigma_a [3], sigma_s_prime [3], eta) of a named row of a preset table (CSV, mm^-1)."""
+    rows = read_preset_table(table_path)
+    if name not in rows:
+        raise io.InputError(f"target.preset: {name!r} is not in {table_path} (known: {', '.join(sorted(rows))})")
+    return rows[name]
+
+
+def read_preset_table(table_path) -> dict:
+    """Material name -> (sigma_a [3], sigma_s_prime [3], eta) of every row of a preset table (CSV, mm^-1;
+    '#' lines are comments)."""
     try:
         with open(table_path, newline="") as handle:
-            rows = {row["material"]: row for row in csv.DictReader(line for line in handle if not line.startswith("#"))}
+            rows = list(csv.DictReader(line for line in handle if not line.startswith("#")))
     except OSError as error:
         raise io.InputError(f"{table_path}: cannot read the preset table ({error.strerror})") from error
-    if name not in rows:
-        raise io.InputError(f"{table_path}: target.preset = {name!r}: not in the table; choose one of {sorted(rows)}")
-    row = rows[name]
-    try:
-        sigma_s = np.array([float(row[f"sigma_s_prime_{c}"]) for c in "rgb"])
-        sigma_a = np.array([float(row[f"sigma_a_{c}"]) for c in "rgb"])
-        eta = float(row["eta"])
-    except (KeyError, TypeError, ValueError) as error:
-        raise io.InputError(f"{table_path}: row {name!r}: expected numeric sigma_s_prime_r..b, sigma_a_r..b, eta") from error
-    return sigma_a, sigma_s, eta
+    table = {}
+    for row in rows:
+        try:
+            sigma_s = np.array([float(row[f"sigma_s_prime_{c}"]) for c in "rgb"])
+            sigma_a = np.array([float(row[f"sigma_a_{c}"]) for c in "rgb"])
+            table[row["material"]] = (sigma_a, sigma_s, float(row["eta"]))
+        except (KeyError, TypeError, ValueError) as error:
+            raise io.InputError(f"{table_path}: row {row.get('material')!r}: expected numeric sigma_s_prime_r..b, "
+                                "sigma_a_r..b, eta") from error
+    return table
 
 
-def load_target(section: dict) -> HomogeneousTarget:
-    """The target of a config's ``target`` section (exactly one of preset, sigma values, measurement)."""
-    if section.get("measurement"):
-        measurement = io.read_spot_measurement(section["measurement"])
-        return HomogeneousTarget(Path(section["measurement"]).stem, measured_profile(measurement))
-    if section.get("preset"):
-        sigma_a, sigma_s, eta = read_preset(section["preset_table"], section["preset"])
-        return HomogeneousTarget.from_coefficients(section["preset"], sigma_a, sigma_s, section.get("eta") or eta)
-    if section.get("sigma_a") is not None and section.get("sigma_s_prime") is not None:
-        if section.get("eta") is None:
-            raise io.InputError("target.eta: required with target.sigma_a and target.sigma_s_prime")
-        return HomogeneousTarget.from_coefficients("target", section["sigma_a"], section["sigma_s_prime"], section["eta"])
-    raise io.InputError("target: give one of preset, sigma_a with sigma_s_prime, or measurement")
+
+@dataclass(frozen=True)
+class TargetSpec:
+    """The config's ``target`` section: what to reproduce, read and checked (the preset's row looked up once).
+
+    ``source`` is "preset", "sigma_a/sigma_s_prime" or "measurement"; a preset
+    or given coefficients fill ``sigma_a``, ``sigma_s_prime`` and ``eta``.
+    """
+
+    source: str
+    name: str
+    sigma_a: tuple | None = None
+    sigma_s_prime: tuple | None = None
+    eta: float | None = None
+    measurement: str | None = None
+
+    @classmethod
+    def from_config(cls, section: dict) -> "TargetSpec":
+        values = config.with_defaults("target", section)
+        given = [source for source, present in (
+            ("preset", values["preset"] is not None),
+            ("sigma_a/sigma_s_prime", values["sigma_a"] is not None or values["sigma_s_prime"] is not None),
+            ("measurement", values["measurement"] is not None)) if present]
+        if len(given) != 1:
+            raise config.ConfigError([
+                f"target: give exactly one of preset, sigma_a with sigma_s_prime, or measurement (found: "
+                f"{', '.join(given) if given else 'none'}); config files are merged onto config/config.yaml, so set "
+                "the others to null"])
+        source = given[0]
+        files = {"preset": {"preset_table": values["preset_table"]}, "measurement": {"measurement": values["measurement"]}}
+        problems = config.missing_files(files.get(source, {}), "target")
+        if problems:
+            raise config.ConfigError(problems)
+        if source == "measurement":
+            return cls(source, Path(values["measurement"]).stem, measurement=values["measurement"])
+        if source == "preset":
+            try:
+                sigma_a, sigma_s, eta = read_preset(values["preset_table"], values["preset"])
+            except io.InputError as error:
+                raise config.ConfigError([str(error)]) from error
+            return cls(source, values["preset"], tuple(sigma_a.tolist()), tuple(sigma_s.tolist()), values["eta"] or eta)
+        if values["sigma_a"] is None or values["sigma_s_prime"] is None:
+            raise config.ConfigError(["target: sigma_a and sigma_s_prime must be given together (three values each, "
+                                      "mm^-1)"])
+        if values["eta"] is None:
+            raise config.ConfigError(["target.eta: required with sigma_a and sigma_s_prime (the paper's materials "
+                                      "have 1.5)"])
+        return cls(source, "target", tuple(values["sigma_a"]), tuple(values["sigma_s_prime"]), values["eta"])
+
+    def load(self) -> HomogeneousTarget:
+        """The target's profile (a measurement is read and averaged here)."""
+        if self.source == "measurement":
+            return HomogeneousTarget(self.name, measured_profile(io.read_spot_measurement(self.measurement)))
+        return HomogeneousTarget.from_coefficients(self.name, self.sigma_a, self.sigma_s_prime, self.eta)

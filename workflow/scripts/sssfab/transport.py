@@ -3,7 +3,7 @@
 Diffusion (:mod:`sssfab.optics`) gives the radial shape of R(r), but its
 total, the laterally integrated reflectance, is off by about one percent at
 the albedos of scattering substrates, and calibration is about six times as
-sensitive to that total as to anything else (:mod:`sssfab.materials`). The
+sensitive to that total as to anything else (:mod:`sssfab.calibration`). The
 total is a one-dimensional problem, which radiative transfer solves exactly;
 this module does so for plane-parallel layers with isotropic scattering
 (sigma_s = sigma_s', the similarity relation), a refractive index eta under

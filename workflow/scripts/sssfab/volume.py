@@ -14,12 +14,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import io
+from . import config, io
 
 
 @dataclass(frozen=True)
 class Hardware:
-    """Layout constraints of a machine (paper Sec. 4 and 5): lengths in mm."""
+    """The config's ``hardware`` section: the layout constraints of a machine (paper Sec. 4 and 5), lengths in mm."""
 
     name: str
     kind: str
@@ -29,38 +29,43 @@ class Hardware:
     volume_mm: tuple[float, float, float]
 
     def __post_init__(self):
-        if self.kind not in ("mill", "printer"):
-            raise ValueError(f"hardware.kind must be 'mill' or 'printer', got {self.kind!r}")
-        if self.n_layers < 1:
-            raise ValueError(f"hardware.n_layers must be at least 1, got {self.n_layers}")
-        for field in ("voxel_mm", "volume_mm"):
-            values = getattr(self, field)
-            if len(values) != 3 or any(not (v > 0) for v in values):
-                raise ValueError(f"hardware.{field} must be three positive lengths (mm), got {values}")
-        if not self.min_layer_mm > 0:
-            raise ValueError(f"hardware.min_layer_mm must be positive, got {self.min_layer_mm}")
-        steps = self.volume_mm[2] / self.voxel_mm[2]
+        object.__setattr__(self, "voxel_mm", tuple(float(v) for v in self.voxel_mm))
+        object.__setattr__(self, "volume_mm", tuple(float(v) for v in self.volume_mm))
+        config.with_defaults("hardware", self.to_config())
+        problems = []
+        voxel, volume = self.voxel_mm, self.volume_mm
+        steps = volume[2] / voxel[2]
         if abs(steps - round(steps)) > 1e-6:
-            raise ValueError(
-                f"hardware.volume_mm[2] = {self.volume_mm[2]} is not a whole number of z steps "
-                f"hardware.voxel_mm[2] = {self.voxel_mm[2]}"
-            )
-        if self.min_steps > self.total_steps:
-            raise ValueError(
-                f"hardware.min_layer_mm = {self.min_layer_mm} exceeds the volume thickness "
-                f"hardware.volume_mm[2] = {self.volume_mm[2]}"
-            )
+            problems.append(f"hardware.volume_mm[2] = {volume[2]} mm is not a whole number of z steps "
+                            f"hardware.voxel_mm[2] = {voxel[2]} mm")
+        if self.n_layers * self.min_layer_mm > volume[2]:
+            problems.append(f"hardware.n_layers * hardware.min_layer_mm = {self.n_layers} * {self.min_layer_mm} mm "
+                            f"exceeds the volume thickness hardware.volume_mm[2] = {volume[2]} mm")
+        if self.min_layer_mm < voxel[2] * (1.0 - 1e-9):
+            problems.append(f"hardware.min_layer_mm = {self.min_layer_mm} mm is thinner than one voxel, "
+                            f"hardware.voxel_mm[2] = {voxel[2]} mm")
+        for axis, (step, size) in enumerate(zip(voxel, volume)):
+            if step > size:
+                problems.append(f"hardware.voxel_mm[{axis}] = {step} mm is larger than hardware.volume_mm[{axis}] = "
+                                f"{size} mm")
+        if problems:
+            raise config.ConfigError(problems)
 
     @classmethod
     def from_config(cls, section: dict) -> "Hardware":
-        return cls(
-            name=section["name"],
-            kind=section["kind"],
-            n_layers=int(section["n_layers"]),
-            min_layer_mm=float(section["min_layer_mm"]),
-            voxel_mm=tuple(float(v) for v in section["voxel_mm"]),
-            volume_mm=tuple(float(v) for v in section["volume_mm"]),
-        )
+        """The hardware of a config's ``hardware`` section (absent keys take the schema's defaults)."""
+        return cls(**config.with_defaults("hardware", section))
+
+    def to_config(self) -> dict:
+        return {"name": self.name, "kind": self.kind, "n_layers": self.n_layers, "min_layer_mm": self.min_layer_mm,
+                "voxel_mm": list(self.voxel_mm), "volume_mm": list(self.volume_mm)}
+
+    def material_problems(self, names) -> list[str]:
+        """What keeps ``names``, the basis materials, from filling the layers (adjacent layers differ)."""
+        if len(names) == 1 and self.n_layers > 1:
+            return [f"hardware.n_layers = {self.n_layers} cannot be filled with the single material '{names[0]}' "
+                    "(adjacent layers of one material are one layer); use n_layers: 1 or add materials"]
+        return []
 
     @property
     def z_step_mm(self) -> float:
@@ -180,7 +185,7 @@ def voxelise(volume: LayeredVolume, materials, nz: int, z_cells=None):
     A cell that a boundary crosses blends the materials of the two layers by the
     fraction of the cell each holds (paper Eq. 12), so kappa and sigma_a are
     piecewise linear, and the error differentiable, in the boundary depths.
-    ``materials``: the :class:`sssfab.materials.Material` of each index of
+    ``materials``: the :class:`sssfab.material.Material` of each index of
     ``volume.materials``. Returns (kappa, sigma_a, the cells' mean depth in mm).
     """
     thickness = float(volume.boundaries[..., -1].max())
@@ -238,6 +243,7 @@ def boundary_gradient(volume: LayeredVolume, materials, hz, d_kappa: np.ndarray,
         inner = (above >= 0) & (below >= 0)
         cell = np.clip(np.searchsorted(tops, volume.boundaries[..., l], side="right") - 1, 0, nz - 1)
         a, b = np.where(above >= 0, above, 0), np.where(below >= 0, below, 0)
-        change = np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b]) + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1)
+        change = np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b])
+                        + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1)
         gradient[..., l] = np.where(inner, change / hz[cell], 0.0)
     return gradient

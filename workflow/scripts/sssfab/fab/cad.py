@@ -14,13 +14,15 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ProcessPoolExecutor
+from functools import singledispatch
 from pathlib import Path
 
 from ..volume import LayeredVolume
 from . import gcode, machining, printer, solids
 from .colours import material_colours
 from .heightfield import Piece
-from .tools import tool_table
+from .mill import MillSettings
+from .printer import PrinterParams
 
 log = logging.getLogger(__name__)
 
@@ -32,12 +34,7 @@ def piece_files(name: str) -> dict[str, str]:
     return {"step": f"{name}.step", "stl": f"{name}.stl", "gcode": f"{name}.ngc"}
 
 
-def cutting_data(mill: dict, material: str) -> dict:
-    """Spindle speed and feeds of ``material`` (``fabrication.mill.cutting``)."""
-    return mill["cutting"]["materials"].get(material, mill["cutting"]["default"])
-
-
-def _make_piece(piece: Piece, mill: dict, out_dir: Path):
+def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path):
     """Solid, STEP, STL, program and its verification of one piece; returns (solid, report)."""
     started = time.monotonic()
     files = piece_files(piece.name)
@@ -46,12 +43,10 @@ def _make_piece(piece: Piece, mill: dict, out_dir: Path):
     solids.require_valid(check, piece.name)
     solids.write_step(out_dir / files["step"], solid, piece.name)
     solids.write_stl(out_dir / files["stl"], piece)
-    tools = tool_table(mill["tools"])
-    params = dict(mill, cutting=cutting_data(mill, piece.material))
-    stock = machining.Stock.for_piece(piece, mill["stock_allowance_mm"])
-    stats = gcode.write_program(out_dir / files["gcode"], piece, stock, tools, params)
+    stock = machining.Stock.for_piece(piece, mill.split.stock_allowance_mm)
+    stats = gcode.write_program(out_dir / files["gcode"], piece, stock, mill)
     moves = gcode.parse_program((out_dir / files["gcode"]).read_text())
-    verification = machining.verify(piece, moves, tools, stock, params, mill["verify_pitch_mm"])
+    verification = machining.verify(piece, moves, stock, mill, mill.verify_pitch_mm)
     if not verification["ok"]:
         problems = "; ".join(verification["problems"][:5])
         raise ValueError(f"piece {piece.name}: its program {files['gcode']} fails verification: {problems}")
@@ -71,32 +66,42 @@ def _make_piece(piece: Piece, mill: dict, out_dir: Path):
     return solid, report
 
 
-def mill_job(pieces: list[Piece], material_names, mill: dict, out_dir, workers: int = 1) -> dict:
+@singledispatch
+def make_job_files(machine, volume: LayeredVolume, pieces: list[Piece], out_dir, workers: int = 1) -> dict:
+    """The ``cad`` stage: write the files ``machine`` runs into ``out_dir``; return the stage report.
+
+    ``machine``: :class:`MillSettings` (``pieces`` from the split) or
+    :class:`PrinterParams` (the printer makes ``volume`` whole).
+    """
+    raise TypeError(f"no machine of type {type(machine).__name__}")
+
+
+@make_job_files.register
+def mill_job(machine: MillSettings, volume: LayeredVolume, pieces: list[Piece], out_dir, workers: int = 1) -> dict:
     """Write every piece's files and the assembly STEP into ``out_dir``; return the stage report.
 
-    ``material_names``: the volume's materials (they fix the colours, as in
-    every file of the job); ``mill``: the ``fabrication.mill`` config section.
+    The volume's materials fix the colours, as in every file of the job.
     Raises ValueError naming the piece when a solid or a program fails its check.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     made = {}
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = {piece.name: pool.submit(_make_piece, piece, mill, out_dir) for piece in pieces}
+        futures = {piece.name: pool.submit(_make_piece, piece, machine, out_dir) for piece in pieces}
         for name, future in futures.items():
             made[name] = future.result()
-    solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(material_names),
+    solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(volume.material_names),
                                solids={name: solid for name, (solid, _) in made.items()})
     log.info("assembly STEP of %d pieces written", len(pieces))
     return {"kind": "mill", "assembly": ASSEMBLY, "pieces": [made[piece.name][1] for piece in pieces]}
 
 
-def printer_job(volume: LayeredVolume, section: dict, out_dir) -> dict:
+@make_job_files.register
+def printer_job(machine: PrinterParams, volume: LayeredVolume, pieces: list[Piece], out_dir, workers: int = 1) -> dict:
     """Write the printer's 3MF, meshes and slices into ``out_dir``; return the stage report.
 
-    ``section``: the ``fabrication.printer`` config section; its ``resin``
-    (null: the volume's first material) is the material the printer builds with.
+    The printer builds with ``machine.resin`` (null: the volume's first material).
     """
-    resin = section["resin"] if section.get("resin") is not None else volume.material_names[0]
-    report = printer.write_printer_job(volume, resin, printer.PrinterParams.from_config(section), out_dir)
+    resin = machine.resin if machine.resin is not None else volume.material_names[0]
+    report = printer.write_printer_job(volume, resin, machine, out_dir)
     return {"kind": "printer", "resin": resin, "job": report}

@@ -36,7 +36,7 @@ import scipy.ndimage
 import scipy.optimize
 from PIL import Image
 
-from .. import io
+from .. import config, io
 
 INKS = ("c", "m", "y")
 CHANNELS = ("R", "G", "B")
@@ -47,6 +47,24 @@ GAMUT_TOLERANCE = 1e-9
 #: Pixels inverted at once (bounds the memory).
 PIXELS_PER_CHUNK = 1 << 18
 MM_PER_INCH = 25.4
+
+
+@dataclass(frozen=True)
+class FilmSettings:
+    """The config's ``fabrication.film`` section: the film printer's resolution (dpi), the texture (an EXR, or
+    None: the texture comes from the texture stage, or there is no film) and the ink calibration (CSV)."""
+
+    dpi: float
+    texture: str | None
+    ink_calibration: str
+
+    @classmethod
+    def from_config(cls, section: dict) -> "FilmSettings":
+        values = config.with_defaults("fabrication.film", section)
+        problems = config.missing_files(values if values["texture"] is not None else {}, "fabrication.film")
+        if problems:
+            raise config.ConfigError(problems)
+        return cls(**values)
 
 
 @dataclass(frozen=True)

@@ -10,13 +10,10 @@ RS-274/NGC (LinuxCNC's dialect), which :func:`parse_program` reads:
   G49; T, M6 (tool change); S, M3, M5 (spindle); M8, M9 (coolant); M2, M30;
   N line numbers, comments in parentheses or after ";", "%" delimiters.
 
-The milling parameters (``params``): roughing_tool, rest_tools, finishing_tool
-(tool numbers), stepdown_mm, roughing_stepover (fraction of the diameter),
-finish_allowance_mm, finishing_stepover_mm, safe_height_mm (above the stock
-top, every rapid across the piece happens there), work_offset ("G54"..),
-cutting {spindle_rpm, feed_mm_min, plunge_mm_min} of the piece's material;
-optional: coolant (bool, default off), chord_tolerance_mm (finishing, default
-0.002), rapid_mm_min (for the time estimate, default 5000).
+The milling settings are the config's (:class:`sssfab.fab.mill.MillSettings`):
+the tools, the safe height above the stock top (every rapid across the piece
+happens there), the work offset, the coolant, the rapid speed of the time
+estimate and the cutting data of the piece's material.
 
 Feed moves use the plunge feed where they go down more steeply than 45
 degrees, the cutting feed otherwise. Numbers have four decimals (0.0001 mm).
@@ -34,6 +31,7 @@ from ..io import atomic_path
 from . import toolpath
 from .heightfield import Piece
 from .machining import Stock
+from .mill import CuttingData, MillSettings
 from .tools import Tool
 
 DECIMALS = 4
@@ -71,9 +69,9 @@ def _number(q: int) -> str:
 class _Program:
     """Lines of a program being written, its modal state and what its moves add up to."""
 
-    def __init__(self, params: dict):
+    def __init__(self, cutting: CuttingData, rapid_mm_min: float):
         self.lines: list[str] = []
-        self.params = params
+        self.cutting, self.rapid_mm_min = cutting, rapid_mm_min
         self.position: list[int | None] = [None, None, None]  # in units of 10^-DECIMALS mm; None: unknown
         self.motion: str | None = None
         self.feed: float | None = None
@@ -111,14 +109,13 @@ class _Program:
         drop = (position[2] - q[2]) / _SCALE if known else 0.0
         length = math.hypot(run, drop)
         if kind == "feed":
-            cutting = self.params["cutting"]
-            feed = cutting["plunge_mm_min"] if drop > run else cutting["feed_mm_min"]
+            feed = self.cutting.plunge_mm_min if drop > run else self.cutting.feed_mm_min
             if feed != self.feed:
                 words.append(f"F{feed:.1f}")
                 self.feed = feed
             self.minutes += length / feed
         else:
-            self.minutes += length / self.params["rapid_mm_min"]
+            self.minutes += length / self.rapid_mm_min
         self.counts[kind] += 1
         self.lengths[kind] += length
         self.position = q
@@ -134,26 +131,26 @@ def _tool_words(tool: Tool) -> str:
     return f"T{tool.number} {tool.kind} {tool.diameter_mm:.3f} mm, flutes {tool.flute_length_mm:.1f} mm"
 
 
-def program_text(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict,
+def program_text(piece: Piece, stock: Stock, mill: MillSettings,
                  operations: list[toolpath.Operation]) -> tuple[str, dict]:
     """The program that runs ``operations`` (from :func:`toolpath.plan`), and its statistics (see write_program)."""
-    params = toolpath.check_params(params, tools)
-    program = _Program(params)
-    safe = stock.top_mm + params["safe_height_mm"]
+    cutting = mill.cutting(piece.material)
+    program = _Program(cutting, mill.rapid_mm_min)
+    safe = stock.top_mm + mill.safe_height_mm
     x_size, y_size = stock.size_mm
     header = [
         "sssfab milling program",
         f"piece {piece.name}: layer {piece.layer}, material {piece.material}, flat side {piece.flat}",
         f"stock {x_size:.3f} x {y_size:.3f} x {stock.top_mm:.3f} mm (x, y, Z)",
-        f"work offset {params['work_offset']}: origin at the stock corner x = y = 0, Z = 0 on the table "
+        f"work offset {mill.work_offset}: origin at the stock corner x = y = 0, Z = 0 on the table "
         "under the flat side, Z up; units mm",
-        f"safe height Z {safe:.3f} mm; spindle {params['cutting']['spindle_rpm']:.0f} rpm, feed "
-        f"{params['cutting']['feed_mm_min']:.1f} mm/min, plunge {params['cutting']['plunge_mm_min']:.1f} mm/min",
-    ] + ["tool " + _tool_words(tools[op.tool.number]) + f": {op.name}" for op in operations]
+        f"safe height Z {safe:.3f} mm; spindle {cutting.spindle_rpm:.0f} rpm, feed "
+        f"{cutting.feed_mm_min:.1f} mm/min, plunge {cutting.plunge_mm_min:.1f} mm/min",
+    ] + ["tool " + _tool_words(op.tool) + f": {op.name}" for op in operations]
     for text in header:
         program.emit(_comment(text))
     program.emit("G21 G90 G17 G94")
-    program.emit(params["work_offset"])
+    program.emit(mill.work_offset)
     program.emit("G49")
     per_operation = []
     for operation in operations:
@@ -164,8 +161,8 @@ def program_text(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dic
         program.emit(f"T{tool.number} M6")
         program.emit(f"G43 H{tool.number}")
         program.forget_position()
-        program.emit(f"S{params['cutting']['spindle_rpm']:.0f} M3")
-        if params["coolant"]:
+        program.emit(f"S{cutting.spindle_rpm:.0f} M3")
+        if mill.coolant:
             program.emit("M8")
         for cut in operation.cuts:
             first = cut.points[0]
@@ -188,7 +185,7 @@ def program_text(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dic
             "minutes": program.minutes - before[2],
         })
     program.emit("M5")
-    if params["coolant"]:
+    if mill.coolant:
         program.emit("M9")
     program.emit("M30")
     stats = {
@@ -201,16 +198,16 @@ def program_text(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dic
     return "\n".join(program.lines) + "\n", stats
 
 
-def write_program(path, piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> dict:
-    """Plan and write the milling program of ``piece`` (see the module docstring for ``params``).
+def write_program(path, piece: Piece, stock: Stock, mill: MillSettings) -> dict:
+    """Plan and write the milling program of ``piece``.
 
     Returns statistics: "lines"; "moves" and "length_mm" ({"rapid", "feed"},
     mm); "minutes" (estimated: feed moves at their feed, rapids at
     rapid_mm_min, tool changes not counted); "operations" (per operation:
     tool, cuts, feed_moves, feed_length_mm, minutes).
     """
-    operations = toolpath.plan(piece, stock, tools, params)
-    text, stats = program_text(piece, stock, tools, params, operations)
+    operations = toolpath.plan(piece, stock, mill)
+    text, stats = program_text(piece, stock, mill, operations)
     with atomic_path(path) as temporary:
         temporary.write_text(text)
     return stats

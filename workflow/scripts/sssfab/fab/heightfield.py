@@ -112,7 +112,10 @@ class Heightfield:
         corners = np.column_stack([ii.ravel() * px, jj.ravel() * py, self.nodes.ravel()])
         cj, ci = np.mgrid[0:ny, 0:nx]
         centres = np.column_stack([(ci.ravel() + 0.5) * px, (cj.ravel() + 0.5) * py, self.centres().ravel()])
-        node = lambda j, i: (j * (nx + 1) + i).ravel()
+
+        def node(j, i):
+            return (j * (nx + 1) + i).ravel()
+
         c = (nx + 1) * (ny + 1) + np.arange(nx * ny)
         n00, n10, n01, n11 = node(cj, ci), node(cj, ci + 1), node(cj + 1, ci), node(cj + 1, ci + 1)
         faces = np.concatenate(

@@ -47,6 +47,7 @@ from .tools import Tool
 
 if TYPE_CHECKING:
     from .gcode import Move
+    from .mill import MillSettings
 
 log = logging.getLogger(__name__)
 
@@ -244,12 +245,11 @@ def _lines(moves, first: int, stop: int) -> str:
     return f"lines {moves[first].line}-{moves[stop - 1].line}" if stop - first > 1 else f"line {moves[first].line}"
 
 
-def verify(piece: Piece, moves: "list[Move]", tools: dict[int, Tool], stock: Stock, params: dict,
-           pitch_mm: float) -> dict:
+def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings", pitch_mm: float) -> dict:
     """Check a program's moves against the piece by material removal on a Z-map of ``pitch_mm``.
 
-    ``params``: the milling parameters (roughing_tool, rest_tools, stepdown_mm
-    are used). The report: "ok" and "problems" (each names lines of the
+    ``mill``: the milling settings (its tools; the roughing and rest tools must cut
+    within its stepdown). The report: "ok" and "problems" (each names lines of the
     program); "overcut_mm" (most removed below the surface, the exact surface
     :meth:`Heightfield.at` at each node; at most ``OVERCUT_LIMIT_MM``);
     "undercut_mm" (left above the surface: max, mean, p99); "rapids" (passes
@@ -259,6 +259,7 @@ def verify(piece: Piece, moves: "list[Move]", tools: dict[int, Tool], stock: Sto
     "positioning_moves" (moves from an unknown position, which must be rapids
     above the stock); "pitch_mm", "moves", "passes".
     """
+    tools = mill.tools
     zmap, passes, swept = _remove(moves, tools, stock, pitch_mm)
     xs, ys = zmap.coordinates()
     xx, yy = np.meshgrid(xs, ys)
@@ -274,7 +275,7 @@ def verify(piece: Piece, moves: "list[Move]", tools: dict[int, Tool], stock: Sto
         if move.kind != "rapid" or not move.end[2] >= stock.top_mm or move.start[2] < stock.top_mm:
             problems.append(f"line {move.line}: a move from an unknown position (after a tool change) must be a "
                             f"rapid above the stock top {stock.top_mm:.4f} mm")
-    roughing_tools = {params["roughing_tool"], *params["rest_tools"]}
+    roughing_tools = {tool.number for tool in mill.roughing_tools}
     depth, flutes = {}, {}
     rapid_removed = 0.0
     for p in passes:
@@ -286,9 +287,9 @@ def verify(piece: Piece, moves: "list[Move]", tools: dict[int, Tool], stock: Sto
             continue
         depth[p.tool] = max(depth.get(p.tool, 0.0), p.depth_mm)
         flutes[p.tool] = max(flutes.get(p.tool, 0.0), p.engagement_mm)
-        if p.tool in roughing_tools and p.depth_mm > params["stepdown_mm"] + CHECK_TOLERANCE_MM:
+        if p.tool in roughing_tools and p.depth_mm > mill.stepdown_mm + CHECK_TOLERANCE_MM:
             problems.append(f"{where}: a pass of tool {p.tool} cuts {p.depth_mm:.4f} mm deep, more than "
-                            f"stepdown_mm = {params['stepdown_mm']}")
+                            f"stepdown_mm = {mill.stepdown_mm}")
         if p.engagement_mm > tools[p.tool].flute_length_mm + CHECK_TOLERANCE_MM:
             problems.append(f"{where}: tool {p.tool} cuts material {p.engagement_mm:.4f} mm above its tip, "
                             f"beyond its flutes ({tools[p.tool].flute_length_mm} mm)")

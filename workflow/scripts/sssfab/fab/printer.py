@@ -34,7 +34,7 @@ import math
 import resource
 import time
 import zipfile
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
 
@@ -43,7 +43,7 @@ import numpy as np
 import trimesh
 from PIL import Image
 
-from .. import io
+from .. import config, io
 from ..volume import LayeredVolume
 from .colours import material_colours
 
@@ -61,22 +61,28 @@ PROGRESS_S = 5.0
 
 @dataclass(frozen=True)
 class PrinterParams:
-    """Slice thickness, pixel size and resin cap thickness of a printer job (mm)."""
+    """The config's ``fabrication.printer`` section: slice thickness, pixel size and resin cap thickness (mm), and
+    the material the printer builds with (``resin``; None: the volume's first)."""
 
     slice_mm: float
     pixel_mm: float
     cap_mm: float
+    resin: str | None = None
 
     def __post_init__(self):
-        for field in ("slice_mm", "pixel_mm"):
-            if not getattr(self, field) > 0:
-                raise ValueError(f"printer.{field} must be positive (mm), got {getattr(self, field)}")
-        if not self.cap_mm >= 0:
-            raise ValueError(f"printer.cap_mm must be zero or positive (mm), got {self.cap_mm}")
+        config.with_defaults("fabrication.printer", asdict(self))
 
     @classmethod
     def from_config(cls, section: dict) -> "PrinterParams":
-        return cls(float(section["slice_mm"]), float(section["pixel_mm"]), float(section["cap_mm"]))
+        return cls(**config.with_defaults("fabrication.printer", section))
+
+    def material_problems(self, names) -> list[str]:
+        """What keeps ``names``, the basis materials, from being this printer's resin and support."""
+        if len(names) != 2:
+            return [f"materials: the printer builds with a resin and a support, two materials; {len(names)} are given"]
+        if self.resin is not None and self.resin not in names:
+            return [f"fabrication.printer.resin: '{self.resin}' is not one of the materials {list(names)}"]
+        return []
 
 
 def _whole_steps(length_mm: float, step_mm: float, what: str) -> int:

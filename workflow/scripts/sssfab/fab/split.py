@@ -30,19 +30,57 @@ import json
 import logging
 import zipfile
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
-from .. import io
+from .. import config, io
 from ..volume import LayeredVolume
 from .boundaries import make_feasible
 from .heightfield import Heightfield, Piece
 from .machining import Stock
-from .tools import tool_table
+from .tools import Tool, tool_table
 
 log = logging.getLogger(__name__)
 
 _PIECE_KEYS = ("name", "layer", "material", "flat", "flat_depth_mm", "pitch_mm", "origin_mm")
+
+
+@dataclass(frozen=True)
+class SplitSettings:
+    """The part of the ``fabrication.mill`` section the split reads (:data:`KEYS`); lengths in mm.
+
+    ``finishing_tool`` makes the layer boundaries cuttable; ``tools`` is the
+    table it is chosen from (tool number -> :class:`Tool`).
+    """
+
+    KEYS: ClassVar[tuple[str, ...]] = ("envelope_mm", "min_piece_mm", "max_boundary_shift_mm", "boundary_tolerance_mm",
+                                       "stock_allowance_mm", "tools", "finishing_tool")
+
+    tools: dict[int, Tool]
+    finishing_tool: Tool
+    envelope_mm: tuple[float, float, float]
+    min_piece_mm: float
+    max_boundary_shift_mm: float
+    boundary_tolerance_mm: float
+    stock_allowance_mm: float
+
+    @classmethod
+    def from_config(cls, section: dict) -> "SplitSettings":
+        """The split settings of (the :data:`KEYS` of) a ``fabrication.mill`` section."""
+        values = config.with_defaults("fabrication.mill", {key: section[key] for key in cls.KEYS if key in section})
+        try:
+            tools = tool_table(values["tools"])
+        except ValueError as error:
+            raise config.ConfigError([str(error)]) from error
+        if values["finishing_tool"] not in tools:
+            raise config.ConfigError([f"fabrication.mill.finishing_tool: tool {values['finishing_tool']} is not in "
+                                      f"fabrication.mill.tools (numbers {sorted(tools)})"])
+        return cls(tools=tools, finishing_tool=tools[values["finishing_tool"]],
+                   envelope_mm=tuple(values["envelope_mm"]), min_piece_mm=values["min_piece_mm"],
+                   max_boundary_shift_mm=values["max_boundary_shift_mm"],
+                   boundary_tolerance_mm=values["boundary_tolerance_mm"],
+                   stock_allowance_mm=values["stock_allowance_mm"])
 
 
 def _layer_material(volume: LayeredVolume, layer: int) -> str | None:
@@ -304,21 +342,17 @@ def load_pieces(path) -> tuple[list[Piece], dict]:
     return pieces, header["report"]
 
 
-def split_for_mill(volume: LayeredVolume, min_layer_mm: float, mill: dict):
+def split_volume(volume: LayeredVolume, min_layer_mm: float, settings: SplitSettings):
     """The ``split`` stage: boundaries made cuttable, layers split, stocks checked against the machine.
 
-    ``mill``: the ``fabrication.mill`` config section (tools, finishing_tool,
-    max_boundary_shift_mm, boundary_tolerance_mm, min_piece_mm,
-    stock_allowance_mm, envelope_mm). Returns (pieces, volume_as_made, report);
-    the report holds the boundary report of
-    :func:`sssfab.fab.boundaries.make_feasible` and one entry per piece.
+    Returns (pieces, volume_as_made, report); the report holds the boundary
+    report of :func:`sssfab.fab.boundaries.make_feasible` and one entry per piece.
     """
-    finisher = tool_table(mill["tools"])[mill["finishing_tool"]]
     surfaces, as_made, report = make_feasible(
-        volume, finisher, mill["max_boundary_shift_mm"], mill["boundary_tolerance_mm"], min_layer_mm
+        volume, settings.finishing_tool, settings.max_boundary_shift_mm, settings.boundary_tolerance_mm, min_layer_mm
     )
-    pieces = split_layers(as_made, surfaces, mill["min_piece_mm"])
-    check_envelope(pieces, mill["stock_allowance_mm"], mill["envelope_mm"])
+    pieces = split_layers(as_made, surfaces, settings.min_piece_mm)
+    check_envelope(pieces, settings.stock_allowance_mm, settings.envelope_mm)
     report["pieces"] = [
         {
             "name": piece.name,
@@ -326,7 +360,7 @@ def split_for_mill(volume: LayeredVolume, min_layer_mm: float, mill: dict):
             "material": piece.material,
             "flat": piece.flat,
             "origin_mm": list(piece.origin_mm),
-            "stock_mm": list(stock_size_mm(piece, mill["stock_allowance_mm"])),
+            "stock_mm": list(stock_size_mm(piece, settings.stock_allowance_mm)),
             "min_thickness_mm": float(piece.thickness().nodes.min()),
             "volume_mm3": piece.volume_mm3(),
         }

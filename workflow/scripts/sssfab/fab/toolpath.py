@@ -46,6 +46,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.ndimage
@@ -53,6 +54,9 @@ import scipy.ndimage
 from .heightfield import Heightfield, Piece
 from .machining import Stock
 from .tools import Tool
+
+if TYPE_CHECKING:
+    from .mill import MillSettings
 
 log = logging.getLogger(__name__)
 
@@ -221,8 +225,6 @@ def drop_cutter(heightfield: Heightfield, tool: Tool, x, y) -> np.ndarray:
 
 # --- Path planning -------------------------------------------------------------------------------
 
-#: Default largest distance (mm) a straight move between finishing samples may dip below the drop-cutter.
-CHORD_TOLERANCE_MM = 0.002
 #: Largest roughing and rest sample spacing (mm).
 ROUGH_SPACING_MM = 0.1
 #: Finest roughing and rest sample spacing (mm); a smaller allowance over a steeper surface is refused.
@@ -236,9 +238,6 @@ MAX_FINISHING_SAMPLES = 1e7
 #: Points dropped from a cut may lie at most this far (mm) from the straight move that replaces them.
 COLLINEAR_MM = 1e-6
 
-REQUIRED_PARAMS = ("roughing_tool", "rest_tools", "finishing_tool", "stepdown_mm", "roughing_stepover",
-                   "finish_allowance_mm", "finishing_stepover_mm", "safe_height_mm", "work_offset", "cutting")
-WORK_OFFSETS = ("G54", "G55", "G56", "G57", "G58", "G59")
 
 
 @dataclass(frozen=True)
@@ -261,54 +260,6 @@ class Operation:
     name: str
     tool: Tool
     cuts: list[Cut]
-
-
-def check_params(params: dict, tools: dict[int, Tool]) -> dict:
-    """The milling parameters (see the module docstring of :mod:`sssfab.fab.gcode`) validated, with defaults."""
-    missing = [key for key in REQUIRED_PARAMS if key not in params]
-    if missing:
-        raise ValueError(f"milling params: missing {missing}; expected {list(REQUIRED_PARAMS)}")
-    checked = dict(params)
-    for key in ("stepdown_mm", "roughing_stepover", "finish_allowance_mm", "finishing_stepover_mm", "safe_height_mm"):
-        checked[key] = _positive(params[key], f"params.{key}")
-    if checked["roughing_stepover"] > 1.0:
-        raise ValueError(f"params.roughing_stepover = {params['roughing_stepover']}: expected a fraction of the "
-                         "tool diameter in (0, 1]")
-    checked["chord_tolerance_mm"] = _positive(params.get("chord_tolerance_mm", CHORD_TOLERANCE_MM),
-                                              "params.chord_tolerance_mm")
-    checked["rapid_mm_min"] = _positive(params.get("rapid_mm_min", 5000.0), "params.rapid_mm_min")
-    checked["coolant"] = bool(params.get("coolant", False))
-    if params["work_offset"] not in WORK_OFFSETS:
-        raise ValueError(f"params.work_offset = {params['work_offset']!r}: expected one of {WORK_OFFSETS}")
-    cutting = params["cutting"]
-    if not isinstance(cutting, dict):
-        raise ValueError(f"params.cutting = {cutting!r}: expected {{spindle_rpm, feed_mm_min, plunge_mm_min}}")
-    checked["cutting"] = {key: _positive(cutting.get(key), f"params.cutting.{key}")
-                          for key in ("spindle_rpm", "feed_mm_min", "plunge_mm_min")}
-    rest = params["rest_tools"]
-    if not isinstance(rest, (list, tuple)):
-        raise ValueError(f"params.rest_tools = {rest!r}: expected a list of tool numbers")
-    for key, number in [("roughing_tool", params["roughing_tool"]), ("finishing_tool", params["finishing_tool"])] + [
-            (f"rest_tools[{k}]", n) for k, n in enumerate(rest)]:
-        if number not in tools:
-            raise ValueError(f"params.{key} = {number!r}: no such tool; the table holds {sorted(tools)}")
-    if tools[params["roughing_tool"]].kind != "flat":
-        raise ValueError(f"params.roughing_tool = {params['roughing_tool']}: expected a flat end mill")
-    for key, number in [("roughing_tool", params["roughing_tool"])] + [(f"rest_tools[{k}]", n)
-                                                                        for k, n in enumerate(rest)]:
-        if tools[number].flute_length_mm < checked["stepdown_mm"]:
-            raise ValueError(f"params.{key}: tool {number}'s flutes ({tools[number].flute_length_mm} mm) are "
-                             f"shorter than params.stepdown_mm = {checked['stepdown_mm']}")
-    checked["rest_tools"] = sorted(rest, key=lambda n: -tools[n].diameter_mm)
-    return checked
-
-
-def _positive(value, where: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise ValueError(f"{where} = {value!r}: expected a positive number")
-    if not (np.isfinite(value) and value > 0):
-        raise ValueError(f"{where} = {value!r}: expected a positive number")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -635,9 +586,9 @@ def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation
     px, py = surface.pitch_mm
     samples = 2.0 * float(np.sum(px * py / (stepover * spacing)))  # about, both rasters
     if samples > MAX_FINISHING_SAMPLES:
-        raise ValueError(f"finishing with tool {tool.number} ({tool.kind}) within params.chord_tolerance_mm = "
+        raise ValueError(f"finishing with tool {tool.number} ({tool.kind}) within fabrication.mill.chord_tolerance_mm = "
                          f"{tolerance} needs about {samples:.3g} samples (at most {MAX_FINISHING_SAMPLES:.0e}); use a "
-                         "ball end mill as params.finishing_tool or a larger tolerance")
+                         "ball end mill as fabrication.mill.finishing_tool or a larger tolerance")
     material_at_start = float(_material_in_disk(remaining, grid, np.array([0]), tool.radius_mm)[0, 0])
     cuts = []
     for along in (0, 1):
@@ -687,18 +638,16 @@ def _drop_collinear(points: np.ndarray) -> np.ndarray:
     return points[keep]
 
 
-def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> list[Operation]:
+def plan(piece: Piece, stock: Stock, mill: "MillSettings") -> list[Operation]:
     """The operations that mill ``piece`` from ``stock``: roughing, rest machining with each rest tool, and
     finishing, or facing where the shaped side is flat (module docstring).
 
-    ``params``: see :func:`check_params` (keys in ``REQUIRED_PARAMS``).
     Roughing and rest passes run over the nodes of a planning grid at most
     allowance / (steepest slope) apart: between two samples the flat
     drop-cutter (which is steepest-Lipschitz) rises at most half the spacing
     times the steepest slope above the straight line, and their floors keep
     that much more than half the allowance above it at the samples.
     """
-    params = check_params(params, tools)
     surface = piece.machining_heights()
     if not np.allclose(stock.size_mm, surface.extent_mm, rtol=0.0, atol=1e-9):
         raise ValueError(f"stock {stock.size_mm} mm: expected the footprint of piece {piece.name}, "
@@ -706,31 +655,31 @@ def plan(piece: Piece, stock: Stock, tools: dict[int, Tool], params: dict) -> li
     if stock.top_mm < surface.nodes.max():
         raise ValueError(f"stock top {stock.top_mm} mm is below the highest point of piece {piece.name}, "
                          f"{surface.nodes.max():.4f} mm")
-    allowance = params["finish_allowance_mm"]
+    allowance = mill.finish_allowance_mm
     steepest = float(_SurfaceFeatures(surface).slope.max())
     spacing = min(ROUGH_SPACING_MM, allowance / max(steepest, 1e-9))
     if spacing < MIN_ROUGH_SPACING_MM:
-        raise ValueError(f"params.finish_allowance_mm = {allowance}: over slopes up to {steepest:.3g} the roughing "
+        raise ValueError(f"fabrication.mill.finish_allowance_mm = {allowance}: over slopes up to {steepest:.3g} the roughing "
                          f"samples would have to be {spacing:.3g} mm apart (at least {MIN_ROUGH_SPACING_MM} mm); "
                          "raise the allowance")
     grid = _Grid.over(stock.size_mm, spacing)
     remaining = np.full((len(grid.y), len(grid.x)), stock.top_mm)
     gap = 0.5 * steepest * max(grid.spacing)  # the flat drop-cutter is steepest-Lipschitz
-    roughing_tool = tools[params["roughing_tool"]]
-    operation, rows, z_rows = _roughing(surface, roughing_tool, grid, stock, allowance, params["stepdown_mm"],
-                                        params["roughing_stepover"], gap)
+    roughing_tool = mill.roughing_tool
+    operation, rows, z_rows = _roughing(surface, roughing_tool, grid, stock, allowance, mill.stepdown_mm,
+                                        mill.roughing_stepover, gap)
     operations = [operation]
     _lower_remaining(remaining, grid, rows, z_rows, roughing_tool)
-    for number in params["rest_tools"]:
-        operation, rows, z_rows = _rest(surface, tools[number], grid, remaining, allowance, params["stepdown_mm"],
-                                        params["roughing_stepover"], gap)
+    for tool in mill.rest_tools:
+        operation, rows, z_rows = _rest(surface, tool, grid, remaining, allowance, mill.stepdown_mm,
+                                        mill.roughing_stepover, gap)
         if operation is not None:
             operations.append(operation)
-            _lower_remaining(remaining, grid, rows, z_rows, tools[number])
+            _lower_remaining(remaining, grid, rows, z_rows, tool)
     if surface.is_flat():
         operations.append(_facing(float(surface.nodes[0, 0]), roughing_tool, stock.size_mm,
-                                  params["roughing_stepover"], float(remaining.max())))
+                                  mill.roughing_stepover, float(remaining.max())))
     else:
-        operations.append(_finishing(surface, tools[params["finishing_tool"]], grid, remaining,
-                                     params["finishing_stepover_mm"], params["chord_tolerance_mm"]))
+        operations.append(_finishing(surface, mill.finishing_tool, grid, remaining,
+                                     mill.finishing_stepover_mm, mill.chord_tolerance_mm))
     return operations

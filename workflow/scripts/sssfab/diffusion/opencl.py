@@ -1,7 +1,7 @@
 """Diffusion responses and their adjoint gradient on an OpenCL device (paper Sec. 4.2, Appendix).
 
 The same discretisation, boundaries, responses and gradient as the float64
-reference :mod:`sssfab.diffusion` (its module docstring has the derivations),
+reference :mod:`sssfab.diffusion.reference` (its module docstring has the derivations),
 with the same public functions :func:`responses` and
 :func:`objective_and_gradient`, computed by the kernels of
 ``kernels/diffusion.cl``:
@@ -17,9 +17,9 @@ with the same public functions :func:`responses` and
   stop updating). The preconditioner (``preconditioner``) is
 
   - ``"multigrid"`` (default): one V-cycle of the column multigrid of
-    :mod:`sssfab.multigrid` (zebra relaxation of whole z columns, 2 x 2
+    :mod:`sssfab.diffusion.multigrid` (zebra relaxation of whole z columns, 2 x 2
     coarsening in x and y with the coarse stencils of
-    :meth:`sssfab.multigrid.Stencil.coarsened`), red then black before the
+    :meth:`sssfab.diffusion.multigrid.Stencil.coarsened`), red then black before the
     coarse correction and black then red after it, from a zero guess, down to
     a single column, which one column solve inverts exactly. After the
     pre-sweeps the residual lies on the red columns only (the lateral pull of
@@ -36,24 +36,24 @@ with the same public functions :func:`responses` and
 * the window gather of the responses, the residuals, the adjoint sources, the
   per-cell accumulation of dE/dkappa and dE/dsigma_a and the per-column source
   and detector terms are kernels too; the column source weights and their
-  derivatives come from :func:`sssfab.diffusion.column_sources` (on the host,
+  derivatives come from :func:`sssfab.diffusion.reference.column_sources` (on the host,
   once per solver), and the host only sums the squared residuals (in float64).
 
-Probing (:mod:`sssfab.probing`). A right-hand side is a pattern of lights of one
-channel: with ``spacing`` an int, the lattices of :func:`sssfab.probing.patterns`
+Probing (:mod:`sssfab.diffusion.probing`). A right-hand side is a pattern of lights of one
+channel: with ``spacing`` an int, the lattices of :func:`sssfab.diffusion.probing.patterns`
 (spacing^2 x 3 right-hand sides instead of ny nx x 3); with ``spacing=None`` one light
 each (the one-pixel patterns of a spacing of max(ny, nx), the reference
-:mod:`sssfab.diffusion`). Each right-hand side carries a map of its lit pixels
+:mod:`sssfab.diffusion.reference`). Each right-hand side carries a map of its lit pixels
 and its lattice's first light: each (right-hand side, top pixel) work item
 detects the pattern's field at its pixel once and serves every light whose
 window holds it (the lattice points within the window radius), so the probed
 objective E_p and its adjoint source (the sum over the lights' windows, which may
 overlap when spacing < 2W + 1) are formed without write races; the gradient is
-then that of :func:`sssfab.probing.objective_and_gradient`, exactly. Channels of
-equal kappa and sigma_a (:func:`sssfab.probing.channel_groups`) share the forward
+then that of :func:`sssfab.diffusion.probing.objective_and_gradient`, exactly. Channels of
+equal kappa and sigma_a (:func:`sssfab.diffusion.probing.channel_groups`) share the forward
 solves; the adjoint ones are per channel, or per group where the channels are tied
 (``tied=True``: the group's adjoint sources and detector weights summed into its
-first channel's block, :mod:`sssfab.probing`, "Tied channels").
+first channel's block, :mod:`sssfab.diffusion.probing`, "Tied channels").
 
 Patterns are processed in batches sized to a quarter of the device's memory, on
 CPU devices at most ``CPU_PATTERNS_PER_BATCH`` (whose solves are no faster in
@@ -86,10 +86,10 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from .diffusion import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
-from .optics import boundary_coefficient
+from ..optics import boundary_coefficient
 from .multigrid import Stencil, column_factors
 from .probing import channel_groups, patterns
+from .reference import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
 
 LOG = logging.getLogger(__name__)
 
@@ -168,7 +168,7 @@ class Compute:
         self.dtype = np.dtype(np.float64 if precision == "double" else np.float32)
         self.context = cl.Context([device])
         self.queue = cl.CommandQueue(self.context)
-        source = (resources.files("sssfab") / "kernels" / "diffusion.cl").read_text()
+        source = (resources.files("sssfab.diffusion") / "kernels" / "diffusion.cl").read_text()
         program = cl.Program(self.context, source).build(
             options=[f"-DDOUBLE_PRECISION={int(precision == 'double')}"])
         self.kernels = {kernel.function_name: kernel for kernel in program.all_kernels()}
@@ -215,7 +215,7 @@ def compute_for(device: cl.Device | cl.Context | str | None = None, precision: s
 class DiffusionSolver:
     """The operators M of the 3 channels on a device, and batched solves, responses and gradients.
 
-    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1), as :func:`sssfab.diffusion.responses`;
+    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1), as :func:`sssfab.diffusion.reference.responses`;
     ``preconditioner``: one of ``PRECONDITIONERS`` (module docstring); ``tolerance``: the relative residual
     of the solves (default ``diffusion.CG_TOLERANCE``, or ``SINGLE_CG_TOLERANCE`` in single precision, which
     is also the least a single-precision solve is run to).
@@ -278,7 +278,7 @@ class DiffusionSolver:
 
     def _hierarchy(self) -> list["_Level"]:
         """The multigrid's grids in its precision: the operator's own, then 2 x 2 columns merged each
-        (:meth:`sssfab.multigrid.Stencil.coarsened` of the device's coefficients, per group of equal
+        (:meth:`sssfab.diffusion.multigrid.Stencil.coarsened` of the device's coefficients, per group of equal
         channels) down to one column."""
         shape = tuple(self.grid.shape)
         fields = [array.get().astype(np.float64, copy=False).reshape((CHANNELS,) + shape)
@@ -298,7 +298,10 @@ class DiffusionSolver:
     def _apply(self, x: cla.Array, out: cla.Array, channel: cla.Array, active: cla.Array):
         n_batch = channel.size
         nz, ny, _ = self.grid.shape
-        name, size = ("apply_operator_rows", n_batch * nz * ny) if self.stencil_rows else ("apply_operator", n_batch * self.n_cells)
+        if self.stencil_rows:
+            name, size = "apply_operator_rows", n_batch * nz * ny
+        else:
+            name, size = "apply_operator", n_batch * self.n_cells
         self.compute.run(name, (size,), x.data, out.data, channel.data, active.data,
                          self.diagonal.data, self.cz.data, self.cy.data, self.cx.data, *self._shape_args,
                          np.int32(n_batch))
@@ -490,9 +493,9 @@ class DiffusionSolver:
         return x.get().astype(np.float64, copy=False), iterations
 
     def responses(self, window: int, spacing: int | None = None) -> np.ndarray:
-        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses` for
-        ``spacing`` None (one light per solve), as :func:`sssfab.probing.responses` for an int spacing
-        (the lights of each pattern :func:`sssfab.probing.patterns` share a solve)."""
+        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.reference.responses` for
+        ``spacing`` None (one light per solve), as :func:`sssfab.diffusion.probing.responses` for an int spacing
+        (the lights of each pattern :func:`sssfab.diffusion.probing.patterns` share a solve)."""
         if window < 0:
             raise ValueError(f"window must be >= 0, got {window}")
         _check_spacing(spacing)
@@ -509,9 +512,9 @@ class DiffusionSolver:
         return out.get().astype(np.float64, copy=False).reshape(ny, nx, side, side, CHANNELS)
 
     def objective_and_gradient(self, target: np.ndarray, spacing: int | None = None, tied: bool = False):
-        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`
+        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.reference.objective_and_gradient`
         for ``spacing`` None, and the probed E_p and its exact gradient, as
-        :func:`sssfab.probing.objective_and_gradient`, for an int spacing (windows may overlap);
+        :func:`sssfab.diffusion.probing.objective_and_gradient`, for an int spacing (windows may overlap);
         ``tied``: [nz, ny, nx, G], per group of equal channels, as there."""
         nz, ny, nx = self.grid.shape
         side = target.shape[2] if target.ndim == 5 else 0
@@ -638,8 +641,8 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
               boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
               device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
               preconditioner: str = "multigrid", tolerance: float | None = None) -> np.ndarray:
-    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) on a device: as :func:`sssfab.diffusion.responses`
-    (``spacing`` None) or probed as :func:`sssfab.probing.responses` (:meth:`DiffusionSolver.responses`);
+    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) on a device: as :func:`sssfab.diffusion.reference.responses`
+    (``spacing`` None) or probed as :func:`sssfab.diffusion.probing.responses` (:meth:`DiffusionSolver.responses`);
     the solver's keywords as :class:`DiffusionSolver`."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
                              preconditioner=preconditioner, tolerance=tolerance)
@@ -651,8 +654,8 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                            device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
                            tied: bool = False, preconditioner: str = "multigrid", tolerance: float | None = None):
     """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3] on a device: as
-    :func:`sssfab.diffusion.objective_and_gradient` (``spacing`` None) or the probed E_p of
-    :func:`sssfab.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`;
+    :func:`sssfab.diffusion.reference.objective_and_gradient` (``spacing`` None) or the probed E_p of
+    :func:`sssfab.diffusion.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`;
     ``tied`` as there); the solver's keywords as :class:`DiffusionSolver`."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
                              preconditioner=preconditioner, tolerance=tolerance)

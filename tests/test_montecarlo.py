@@ -1,4 +1,4 @@
-"""The Monte Carlo reference (sssfab.validate, pmcxcl on PoCL): physics and bookkeeping checks.
+"""The Monte Carlo reference (sssfab.montecarlo, pmcxcl on PoCL): physics and bookkeeping checks.
 
 Small photon counts: each test takes seconds on 2 CPU cores. Tolerances are a few standard
 errors of the Monte Carlo estimate, which the wrapper reports.
@@ -6,8 +6,7 @@ errors of the Monte Carlo estimate, which the wrapper reports.
 
 import numpy as np
 import pytest
-
-from sssfab import validate
+from sssfab import montecarlo
 
 EDGES = np.array([0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0])
 
@@ -23,7 +22,7 @@ def dipole_total(sigma_a, sigma_s_prime, eta):
 
 
 def run(sigma_a, sigma_s, thickness, n_photons=20_000, seed=1, **kwargs):
-    return validate.simulate_layered_reflectance(np.atleast_2d(sigma_a), np.atleast_2d(sigma_s), thickness, EDGES,
+    return montecarlo.simulate_layered_reflectance(np.atleast_2d(sigma_a), np.atleast_2d(sigma_s), thickness, EDGES,
                                                  eta=1.5, n_photons=n_photons, seed=seed, return_details=True,
                                                  **kwargs)
 
@@ -94,9 +93,9 @@ def test_thick_block_matches_dipole_total_reflectance():
 def test_spot_image_is_centred_and_holds_the_total_reflectance():
     sigma_a, sigma_s = np.array([0.05, 0.1, 0.2]), np.array([3.0, 3.0, 3.0])
     size, pitch = 48, 0.5  # 24 mm field: over 15 / sigma_tr in every channel
-    image = validate.simulate_spot_image(sigma_a, sigma_s, 1.5, pitch, size, n_photons=10_000, seed=3)
+    image = montecarlo.simulate_spot_image(sigma_a, sigma_s, 1.5, pitch, size, n_photons=10_000, seed=3)
     assert image.shape == (size, size, 3) and np.all(image >= 0)
-    _, r_total, details = validate.simulate_layered_reflectance(sigma_a[None], sigma_s[None], [64.0], [0.0, 12.0],
+    _, r_total, details = montecarlo.simulate_layered_reflectance(sigma_a[None], sigma_s[None], [64.0], [0.0, 12.0],
                                                                 n_photons=10_000, seed=4, return_details=True)
     captured = image.sum(axis=(0, 1)) * pitch**2
     np.testing.assert_allclose(captured, r_total, atol=4.0 * np.sqrt(2.0) * details["R_total_stderr"].max())
@@ -122,4 +121,4 @@ def test_spot_image_is_centred_and_holds_the_total_reflectance():
 def test_invalid_inputs_are_rejected(kwargs, message):
     kwargs = {"r_edges": EDGES, "n_photons": 100, **kwargs}
     with pytest.raises(ValueError, match=message):
-        validate.simulate_layered_reflectance(**kwargs)
+        montecarlo.simulate_layered_reflectance(**kwargs)

@@ -1,6 +1,6 @@
 """Multigrid for 7-point diffusion matrices on thin, finely layered grids: column relaxation, xy coarsening.
 
-The matrices of :mod:`sssfab.diffusion` couple each cell of a grid [nz, ny, nx]
+The matrices of :mod:`sssfab.diffusion.reference` couple each cell of a grid [nz, ny, nx]
 to its 6 neighbours. With 1 x 1 x 0.1 mm cells a z face conducts 100 times
 more than an x or y face, which defeats point smoothers and isotropic
 coarsening. The cure is semi-coarsening with line relaxation (Trottenberg,
@@ -238,7 +238,6 @@ class Level:
 
     def __init__(self, stencil: Stencil):
         self.stencil = stencil
-        nz = stencil.shape[0]
         diagonal = to_sublattices(stencil.diagonal, fill=1.0)  # [nz, 4, h, w]
         z_faces = to_sublattices(stencil.z)
         self.h, self.w = diagonal.shape[-2:]

@@ -51,19 +51,21 @@ from __future__ import annotations
 
 import logging
 import math
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import nlopt
 import numpy as np
 import scipy.sparse
 
-from . import optics, transport
+from . import config, optics, transport
 from .bssrdf import RadialProfile, radial_average
 from .io import CHANNEL_NAMES, InputError, SpotMeasurement, full_circle_radius_px, read_spot_measurement
+from .material import Material
 
 CHANNELS = 3
 LOG = logging.getLogger(__name__)
+_DEFAULTS = config.defaults("calibration")
 
 SIGMA_A_BOUNDS = (1e-5, 10.0)
 SIGMA_S_PRIME_BOUNDS = (0.01, 100.0)
@@ -75,104 +77,6 @@ _NODES_PER_PIXEL = 8
 _GRID_STEP_DECADES = 0.2
 _MAX_RANGE_ITERATIONS = 6
 _MIN_NOISE_PIXELS = 8
-
-
-def _channel_vector(value, material: str, field: str) -> np.ndarray:
-    try:
-        vector = np.array(value, dtype=float)
-    except (TypeError, ValueError):
-        raise ValueError(f"material {material!r}: {field} = {value!r}: expected 3 numbers (R, G, B) in mm^-1")
-    if vector.shape != (CHANNELS,) or not np.all(np.isfinite(vector)):
-        raise ValueError(f"material {material!r}: {field} = {value!r}: expected 3 finite numbers (R, G, B) in mm^-1")
-    vector.flags.writeable = False
-    return vector
-
-
-@dataclass(frozen=True)
-class Material:
-    """A homogeneous basis material: sigma_a, sigma_s_prime [3] in mm^-1, refractive index eta.
-
-    ``source`` says where the values came from: ``"config"`` or ``"measured <file>"``.
-    The arrays are read-only; materials compare and hash by value.
-    """
-
-    name: str
-    sigma_a: np.ndarray
-    sigma_s_prime: np.ndarray
-    eta: float = 1.5
-    source: str = "config"
-
-    def __post_init__(self):
-        if not isinstance(self.name, str) or not self.name:
-            raise ValueError(f"material name {self.name!r}: expected a non-empty string")
-        sigma_a = _channel_vector(self.sigma_a, self.name, "sigma_a")
-        sigma_s_prime = _channel_vector(self.sigma_s_prime, self.name, "sigma_s_prime")
-        if np.any(sigma_a < 0):
-            raise ValueError(f"material {self.name!r}: sigma_a = {sigma_a.tolist()}: expected values >= 0 (mm^-1)")
-        if np.any(sigma_s_prime <= 0):
-            raise ValueError(
-                f"material {self.name!r}: sigma_s_prime = {sigma_s_prime.tolist()}: expected values > 0 (mm^-1)"
-            )
-        if isinstance(self.eta, bool) or not isinstance(self.eta, (int, float, np.integer, np.floating)) \
-                or not (math.isfinite(self.eta) and self.eta >= 1.0):
-            raise ValueError(f"material {self.name!r}: eta = {self.eta!r}: expected a refractive index >= 1")
-        if not isinstance(self.source, str):
-            raise ValueError(f"material {self.name!r}: source = {self.source!r}: expected a string")
-        object.__setattr__(self, "sigma_a", sigma_a)
-        object.__setattr__(self, "sigma_s_prime", sigma_s_prime)
-        object.__setattr__(self, "eta", float(self.eta))
-
-    def _key(self):
-        return (self.name, tuple(self.sigma_a), tuple(self.sigma_s_prime), self.eta, self.source)
-
-    def __eq__(self, other):
-        return isinstance(other, Material) and self._key() == other._key()
-
-    def __hash__(self):
-        return hash(self._key())
-
-    @property
-    def sigma_t_prime(self) -> np.ndarray:
-        """Reduced extinction sigma_a + sigma_s' [3], mm^-1."""
-        return self.sigma_a + self.sigma_s_prime
-
-    @property
-    def sigma_tr(self) -> np.ndarray:
-        """Effective transport coefficient sqrt(3 sigma_a sigma_t') [3], mm^-1 (Jensen et al. 2001)."""
-        return np.sqrt(3.0 * self.sigma_a * self.sigma_t_prime)
-
-    @property
-    def albedo(self) -> np.ndarray:
-        """Reduced scattering albedo sigma_s' / sigma_t' [3]."""
-        return self.sigma_s_prime / self.sigma_t_prime
-
-    @property
-    def mfp_mm(self) -> np.ndarray:
-        """Transport mean free path 1 / sigma_t' [3], mm."""
-        return 1.0 / self.sigma_t_prime
-
-    def to_dict(self) -> dict:
-        return {
-            "name": self.name,
-            "sigma_a": self.sigma_a.tolist(),
-            "sigma_s_prime": self.sigma_s_prime.tolist(),
-            "eta": self.eta,
-            "source": self.source,
-        }
-
-    @classmethod
-    def from_dict(cls, entry: dict) -> "Material":
-        """The inverse of :meth:`to_dict`; ``eta`` and ``source`` are optional."""
-        if not isinstance(entry, dict):
-            raise ValueError(f"{entry!r}: expected an object with name, sigma_a, sigma_s_prime, eta, source")
-        required = {"name", "sigma_a", "sigma_s_prime"}
-        missing = sorted(required - set(entry))
-        if missing:
-            raise ValueError(f"missing key(s) {missing}: expected name, sigma_a, sigma_s_prime (eta, source optional)")
-        unknown = sorted(set(entry) - required - {"eta", "source"})
-        if unknown:
-            raise ValueError(f"unknown key(s) {unknown}: expected name, sigma_a, sigma_s_prime, eta, source")
-        return cls(**entry)
 
 
 @dataclass(frozen=True)
@@ -381,14 +285,6 @@ def _warn_at_bounds(path, sigma_a, sigma_s_prime) -> None:
                             "determine it", path, CHANNEL_NAMES[c], field, value, bounds)
 
 
-def _check_setting(key: str, value, minimum: float | None = None) -> None:
-    """A calibration setting must be a finite number, positive or at least ``minimum``."""
-    is_number = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    if not is_number or not math.isfinite(value) or (value <= 0 if minimum is None else value < minimum):
-        expected = "a positive number" if minimum is None else f"a number >= {minimum:g}"
-        raise InputError(f"calibration settings: {key} = {value!r}: expected {expected}")
-
-
 def _annuli(measurement: SpotMeasurement):
     """R = image / power (mm^-2 per unit power entering), the spot centre (px) and one-pixel annulus edges (mm)."""
     reflectance = measurement.image / measurement.power
@@ -403,8 +299,9 @@ def measured_profile(measurement: SpotMeasurement) -> RadialProfile:
     return radial_average(reflectance, measurement.pitch_mm, centre, edges)
 
 
-def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: float | None = None,
-              noise_floor: float = 10.0) -> CalibrationResult:
+def calibrate(measurement: SpotMeasurement, r_min_mfp: float = _DEFAULTS["r_min_mfp"],
+              r_max_mm: float | None = _DEFAULTS["r_max_mm"], noise_floor: float = _DEFAULTS["noise_floor"]
+              ) -> CalibrationResult:
     """Fit sigma_a and sigma_s' per channel of :func:`spot_profile` to a spot measurement (module docstring).
 
     r_min_mfp: the fit starts this many transport mean free paths from the
@@ -413,10 +310,7 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: fl
     Raises :class:`InputError` naming the file when a channel's fit range has
     fewer than ``MIN_FIT_SAMPLES`` annuli.
     """
-    _check_setting("r_min_mfp", r_min_mfp, minimum=0.0)
-    if r_max_mm is not None:
-        _check_setting("r_max_mm", r_max_mm)
-    _check_setting("noise_floor", noise_floor)
+    CalibrationSettings(r_min_mfp, r_max_mm, noise_floor)
     pitch = measurement.pitch_mm
     reflectance, centre, edges = _annuli(measurement)
     measured = radial_average(reflectance, pitch, centre, edges)
@@ -470,67 +364,92 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = 1.0, r_max_mm: fl
                              fit_range_mm=fit_range, relative_residual=residual, source_path=measurement.path)
 
 
-_SETTINGS_KEYS = {"r_min_mfp": 1.0, "r_max_mm": None, "noise_floor": 10.0, "eta": 1.5}
-_MEASURED_KEYS = {"name", "measurement"}
-_GIVEN_KEYS = {"name", "sigma_a", "sigma_s_prime", "eta"}
+@dataclass(frozen=True)
+class CalibrationSettings:
+    """The config's ``calibration`` section: the fit range (module docstring, step 4); checked by the schema."""
+
+    r_min_mfp: float = _DEFAULTS["r_min_mfp"]
+    r_max_mm: float | None = _DEFAULTS["r_max_mm"]
+    noise_floor: float = _DEFAULTS["noise_floor"]
+
+    def __post_init__(self):
+        config.with_defaults("calibration", asdict(self))
+
+    @classmethod
+    def from_config(cls, section: dict) -> "CalibrationSettings":
+        return cls(**config.with_defaults("calibration", section))
 
 
-def materials_from_config(entries, calibration_settings) -> tuple[list[Material], list[CalibrationResult]]:
-    """The basis materials of a config, calibrated or as given, in the order of ``entries``.
+@dataclass(frozen=True)
+class MaterialEntry:
+    """One basis material of the config: measured (``measurement``, a spot EXR) or given (sigma_a, sigma_s_prime)."""
 
-    entries: dicts ``{name, measurement: path}`` (calibrated from that spot
-    measurement, eta from the file) or ``{name, sigma_a: [3], sigma_s_prime: [3],
-    eta?}`` (taken as given, eta defaulting to the settings' eta); a key whose
-    value is None counts as absent (the config schema's default).
-    calibration_settings: ``r_min_mfp`` (1.0), ``r_max_mm`` (None),
-    ``noise_floor`` (10.0), ``eta`` (1.5). Returns the materials and the
-    calibration results of the measured ones.
-    """
-    settings = dict(_SETTINGS_KEYS)
-    for key, value in (calibration_settings or {}).items():
-        if key not in _SETTINGS_KEYS:
-            raise InputError(f"calibration settings: unknown key {key!r}: expected {', '.join(_SETTINGS_KEYS)}")
-        settings[key] = value
-    materials, results = [], []
-    for i, entry in enumerate(entries):
-        where = f"materials[{i}]"
-        if not isinstance(entry, dict) or not isinstance(entry.get("name"), str) or not entry["name"]:
-            raise InputError(f"{where} = {entry!r}: expected an object with a non-empty 'name'")
-        entry = {key: value for key, value in entry.items() if value is not None}  # null: not given
-        where = f"materials[{i}] ({entry['name']!r})"
-        keys = set(entry)
-        if "measurement" in keys:
-            unknown = sorted(keys - _MEASURED_KEYS)
-            if unknown:
-                raise InputError(f"{where}: unknown key(s) {unknown} beside 'measurement': expected name, measurement")
-            result = calibrate(read_spot_measurement(entry["measurement"]), settings["r_min_mfp"],
-                               settings["r_max_mm"], settings["noise_floor"])
-            result = replace(result, material=replace(result.material, name=entry["name"]))
-            if result.material.eta != settings["eta"]:
-                LOG.warning("%s: %s was measured with eta = %g, the other basis materials use %g", where,
-                            entry["measurement"], result.material.eta, settings["eta"])
-            results.append(result)
-            materials.append(result.material)
+    name: str
+    measurement: str | None = None
+    sigma_a: tuple | None = None
+    sigma_s_prime: tuple | None = None
+    eta: float | None = None
+
+
+@dataclass(frozen=True)
+class BasisMaterials:
+    """The config's ``materials`` section: the basis materials in order, each measured or given."""
+
+    entries: tuple[MaterialEntry, ...]
+
+    @classmethod
+    def from_config(cls, section: list) -> "BasisMaterials":
+        """The materials of a ``materials`` section; ConfigError names every entry that cannot be made."""
+        section = config.with_defaults("materials", section)
+        problems, seen = [], {}
+        for index, entry in enumerate(section):
+            where = f"materials[{index}] ({entry['name']!r})"
+            given = [key for key in ("sigma_a", "sigma_s_prime", "eta") if entry[key] is not None]
+            if entry["name"] in seen:
+                problems.append(f"materials[{index}].name: duplicate name {entry['name']!r} (also "
+                                f"materials[{seen[entry['name']]}]); names must be unique")
+            seen.setdefault(entry["name"], index)
+            if entry["measurement"] is not None and given:
+                problems.append(f"{where}: {given} given beside 'measurement': give either measurement or sigma_a "
+                                "and sigma_s_prime, not both")
+            elif entry["measurement"] is not None:
+                continue
+            elif entry["sigma_a"] is None or entry["sigma_s_prime"] is None:
+                missing = [key for key in ("sigma_a", "sigma_s_prime") if entry[key] is None]
+                problems.append(f"{where}: give a measurement, or both sigma_a and sigma_s_prime (three values each, "
+                                f"mm^-1); missing {' and '.join(missing)}")
+            else:
+                try:
+                    Material(entry["name"], entry["sigma_a"], entry["sigma_s_prime"], entry["eta"] or 1.0)
+                except ValueError as error:
+                    problems.append(f"materials[{index}]: {error}")
+        problems += config.missing_files(section, "materials")
+        if problems:
+            raise config.ConfigError(problems)
+        return cls(tuple(MaterialEntry(**{key: (tuple(value) if isinstance(value, list) else value)
+                                          for key, value in entry.items()}) for entry in section))
+
+    @property
+    def names(self) -> list[str]:
+        return [entry.name for entry in self.entries]
+
+
+def calibrate_materials(materials: BasisMaterials, settings: CalibrationSettings, eta: float
+                        ) -> tuple[list[Material], list[CalibrationResult]]:
+    """The basis materials, in order: measured ones calibrated from their spot EXR (eta from the file), given
+    ones as given (eta: their own, else ``eta``, the config's). Returns them and the calibration results of the
+    measured ones."""
+    found, results = [], []
+    for index, entry in enumerate(materials.entries):
+        if entry.measurement is None:
+            found.append(Material(entry.name, entry.sigma_a, entry.sigma_s_prime, entry.eta or eta, "config"))
             continue
-        unknown = sorted(keys - _GIVEN_KEYS)
-        missing = sorted({"sigma_a", "sigma_s_prime"} - keys)
-        if unknown or missing:
-            raise InputError(
-                f"{where}: " + (f"unknown key(s) {unknown}" if unknown else f"missing key(s) {missing}")
-                + ": expected name and measurement, or name, sigma_a, sigma_s_prime and optionally eta"
-            )
-        try:
-            materials.append(Material(entry["name"], entry["sigma_a"], entry["sigma_s_prime"],
-                                      entry.get("eta", settings["eta"]), "config"))
-        except ValueError as error:
-            raise InputError(f"{where}: {error}") from error
-    check_unique_names(materials, "materials")
-    return materials, results
-
-
-def check_unique_names(materials, where: str) -> None:
-    """Raise InputError (naming ``where``) if two materials share a name."""
-    names = [material.name for material in materials]
-    duplicates = sorted({name for name in names if names.count(name) > 1})
-    if duplicates:
-        raise InputError(f"{where}: duplicate name(s) {duplicates}: expected unique names")
+        result = calibrate(read_spot_measurement(entry.measurement), settings.r_min_mfp, settings.r_max_mm,
+                           settings.noise_floor)
+        result = replace(result, material=replace(result.material, name=entry.name))
+        if result.material.eta != eta:
+            LOG.warning("materials[%d] (%r): %s was measured with eta = %g, the other basis materials use %g", index,
+                        entry.name, entry.measurement, result.material.eta, eta)
+        results.append(result)
+        found.append(result.material)
+    return found, results

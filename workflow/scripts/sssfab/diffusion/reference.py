@@ -126,7 +126,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
-from .optics import boundary_coefficient, dipole_total_reflectance
+from ..optics import boundary_coefficient, dipole_total_reflectance
 
 CHANNELS = 3
 DIRECT_SOLVE_CELLS = 20_000  # above this, conjugate gradients (a sparse LU fills in badly in 3D)
@@ -261,9 +261,9 @@ class Operator:
 
     def solve(self, rhs: np.ndarray, tolerance: float = CG_TOLERANCE, initial: np.ndarray | None = None) -> np.ndarray:
         """M^{-1} rhs for rhs [n_cells, n]: a direct solve for small grids, else conjugate gradients
-        preconditioned by a column-relaxing multigrid V-cycle (:mod:`sssfab.multigrid`), all right-hand
+        preconditioned by a column-relaxing multigrid V-cycle (:mod:`sssfab.diffusion.multigrid`), all right-hand
         sides at once, each to |M x - rhs| <= tolerance |rhs|, starting from ``initial`` (as rhs; default 0,
-        :meth:`sssfab.multigrid.ColumnMultigrid.solve`; the direct solve needs none)."""
+        :meth:`sssfab.diffusion.multigrid.ColumnMultigrid.solve`; the direct solve needs none)."""
         if self.kappa.size <= DIRECT_SOLVE_CELLS:
             if not hasattr(self, "_lu"):
                 self._lu = scipy.sparse.linalg.splu(self.matrix)
@@ -271,7 +271,7 @@ class Operator:
         return self.multigrid().solve(rhs, tolerance, initial=initial)[0]
 
     def multigrid(self):
-        """The (cached) :class:`sssfab.multigrid.ColumnMultigrid` of the matrix."""
+        """The (cached) :class:`sssfab.diffusion.multigrid.ColumnMultigrid` of the matrix."""
         if not hasattr(self, "_multigrid"):
             from .multigrid import ColumnMultigrid
 
@@ -532,20 +532,3 @@ def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tu
         balance[c] = float(np.sum(out[:, c])) * grid.pixel_area + absorbed + lost
     return out.reshape(ny, nx, CHANNELS), balance
 
-
-IMPLEMENTATIONS = ("reference", "opencl")
-
-
-def implementation(name: str):
-    """The module whose ``responses`` and ``objective_and_gradient`` serve: ``name`` is "reference"
-    (this float64 NumPy/SciPy module) or "opencl" (:mod:`sssfab.diffusion_cl`, same interface,
-    its device chosen by argument or ``SSSFAB_OPENCL_DEVICE``)."""
-    if name == "reference":
-        from . import diffusion
-
-        return diffusion
-    if name == "opencl":
-        from . import diffusion_cl
-
-        return diffusion_cl
-    raise ValueError(f"diffusion implementation must be one of {IMPLEMENTATIONS}, got {name!r}")

@@ -2,12 +2,12 @@
 
 The config's ``diffusion`` section (schema: ``workflow/schemas/config.schema.yaml``)
 becomes an :class:`Engine`. Its methods have the interface of
-:func:`sssfab.diffusion.responses` and :func:`sssfab.diffusion.objective_and_gradient`:
+:func:`sssfab.diffusion.reference.responses` and :func:`sssfab.diffusion.reference.objective_and_gradient`:
 
 * ``implementation: reference``: the float64 NumPy/SciPy solver of
-  :mod:`sssfab.diffusion`, lights probed in patterns (:mod:`sssfab.probing`) at
+  :mod:`sssfab.diffusion.reference`, lights probed in patterns (:mod:`sssfab.diffusion.probing`) at
   ``tolerance``, ``workers`` threads;
-* ``implementation: opencl``: :mod:`sssfab.diffusion_cl` on ``device`` (or the
+* ``implementation: opencl``: :mod:`sssfab.diffusion.opencl` on ``device`` (or the
   device its selection rule finds) in ``precision``, with the same probing
   patterns, conjugate gradients preconditioned by the same column multigrid,
   solved to the implementation's fixed tolerance (its responses equal the
@@ -22,7 +22,7 @@ costs is stated in the schema.
 :meth:`Engine.objective_and_depth_gradient` is what an optimiser of a layered
 volume calls: E and its gradient with respect to the boundary depths, with the
 channels whose coefficients are equal in every material tied (one adjoint
-solve per pattern for all of them, :mod:`sssfab.probing`, "Tied channels").
+solve per pattern for all of them, :mod:`sssfab.diffusion.probing`, "Tied channels").
 The window W(tolerance) of a volume, which sets the probing spacing, is
 computed once per volume and kept for the next call on the same one.
 """
@@ -30,57 +30,45 @@ computed once per volume and kept for the next call on the same one.
 from __future__ import annotations
 
 import hashlib
-import re
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
-from . import diffusion, probing
-from .diffusion import Boundaries, Grid
-from .volume import LayeredVolume, boundary_gradient, voxelise
+from .. import config
+from ..volume import LayeredVolume, boundary_gradient, voxelise
+from . import probing
+from .reference import Boundaries, Grid
+
+SECTION = "diffusion"
+_DEFAULTS = config.defaults(SECTION)
 
 
 @dataclass(frozen=True)
 class Engine:
-    """The settings of the config's ``diffusion`` section (module docstring)."""
+    """The settings of the config's ``diffusion`` section (module docstring); defaults and ranges are the
+    schema's, which every construction checks (:func:`sssfab.config.with_defaults`)."""
 
-    implementation: str = "reference"
-    device: str | None = None
-    precision: str = "auto"
-    simulation_z_mm: float | None = None
-    simulation_z_growth: float = 1.0
-    simulation_z_max_mm: float | None = None
-    tolerance: float = probing.TOLERANCE
-    workers: int = 2
+    implementation: str = _DEFAULTS["implementation"]
+    device: str | None = _DEFAULTS["device"]
+    precision: str = _DEFAULTS["precision"]
+    simulation_z_mm: float | None = _DEFAULTS["simulation_z_mm"]
+    simulation_z_growth: float = _DEFAULTS["simulation_z_growth"]
+    simulation_z_max_mm: float | None = _DEFAULTS["simulation_z_max_mm"]
+    tolerance: float = _DEFAULTS["tolerance"]
+    workers: int = _DEFAULTS["workers"]
     _windows: dict = field(default_factory=dict, init=False, compare=False, repr=False)  # volume digest -> W
 
     def __post_init__(self):
-        if self.implementation not in diffusion.IMPLEMENTATIONS:
-            raise ValueError(f"diffusion.implementation must be one of {diffusion.IMPLEMENTATIONS}, "
-                             f"got {self.implementation!r}")
-        if self.device is not None and not re.fullmatch(r"[0-9]+:[0-9]+", str(self.device)):
-            raise ValueError(f"diffusion.device must be 'platform:device' indices or null, got {self.device!r}")
-        if self.precision not in ("auto", "double", "single"):
-            raise ValueError(f"diffusion.precision must be auto, double or single, got {self.precision!r}")
-        if self.simulation_z_mm is not None and not self.simulation_z_mm > 0:
-            raise ValueError(f"diffusion.simulation_z_mm must be positive or null, got {self.simulation_z_mm}")
-        if not 1.0 <= self.simulation_z_growth <= 2.0:
-            raise ValueError(f"diffusion.simulation_z_growth must be in [1, 2], got {self.simulation_z_growth}")
-        if self.simulation_z_max_mm is not None and not self.simulation_z_max_mm > 0:
-            raise ValueError(f"diffusion.simulation_z_max_mm must be positive or null, got {self.simulation_z_max_mm}")
-        if not 0 < self.tolerance <= 0.1:
-            raise ValueError(f"diffusion.tolerance must be in (0, 0.1], got {self.tolerance}")
-        if self.workers < 1:
-            raise ValueError(f"diffusion.workers must be at least 1, got {self.workers}")
+        config.with_defaults(SECTION, self.to_config())
 
     @classmethod
     def from_config(cls, section: dict) -> "Engine":
-        """The engine of a (schema-validated) ``diffusion`` section; absent keys take the defaults."""
-        settings = {name for name, spec in cls.__dataclass_fields__.items() if spec.init}
-        unknown = sorted(set(section) - settings)
-        if unknown:
-            raise ValueError(f"diffusion: unknown key(s) {unknown}")
-        return cls(**section)
+        """The engine of a ``diffusion`` section; absent keys take the schema's defaults."""
+        return cls(**config.with_defaults(SECTION, section))
+
+    def to_config(self) -> dict:
+        """The ``diffusion`` section of these settings."""
+        return {spec.name: getattr(self, spec.name) for spec in fields(self) if spec.init}
 
     def voxelise(self, volume: LayeredVolume, materials) -> tuple[np.ndarray, np.ndarray, Grid]:
         """kappa, sigma_a [nz, Ny, Nx, 3] (mm, mm^-1) and the simulation grid of a volume: cells
@@ -122,15 +110,15 @@ class Engine:
         return self._windows[key]
 
     def _spacing(self, kappa, sigma_a, grid, window, boundaries) -> int:
-        """The probing spacing for windows of radius ``window`` (:func:`sssfab.probing.spacing_of`)."""
+        """The probing spacing for windows of radius ``window`` (:func:`sssfab.diffusion.probing.spacing_of`)."""
         return probing.spacing_of(window, self.window(kappa, sigma_a, grid, boundaries))
 
     def responses(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
                   boundaries: Boundaries = Boundaries()) -> np.ndarray:
-        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.responses`."""
+        """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.reference.responses`."""
         spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
-            from . import diffusion_cl
+            from . import opencl as diffusion_cl
 
             return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
                                           **self._opencl_options())
@@ -139,12 +127,12 @@ class Engine:
 
     def objective_and_gradient(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                                boundaries: Boundaries = Boundaries(), *, tied: bool = False):
-        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.objective_and_gradient`;
-        ``tied``: per group of equal channels instead, as :func:`sssfab.probing.objective_and_gradient`."""
+        """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.reference.objective_and_gradient`;
+        ``tied``: per group of equal channels instead, as :func:`sssfab.diffusion.probing.objective_and_gradient`."""
         window = (target.shape[2] - 1) // 2 if target.ndim == 5 else 0
         spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
-            from . import diffusion_cl
+            from . import opencl as diffusion_cl
 
             return diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
                                                        tied=tied, **self._opencl_options())

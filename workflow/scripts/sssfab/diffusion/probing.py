@@ -1,7 +1,7 @@
 """Probing: many point lights share one diffusion solve, and the window that keeps it exact to a tolerance.
 
 Conventions, lights, responses and the objective are those of
-:mod:`sssfab.diffusion`, whose operator, sources and detector this module
+:mod:`sssfab.diffusion.reference`, whose operator, sources and detector this module
 calls; only the grouping of lights into solves is new.
 
 Window. A light's response R'_d(x_i, x_o) falls off with the distance from
@@ -29,9 +29,9 @@ beyond W against the tolerance on heterogeneous volumes.
 
 Probing. The lights of a pattern, a lattice of spacing s in x and y at one of
 the s^2 offsets, share one solve: the right-hand side is the sum of their
-sources (:func:`sssfab.diffusion.lights_rhs`), the solution the sum of their
+sources (:func:`sssfab.diffusion.reference.lights_rhs`), the solution the sum of their
 fields, and each light's window is read from the common solution
-(:func:`sssfab.diffusion._emergent`). Light i's window of radius W then also
+(:func:`sssfab.diffusion.reference._emergent`). Light i's window of radius W then also
 holds the responses of the pattern's other lights j at pixels at least
 s - W from them; with s = W + W(tolerance) + 1 those pixels lie beyond j's
 window W(tolerance), where all of j's responses together hold ``tolerance``
@@ -44,7 +44,7 @@ so where the volume changes little over a pixel, a pattern's field is close to
 its neighbour's shifted by that pixel. :func:`pattern_runs` orders the offsets
 as a serpentine (rows of offsets left to right, then right to left), each one
 pixel from the one before, and cuts it into runs; the solves of a run start
-(:meth:`sssfab.multigrid.ColumnMultigrid.solve`'s ``initial``) from the field
+(:meth:`sssfab.diffusion.multigrid.ColumnMultigrid.solve`'s ``initial``) from the field
 of its previous pattern shifted by one pixel, S(phi_1), or where the two
 previous steps moved the same way, from the linear extrapolation
 2 S(phi_1) - S(S(phi_2)) of the last two fields (phi_1 the last). On the
@@ -74,7 +74,7 @@ Gradient. The probed objective E_p sums Eq. 3 over the windows read from the
 pattern fields Phi_p = M^-1 sum_{i in p} b_i. Its adjoint right-hand side is
 the sum of the lights' adjoint sources over their (disjoint) windows, and
 dE_p/dp = sum_p [sum_o D_p(o) Phi_p . db_o/dp + Psi_p . (db_p/dp - dM/dp Phi_p)]
-with the terms of :mod:`sssfab.diffusion` (face products of Phi and Psi, the
+with the terms of :mod:`sssfab.diffusion.reference` (face products of Phi and Psi, the
 boundary faces, and the sources and detectors of the columns). This is the
 exact gradient of E_p; it differs from that of E by the cross terms of
 different lights of a pattern (Psi_j with Phi_i, D_j with Phi_i), which meet
@@ -92,9 +92,9 @@ from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 
-from . import diffusion
-from .diffusion import CHANNELS, Boundaries, Grid, Operator
+from . import reference as diffusion
 from .multigrid import Stencil, shifted
+from .reference import CHANNELS, Boundaries, Grid, Operator
 
 LOG = logging.getLogger(__name__)
 
@@ -130,7 +130,7 @@ def stack_window(kappa: np.ndarray, sigma_a: np.ndarray, spacing: tuple[float, f
                  boundaries: Boundaries = Boundaries(), tolerance: float = TOLERANCE, z_cells=None) -> int:
     """W(tolerance) (pixels) of a laterally uniform stack of the column kappa, sigma_a [nz, 3] (mm, mm^-1)
     with cells ``spacing`` (hz, hy, hx) mm (``z_cells``: their depths on a graded grid, as
-    :class:`sssfab.diffusion.Grid`); the largest over channels (module docstring)."""
+    :class:`sssfab.diffusion.reference.Grid`); the largest over channels (module docstring)."""
     nz = kappa.shape[0]
     if kappa.shape != (nz, CHANNELS) or sigma_a.shape != (nz, CHANNELS):
         raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be one column [nz, 3]")
@@ -234,7 +234,7 @@ def probing_spacing(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: 
 
 
 def _pattern_sources(sources: diffusion.ColumnSources, group: list[np.ndarray]) -> np.ndarray:
-    """Right-hand sides [n_cells, len(group)]: the sum of :func:`sssfab.diffusion.lights_rhs` over each
+    """Right-hand sides [n_cells, len(group)]: the sum of :func:`sssfab.diffusion.reference.lights_rhs` over each
     pattern's lights, which lie in distinct columns."""
     nz, n_pixels = sources.weights.shape
     rhs = np.zeros((nz, n_pixels, len(group)))
@@ -244,7 +244,7 @@ def _pattern_sources(sources: diffusion.ColumnSources, group: list[np.ndarray]) 
 
 
 def _read_windows(emergent: np.ndarray, flat: np.ndarray, inside: np.ndarray) -> np.ndarray:
-    """R'_d [n_lights, 2W+1, 2W+1] over the lights' windows (:func:`sssfab.diffusion._window_gather`) from their
+    """R'_d [n_lights, 2W+1, 2W+1] over the lights' windows (:func:`sssfab.diffusion.reference._window_gather`) from their
     pattern's detected field [n_pixels]."""
     return np.where(inside, emergent[flat], 0.0)
 
@@ -367,7 +367,7 @@ def _check(kappa, sigma_a, grid, window, workers):
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
               boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
               tolerance: float = TOLERANCE, workers: int = 1) -> np.ndarray:
-    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) of :func:`sssfab.diffusion.responses`, by probing.
+    """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) of :func:`sssfab.diffusion.reference.responses`, by probing.
 
     ``spacing``: of the lights that share a solve (default :func:`probing_spacing`);
     ``tolerance``: the probing error it is chosen for, and the solves' accuracy (module docstring);
@@ -406,7 +406,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
                            tolerance: float = TOLERANCE, workers: int = 1, tied: bool = False):
     """E_p and its gradient dE_p/dkappa, dE_p/dsigma_a [nz, ny, nx, 3] by probing (module docstring), for
-    ``target`` [ny, nx, 2W+1, 2W+1, 3] as :func:`sssfab.diffusion.objective_and_gradient` (sigma_a > 0);
+    ``target`` [ny, nx, 2W+1, 2W+1, 3] as :func:`sssfab.diffusion.reference.objective_and_gradient` (sigma_a > 0);
     the keywords as :func:`responses`.
 
     ``tied``: the gradients are [nz, ny, nx, G] instead, entry g the sum over the channels of group g of

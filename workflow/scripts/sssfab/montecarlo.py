@@ -51,40 +51,20 @@ same numbers bit for bit. MCX treats seeds <= 0 as "seed from the clock"; this
 module never passes one. Another device or a different OpenCL thread count
 gives a different (statistically equivalent) sample.
 
-OpenCL setup. pmcxcl's wheel bundles its own OpenCL ICD loader, which finds a
-device only through vendor files. On first use this module (1) preloads the
-system ``libstdc++.so.6`` with RTLD_GLOBAL (without it PoCL's kernel compiler
-fails with "'stdint.h' file not found"), and (2) unless ``OCL_ICD_VENDORS`` is
-already set, writes a vendor folder under the user cache (``$XDG_CACHE_HOME``
-or ``~/.cache``, else the temporary folder) holding a ``.icd`` file that names
-the PoCL CPU driver shipped in the pyopencl wheel (``pyopencl/.libs``), plus
-copies of any system vendor files in /etc/OpenCL/vendors (so a real GPU stays
-visible and comes first), and points ``OCL_ICD_VENDORS`` at it, all before
-pmcxcl is imported. MCX's console output is captured; set
-``SSSFAB_MCX_VERBOSE=1`` to let it through.
+OpenCL: pmcxcl is loaded through :func:`sssfab.opencl_runtime.load_pmcxcl`, which sets up
+its OpenCL drivers first.
 """
 
 from __future__ import annotations
 
-import contextlib
-import ctypes
-import ctypes.util
-import glob
-import importlib.util
-import io
 import math
-import os
-import sys
-import tempfile
-import threading
 import time
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
-from .io import atomic_path
+from . import opencl_runtime
 
 CHANNELS = 3
 #: At most this many photons go into one MCX run; more are split into runs of this size.
@@ -107,128 +87,6 @@ _SPEED_OF_LIGHT_MM_S = 299_792_458e3
 #: Default block of simulate_spot_image (mm): lateral extent and depth (the paper's 100 x 100 x 64 mm block).
 SPOT_BLOCK_LATERAL_MM = 100.0
 SPOT_BLOCK_DEPTH_MM = 64.0
-
-_lock = threading.Lock()
-_pmcxcl = None
-
-
-# --------------------------------------------------------------------------- OpenCL setup
-
-
-def _cache_folder() -> Path:
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    for root in (Path(base) / "sssfab", Path(tempfile.gettempdir()) / f"sssfab-{os.getuid()}"):
-        try:
-            root.mkdir(parents=True, exist_ok=True)
-            probe = root / f".probe-{os.getpid()}"
-            probe.write_text("")
-            probe.unlink()
-            return root
-        except OSError:
-            continue
-    raise RuntimeError("sssfab.validate: no writable cache folder for the OpenCL vendor file "
-                       "(tried $XDG_CACHE_HOME/sssfab, ~/.cache/sssfab and the temporary folder)")
-
-
-def _pocl_library() -> str:
-    """Absolute path of the PoCL driver shipped in the pyopencl wheel."""
-    spec = importlib.util.find_spec("pyopencl")
-    folders = list(spec.submodule_search_locations or []) if spec is not None else []
-    for folder in folders:
-        found = sorted(glob.glob(os.path.join(folder, ".libs", "libpocl*.so*")))
-        if found:
-            return os.path.realpath(found[0])
-    raise RuntimeError("sssfab.validate: no PoCL OpenCL driver found (expected pyopencl/.libs/libpocl*.so "
-                       "from the pyopencl and pocl-binary-distribution wheels); install them, or set "
-                       "OCL_ICD_VENDORS to a folder of OpenCL vendor (.icd) files")
-
-
-def _write_if_changed(path: Path, text: str) -> None:
-    if path.is_file() and path.read_text() == text:
-        return
-    with atomic_path(path) as temporary:
-        temporary.write_text(text)
-
-
-def _opencl_vendor_folder() -> Path:
-    """A folder of OpenCL vendor files: the system's ones first, then PoCL from the pyopencl wheel."""
-    folder = _cache_folder() / "opencl-vendors"
-    folder.mkdir(exist_ok=True)
-    wanted = {"zz-sssfab-pocl.icd": _pocl_library() + "\n"}
-    for system_file in sorted(glob.glob("/etc/OpenCL/vendors/*.icd")):
-        with contextlib.suppress(OSError):
-            wanted["sys-" + os.path.basename(system_file)] = Path(system_file).read_text()
-    for stale in folder.glob("*.icd"):
-        if stale.name not in wanted:
-            with contextlib.suppress(OSError):
-                stale.unlink()
-    for name, text in wanted.items():
-        _write_if_changed(folder / name, text)
-    return folder
-
-
-class _Captured:
-    text = ""
-
-
-@contextlib.contextmanager
-def _captured_output():
-    """Capture what is printed to stdout/stderr, from Python and from C, inside the block."""
-    captured = _Captured()
-    if os.environ.get("SSSFAB_MCX_VERBOSE"):
-        yield captured
-        return
-    libc = ctypes.CDLL(None)
-    for stream in (sys.stdout, sys.stderr):
-        with contextlib.suppress(Exception):
-            stream.flush()
-    try:
-        saved = [os.dup(1), os.dup(2)]
-    except OSError:
-        yield captured
-        return
-    python_text = io.StringIO()
-    with tempfile.TemporaryFile() as sink:
-        try:
-            os.dup2(sink.fileno(), 1)
-            os.dup2(sink.fileno(), 2)
-            with contextlib.redirect_stdout(python_text), contextlib.redirect_stderr(python_text):
-                yield captured
-        finally:
-            libc.fflush(None)
-            os.dup2(saved[0], 1)
-            os.dup2(saved[1], 2)
-            for fd in saved:
-                os.close(fd)
-            sink.seek(0)
-            captured.text = python_text.getvalue() + sink.read().decode(errors="replace")
-
-
-def _load_pmcxcl():
-    """Import pmcxcl after the OpenCL setup of the module docstring; checks that a device exists."""
-    global _pmcxcl
-    with _lock:
-        if _pmcxcl is not None:
-            return _pmcxcl
-        ctypes.CDLL(ctypes.util.find_library("stdc++") or "libstdc++.so.6", mode=ctypes.RTLD_GLOBAL)
-        if not os.environ.get("OCL_ICD_VENDORS"):
-            os.environ["OCL_ICD_VENDORS"] = str(_opencl_vendor_folder())
-        with _captured_output() as log:
-            import pmcxcl
-
-            try:
-                devices = pmcxcl.gpuinfo()
-            except RuntimeError as error:
-                devices, failure = [], error
-            else:
-                failure = None
-        if not devices:
-            raise RuntimeError(
-                f"sssfab.validate: pmcxcl finds no OpenCL device ({failure}); OCL_ICD_VENDORS="
-                f"{os.environ.get('OCL_ICD_VENDORS')!r}. Output:\n{log.text[-2000:]}")
-        _pmcxcl = pmcxcl
-        return pmcxcl
-
 
 # --------------------------------------------------------------------------- inputs
 
@@ -382,7 +240,7 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
     x_mm, y_mm: exit position relative to the beam (mm, within +-lateral_mm/2 by the cyclic wrap);
     weight: power each carries out (fraction of one launched photon). Returns the channel's totals.
     """
-    pmcxcl = _load_pmcxcl()
+    pmcxcl = opencl_runtime.load_pmcxcl()
     totals = _Totals()
     n_layers = len(thickness)
     mua = np.asarray(sigma_a, dtype=float)
@@ -393,7 +251,7 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
                           _mcx_seed(seed, channel, run), energy_check)
         n_lateral, _, n_z = cfg["vol"].shape
         start = time.perf_counter()
-        with _captured_output() as log:
+        with opencl_runtime.captured_output() as log:
             try:
                 result = pmcxcl.run(cfg)
             except Exception as error:  # pmcxcl raises plain exceptions with MCX's message
@@ -402,10 +260,10 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
                 failure = None
         totals.runtime_s += time.perf_counter() - start
         if failure is not None:
-            raise RuntimeError(f"sssfab.validate: MCX failed ({failure}). Output:\n{log.text[-3000:]}") from failure
+            raise RuntimeError(f"sssfab.montecarlo: MCX failed ({failure}). Output:\n{log.text[-3000:]}") from failure
         detp = np.asarray(result.get("detp", np.zeros((n_layers + 6, 0))), dtype=np.float32)
         if detp.ndim != 2 or detp.shape[0] != n_layers + 6:
-            raise RuntimeError(f"sssfab.validate: MCX detected-photon data of shape {detp.shape}: expected "
+            raise RuntimeError(f"sssfab.montecarlo: MCX detected-photon data of shape {detp.shape}: expected "
                                f"[{n_layers} partial paths + 3 exit position + 3 exit direction, n]")
         detp = detp[:, np.lexsort(detp)]  # canonical order: the same sums whatever the thread timing
         path_mm = detp[:n_layers].astype(float) * voxel_mm
@@ -414,7 +272,7 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
         top = z < 0.5
         bottom = z > n_z - 0.5
         if not np.all(top | bottom):
-            raise RuntimeError(f"sssfab.validate: {int(np.sum(~(top | bottom)))} photons left through a cyclic "
+            raise RuntimeError(f"sssfab.montecarlo: {int(np.sum(~(top | bottom)))} photons left through a cyclic "
                                "side face; expected exits through the top and bottom faces only")
         w_top, w_bottom = weight[top], weight[bottom]
         tally((x[top] - n_lateral / 2.0) * voxel_mm, (y[top] - n_lateral / 2.0) * voxel_mm, w_top)

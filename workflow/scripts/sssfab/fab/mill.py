@@ -1,0 +1,104 @@
+"""The milling machine's settings: the config's ``fabrication.mill`` section as one checked object.
+
+:class:`MillSettings` holds the tool table and the tools each operation uses,
+the cutting data per material, how the programs cut and how they are checked;
+its :attr:`~MillSettings.split` part (:class:`sssfab.fab.split.SplitSettings`)
+is what the split stage reads, so that a change of the feeds does not split
+the layers again. Every check the schema cannot express is made once, here,
+with messages naming the full config key.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .. import config
+from .split import SplitSettings
+from .tools import Tool
+
+SECTION = "fabrication.mill"
+WORK_OFFSETS = ("G54", "G55", "G56", "G57", "G58", "G59")
+
+
+@dataclass(frozen=True)
+class CuttingData:
+    """Spindle speed (rpm) and feeds (mm/min) of one material."""
+
+    spindle_rpm: float
+    feed_mm_min: float
+    plunge_mm_min: float
+
+
+@dataclass(frozen=True)
+class MillSettings:
+    """The ``fabrication.mill`` section (module docstring); lengths in mm, feeds in mm/min."""
+
+    tools: dict[int, Tool]
+    roughing_tool: Tool
+    rest_tools: tuple[Tool, ...]  # largest first
+    finishing_tool: Tool
+    stepdown_mm: float
+    roughing_stepover: float
+    finish_allowance_mm: float
+    finishing_stepover_mm: float
+    safe_height_mm: float
+    work_offset: str
+    chord_tolerance_mm: float
+    rapid_mm_min: float
+    coolant: bool
+    verify_pitch_mm: float
+    cutting_default: CuttingData
+    cutting_materials: dict[str, CuttingData]
+    split: SplitSettings
+
+    @classmethod
+    def from_config(cls, section: dict) -> "MillSettings":
+        """The settings of a ``fabrication.mill`` section; ConfigError names every problem."""
+        values = config.with_defaults(SECTION, section)
+        split = SplitSettings.from_config({key: values[key] for key in SplitSettings.KEYS})
+        tools = split.tools
+        problems = []
+        chosen = {}
+        for key, number in [("roughing_tool", values["roughing_tool"])] + [
+                (f"rest_tools[{k}]", n) for k, n in enumerate(values["rest_tools"])]:
+            if number not in tools:
+                problems.append(f"{SECTION}.{key}: tool {number} is not in {SECTION}.tools (numbers {sorted(tools)})")
+                continue
+            chosen[key] = tools[number]
+            if tools[number].flute_length_mm < values["stepdown_mm"]:
+                problems.append(f"{SECTION}.{key}: tool {number}'s flutes ({tools[number].flute_length_mm} mm) are "
+                                f"shorter than {SECTION}.stepdown_mm = {values['stepdown_mm']}")
+        roughing = chosen.get("roughing_tool")
+        if roughing is not None and roughing.kind != "flat":
+            problems.append(f"{SECTION}.roughing_tool: tool {roughing.number} is a ball end mill; roughing needs a "
+                            "flat one")
+        if problems:
+            raise config.ConfigError(problems)
+        rest = sorted((chosen[f"rest_tools[{k}]"] for k in range(len(values["rest_tools"]))),
+                      key=lambda tool: -tool.diameter_mm)
+        cutting = values["cutting"]
+        return cls(
+            tools=tools, roughing_tool=roughing, rest_tools=tuple(rest), finishing_tool=split.finishing_tool,
+            stepdown_mm=values["stepdown_mm"], roughing_stepover=values["roughing_stepover"],
+            finish_allowance_mm=values["finish_allowance_mm"], finishing_stepover_mm=values["finishing_stepover_mm"],
+            safe_height_mm=values["safe_height_mm"], work_offset=values["work_offset"],
+            chord_tolerance_mm=values["chord_tolerance_mm"], rapid_mm_min=values["rapid_mm_min"],
+            coolant=values["coolant"], verify_pitch_mm=values["verify_pitch_mm"],
+            cutting_default=CuttingData(**cutting["default"]),
+            cutting_materials={name: CuttingData(**data) for name, data in cutting["materials"].items()},
+            split=split,
+        )
+
+    def material_problems(self, names) -> list[str]:
+        """What keeps ``names``, the basis materials, from this machine: nothing (each layer is milled from a block)."""
+        return []
+
+    def cutting(self, material: str) -> CuttingData:
+        """The cutting data of ``material`` (``cutting.materials``), else the default."""
+        return self.cutting_materials.get(material, self.cutting_default)
+
+    @property
+    def roughing_tools(self) -> tuple[Tool, ...]:
+        """The tools that cut in levels within the stepdown: the roughing tool and the rest tools."""
+        return (self.roughing_tool,) + self.rest_tools
+
