@@ -53,7 +53,7 @@ diffusion:
   device: null                 # "platform:device"; null: SSSFAB_OPENCL_DEVICE, PYOPENCL_CTX, first GPU, first CPU
   precision: auto
   simulation_z_mm: null        # null: the hardware's z voxel (the top cell's depth if graded)
-  simulation_z_growth: 1.0     # above 1: each cell this many times deeper than the one above
+  simulation_z_growth: 1.3     # above 1: each cell this many times deeper than the one above (1: equal cells)
   simulation_z_max_mm: null    # deepest cell of a graded grid
   tolerance: 1.0e-3
   workers: 2

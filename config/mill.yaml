@@ -1,5 +1,6 @@
 # The milling machine of the paper (Sec. 5): three basis materials milled from substrate
-# blocks, at most three layers of at least 1 mm, voxels 1.0 x 1.0 x 0.1 mm, a 130 mm cube.
+# blocks, at most three layers of at least 1 mm, voxels 1.0 x 1.0 x 0.1 mm, a 130 mm cube,
+# mapping the built-in veined marble (32 x 32 pixels of 1 mm, a heterogeneous target).
 # The material measurements are illustrative samples (config/samples/measurements/).
 #   snakemake --configfile config/mill.yaml
 
@@ -18,3 +19,8 @@ hardware:
   min_layer_mm: 1.0
   voxel_mm: [1.0, 1.0, 0.1]
   volume_mm: [130.0, 130.0, 130.0]
+  max_boundary_step_mm: 0.3  # what the 2 mm ball finishing tool cuts at 1 mm columns
+
+target:
+  preset: null
+  sample: marble

@@ -1,5 +1,6 @@
 # The multi-material 3D printer of the paper (Sec. 5): a resin and a support material,
-# six layers of at least 0.1 mm, voxels of 0.1 mm, a 100 x 100 x 30 mm volume.
+# six layers of at least 0.1 mm, voxels of 0.1 mm, a 100 x 100 x 30 mm volume, mapping the
+# built-in jade-like target (32 x 32 pixels of 1 mm, each 10 x 10 printer voxels).
 # The material measurements are illustrative samples (config/samples/measurements/).
 #   snakemake --configfile config/printer.yaml
 
@@ -17,3 +18,7 @@ hardware:
   min_layer_mm: 0.1
   voxel_mm: [0.1, 0.1, 0.1]
   volume_mm: [100.0, 100.0, 30.0]
+
+target:
+  preset: null
+  sample: jade

@@ -194,7 +194,7 @@ def pixel_averaged_optics(layers, pitch, window):
     nodes, weights = np.polynomial.legendre.leggauss(16)
     offset = np.concatenate([(nodes - 1) * pitch / 2, (nodes + 1) * pitch / 2])
     weight = np.concatenate([weights, weights]) * pitch / 2 * (pitch - np.abs(offset)) / pitch**2
-    dy, dx = diffusion.window_offsets(window)
+    dy, dx = np.mgrid[-window : window + 1, -window : window + 1]
     x = dx[..., None, None] * pitch + offset[:, None]
     y = dy[..., None, None] * pitch + offset[None, :]
     r = np.hypot(x, y)
@@ -331,10 +331,10 @@ def test_a_graded_grid_is_near_fine_equal_cells_with_fewer_cells_than_coarse_one
         kappa, sigma_a, grid = engine.voxelise(volume, materials)
         return diffusion.point_response(kappa, sigma_a, grid, (8, 8))[0], grid.shape[0]
 
-    fine, _ = response(Engine(simulation_z_mm=0.05))
+    fine, _ = response(Engine(simulation_z_mm=0.05, simulation_z_growth=1.0))
     graded, cells = response(Engine(simulation_z_mm=0.1, simulation_z_growth=1.15, simulation_z_max_mm=0.4))
     errors = {"graded": eq5(graded, fine).max()}
     for hz in (0.1, 0.2):
-        errors[hz] = eq5(response(Engine(simulation_z_mm=hz))[0], fine).max()
+        errors[hz] = eq5(response(Engine(simulation_z_mm=hz, simulation_z_growth=1.0))[0], fine).max()
     assert cells < 5.0 / 0.2 and errors["graded"] < 3e-5
     assert errors[0.1] < errors[0.2] and errors["graded"] < 0.1 * errors[0.2]

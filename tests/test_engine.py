@@ -51,7 +51,8 @@ def two_layers(voxel_z=0.1) -> LayeredVolume:
 
 @pytest.mark.parametrize("simulation_z_mm, nz", [(None, 20), (0.25, 8), (0.3, 7)])
 def test_the_simulation_grid_has_the_chosen_cell_depth(simulation_z_mm, nz):
-    kappa, sigma_a, grid = Engine(simulation_z_mm=simulation_z_mm).voxelise(two_layers(), MATERIALS)
+    kappa, sigma_a, grid = Engine(simulation_z_mm=simulation_z_mm, simulation_z_growth=1.0).voxelise(two_layers(),
+                                                                                                  MATERIALS)
     assert grid.shape == (nz, 6, 7) and kappa.shape == sigma_a.shape == (nz, 6, 7, 3)
     assert grid.spacing == pytest.approx((2.0 / nz, 0.8, 1.0))
     # The cells hold each material by its depth share: the column means are the layers' thickness-weighted ones.

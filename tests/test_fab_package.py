@@ -90,7 +90,7 @@ def mill_manifest(pieces, hardware, stock_z=4.0):
     tools = tool_table([{"number": 1, "kind": "flat", "diameter_mm": 6.0, "flute_length_mm": 20.0},
                         {"number": 4, "kind": "ball", "diameter_mm": 1.0, "flute_length_mm": 8.0}])
     return job_manifest.build_manifest(
-        "mill", hardware, pieces,
+        "mill", hardware, hardware.volume_mm, pieces,
         stock_sizes={p.name: (p.extent_mm[0] + 1.0, p.extent_mm[1] + 1.0, stock_z) for p in pieces},
         tools={p.name: [tools[1], tools[4]] for p in pieces},
         materials=MATERIALS,
@@ -379,8 +379,8 @@ def test_printer_job_has_no_pieces_and_a_cap_note(job, tmp_path):
              "slices": [f"slices/{k:03d}.png" for k in range(30)]}
     cap = {"material": "marble", "thickness_mm": 0.3}
     marble = Material("marble", np.array([0.0021, 0.0041, 0.0071]), np.array([2.19, 2.62, 3.00]))  # Jensen 2001
-    manifest = job_manifest.build_manifest("printer", hardware, [], {}, {}, [marble, "jade", "wax"], files, HASH,
-                                      VERSIONS, extra={"cap": cap})
+    manifest = job_manifest.build_manifest("printer", hardware, hardware.volume_mm, [], {}, {},
+                                           [marble, "jade", "wax"], files, HASH, VERSIONS, extra={"cap": cap})
     jsonschema.validate(manifest, job_manifest.manifest_schema())
     assert manifest["printer"]["cap"] == cap and "pieces" not in manifest
     assert manifest["materials"][0] == {"name": "marble", "sigma_a": [0.0021, 0.0041, 0.0071],

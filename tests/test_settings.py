@@ -33,6 +33,10 @@ CASES = [
     (Hardware.from_config, dict(HARDWARE, min_layer_mm=0.25), ["hardware.min_layer_mm = 0.25 mm is thinner than one voxel"]),
     (Hardware.from_config, dict(HARDWARE, voxel_mm=[5.0, 0.5, 0.5]), ["hardware.voxel_mm[0] = 5.0 mm is larger than"]),
     (Hardware.from_config, dict(HARDWARE, kind="lathe"), ["hardware.kind must be one of ['mill', 'printer']"]),
+    (Hardware.from_config, dict(HARDWARE, max_boundary_step_mm=0.3),
+     ["hardware.max_boundary_step_mm = 0.3 mm is not a whole number of z steps"]),
+    (Hardware.from_config, dict(HARDWARE, max_boundary_step_mm=2.0),
+     ["hardware.n_layers * (hardware.min_layer_mm + hardware.max_boundary_step_mm) = 2 * (0.5 + 2.0) mm exceeds"]),
     (Hardware.from_config, dict(HARDWARE, n_layers="three"), ["hardware.n_layers must be of type integer"]),
     (BasisMaterials.from_config, [GIVEN, GIVEN], ["materials[1].name: duplicate name 'white'"]),
     (BasisMaterials.from_config, [dict(GIVEN, measurement="white.exr")], ["materials[0] ('white'): ['sigma_a', "
@@ -110,6 +114,13 @@ def run_config(**sections):
      "hardware.n_layers = 2 cannot be filled with the single material 'white'"),
     ({"materials": [GIVEN, RED, dict(GIVEN, name="blue")]}, "materials: the printer builds with a resin and a support, "
                                                             "two materials; 3 are given"),
+    ({"hardware": dict(HARDWARE, kind="mill"), "target": {"preset": None, "sample": "marble", "size": [4, 4],
+                                                          "pitch_mm": 1.0}},
+     "hardware.max_boundary_step_mm: a heterogeneous volume for a mill needs the step limit"),
+    ({"hardware": dict(HARDWARE, kind="mill", max_boundary_step_mm=0.5),
+      "target": {"preset": None, "sample": "marble", "size": [4, 4], "pitch_mm": 1.0},
+      "mapping": {"method": "ccsaq"}},
+     "mapping.method = 'ccsaq' keeps only per-column constraints"),
 ])
 def test_checks_across_sections(sections, message):
     (problem,) = config.problems(run_config(**sections))

@@ -5,6 +5,7 @@ import json
 import re
 from pathlib import Path
 
+from sssfab import config
 from test_workflow_dag import REPO, TINY, copy_workflow, keys_of, overrides, planned, snakemake, stage_table
 
 ROW = '''
@@ -45,8 +46,8 @@ def test_a_new_stage_is_a_row_a_rule_file_and_a_script(tmp_path):
         table.write(ROW)
     (workdir / "workflow" / "rules" / "summary.smk").write_text(RULE)
     (workdir / "workflow" / "scripts" / "summary.py").write_text(SCRIPT)
-    assert "summary" in stage_table(workdir).stages_of({"hardware": {"kind": "printer"},
-                                                         "fabrication": {"film": {"texture": None}}})
+    assert "summary" in stage_table(workdir).stages_of(config.load([workdir / "config" / "config.yaml",
+                                                                     workdir / TINY]))
     jobs = planned(snakemake(workdir, TINY))
     assert len(jobs["summary"]) == 1
     snakemake(workdir, TINY, dry_run=False)  # rule all asks for it
@@ -77,9 +78,16 @@ def test_the_machine_is_decided_in_one_place_of_the_workflow():
 
 def test_the_source_of_the_final_volume_is_named_in_one_place():
     table = stage_table()
-    # no stage reads the homogeneous (or any volume) stage by name: they read {volume} or {made}
-    assert all(source not in ("homogeneous", "texture") for stage in table.TABLE for source, _ in stage.inputs.values())
-    assert table.volume_stage({"target": {"preset": "marble"}}) == "homogeneous"
+    # a stage reads a volume by name only along the heterogeneous chain; the others read {volume} or {made}
+    named = {(stage.name, source) for stage in table.TABLE for source, output in stage.inputs.values()
+             if output == "volume" and not source.startswith("{")}
+    assert named == {("optimize", "initialize"), ("texture", "optimize")}
+    defaults = config.load([REPO / "config" / "config.yaml"])
+    homogeneous = {**defaults, "target": {**defaults["target"], "preset": "marble"}}
+    sample = {**defaults, "target": {**defaults["target"], "preset": None, "sample": "marble"}}
+    assert table.volume_stage(homogeneous) == "homogeneous"
+    assert table.volume_stage(sample) == "texture"
+    assert table.volume_stage({**sample, "texture": {**sample["texture"], "enabled": False}}) == "optimize"
     # and nothing outside the table names it, but the stage's own rule file and script
     others = [path for path in workflow_sources() if path.stem not in ("stages", "homogeneous")
               and VOLUME_SOURCE.search(path.read_text())]

@@ -204,7 +204,7 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
 @pytest.mark.parametrize(
     "configfiles, counts",
     [
-        (["config/config.yaml"], dict.fromkeys(MILL_STAGES, 1)),
+        (["config/config.yaml"], dict.fromkeys(stages_of(), 1)),
         (["config/mill.yaml"], dict.fromkeys(MILL_STAGES, 1)),
         (["config/printer.yaml"], dict.fromkeys(stages_of("config/printer.yaml"), 1)),
         (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"],
@@ -266,7 +266,8 @@ INVALID = [
      ["materials[0].measurement: file 'nowhere/white.exr' does not exist"]),
     ("unknown preset", {"target": {"preset": "marbel"}}, ["target.preset: 'marbel' is not in config/reference/jensen2001.csv"]),
     ("two targets", {"target": {"sigma_a": [0.1, 0.1, 0.1], "sigma_s_prime": [1, 1, 1], "eta": 1.5}},
-     ["target: give exactly one of preset, sigma_a with sigma_s_prime, or measurement (found: preset, sigma_a/sigma_s_prime)"]),
+     ["target: give exactly one of preset, sigma_a with sigma_s_prime, measurement, sample, atlas or profiles "
+      "(found: preset, sigma_a/sigma_s_prime)"]),
     ("invalid sweep variant", {"sweep": {"bad": {"hardware": {"n_layers": 0}}}},
      ["sweep.bad: its overrides make an invalid config", "['hardware']['n_layers']"]),
     ("impossible sweep variant", {"sweep": {"deep": {"hardware": {"n_layers": 9}}}},

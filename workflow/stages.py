@@ -36,6 +36,7 @@ from dataclasses import dataclass, field
 from typing import Callable
 
 from sssfab import config
+from sssfab.targets import HETEROGENEOUS
 
 KEY_LENGTH = 12
 
@@ -66,9 +67,16 @@ def machine(cfg: dict) -> str:
     return cfg["hardware"]["kind"]
 
 
+def heterogeneous(cfg: dict) -> bool:
+    """Whether the variant's target is heterogeneous (a sample, an atlas or profiles)."""
+    return any(cfg["target"].get(source) is not None for source in HETEROGENEOUS)
+
+
 def volume_stage(cfg: dict) -> str:
     """The stage that yields the variant's final volume: the one place the workflow asks."""
-    return "homogeneous"
+    if not heterogeneous(cfg):
+        return "homogeneous"
+    return "texture" if cfg["texture"]["enabled"] else "optimize"
 
 
 def made_stage(cfg: dict) -> str:
@@ -77,7 +85,8 @@ def made_stage(cfg: dict) -> str:
 
 
 def has_film(cfg: dict) -> bool:
-    return cfg["fabrication"]["film"]["texture"] is not None
+    """Whether the variant makes a film: of the user's texture, or of the texture stage's."""
+    return cfg["fabrication"]["film"]["texture"] is not None or STAGES["texture"].runs(cfg)
 
 
 TABLE = [
@@ -94,7 +103,34 @@ TABLE = [
           inputs={"gamut": ("gamut", "gamut")},
           outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
                    "plot": Output("profiles.png", caption="homogeneous")},
-          category="Homogeneous mapping"),
+          runs=lambda cfg: not heterogeneous(cfg), category="Homogeneous mapping"),
+    Stage("sample", params={"target": "target", "seed": "seed", "eta": "eta"},
+          outputs={"atlas": Output("target.exr"), "profiles": Output("profiles.exr"),
+                   "plot": Output("sample.png", caption="sample")},
+          runs=lambda cfg: cfg["target"]["sample"] is not None, category="Target"),
+    Stage("factorize", params={"target": "target"}, inputs={"atlas": ("sample", "atlas")},
+          outputs={"target": Output("target.npz"), "profiles": Output("profiles.npz"),
+                   "report": Output("factorize.json"), "plot": Output("factorize.png", caption="factorize")},
+          runs=heterogeneous, category="Heterogeneous mapping"),
+    Stage("initialize", params={"homogeneous": "homogeneous"},
+          inputs={"profiles": ("factorize", "profiles"), "gamut": ("gamut", "gamut")},
+          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+                   "plot": Output("layers.png", caption="initialize")},
+          runs=heterogeneous, category="Heterogeneous mapping"),
+    Stage("optimize", params={"mapping": "mapping", "diffusion": "diffusion", "hardware": "hardware"},
+          inputs={"volume": ("initialize", "volume"), "target": ("factorize", "target"),
+                  "materials": ("calibrate", "materials")},
+          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+                   "plot": Output("convergence.png", caption="optimize"),
+                   "layers": Output("layers.png", caption="optimized")},
+          runs=heterogeneous, category="Heterogeneous mapping"),
+    Stage("texture", params={"texture": "texture", "mapping": "mapping", "diffusion": "diffusion",
+                             "hardware": "hardware"},
+          inputs={"volume": ("optimize", "volume"), "target": ("factorize", "target"),
+                  "materials": ("calibrate", "materials")},
+          outputs={"texture": Output("texture.exr"), "volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+                   "plot": Output("texture.png", caption="texture")},
+          runs=lambda cfg: heterogeneous(cfg) and cfg["texture"]["enabled"], category="Heterogeneous mapping"),
     Stage("split", params={"hardware": "hardware", "mill": ("fabrication.mill", (
               "envelope_mm", "min_piece_mm", "max_boundary_shift_mm", "boundary_tolerance_mm", "stock_allowance_mm",
               "tools", "finishing_tool"))},
@@ -105,7 +141,8 @@ TABLE = [
     Stage("cad", params={"hardware": "hardware", "machine": "fabrication.{machine}"},
           inputs={"pieces": ("split", "pieces"), "volume": ("{made}", "volume")},
           outputs={"files": Output("files", directory=True), "report": Output("cad.json")}),
-    Stage("film", params={"film": "fabrication.film", "hardware": "hardware"},
+    Stage("film", params={"film": "fabrication.film"},
+          inputs={"texture": ("texture", "texture"), "volume": ("{volume}", "volume")},
           outputs={"image": Output("film.png"), "report": Output("film.json")},
           runs=has_film),
     Stage("package", params={"hardware": "hardware", "machine": "fabrication.{machine}"},

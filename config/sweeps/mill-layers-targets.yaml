@@ -8,7 +8,7 @@ run:
   name: mill-layers-targets
 
 sweep:
-  2layers-marble: {hardware: {n_layers: 2}, target: {preset: marble}}
-  2layers-skin1: {hardware: {n_layers: 2}, target: {preset: skin1}}
-  3layers-marble: {hardware: {n_layers: 3}, target: {preset: marble}}
-  3layers-skin1: {hardware: {n_layers: 3}, target: {preset: skin1}}
+  2layers-marble: {hardware: {n_layers: 2}, target: {preset: marble, sample: null}}
+  2layers-skin1: {hardware: {n_layers: 2}, target: {preset: skin1, sample: null}}
+  3layers-marble: {hardware: {n_layers: 3}, target: {preset: marble, sample: null}}
+  3layers-skin1: {hardware: {n_layers: 3}, target: {preset: skin1, sample: null}}

@@ -174,6 +174,17 @@ properties:
         description: Size of the output volume along x, y, z (mm); z is its thickness.
         $ref: "#/$defs/positive_xyz"
         default: [130.0, 130.0, 130.0]
+      max_boundary_step_mm:
+        description: >
+          Largest difference in depth of a layer boundary between neighbouring
+          columns (mm, a whole number of z steps), or null for none. A mill's
+          boundaries must be cuttable by its finishing tool from both sides
+          (the split moves them at most fabrication.mill.max_boundary_shift_mm),
+          so a heterogeneous volume for a mill needs this limit; a printer places
+          every voxel and needs none.
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: null
 
   gamut:
     description: The precomputed layouts (paper Sec. 4.1) and the gamut map (Figure 4). Its k-means uses the top-level seed.
@@ -233,9 +244,10 @@ properties:
 
   target:
     description: >
-      The homogeneous BSSRDF to reproduce: exactly one of preset,
-      sigma_a with sigma_s_prime, or measurement (set the others to null when
-      overriding a config that gives one).
+      The BSSRDF to reproduce: exactly one of a homogeneous target (preset,
+      sigma_a with sigma_s_prime, or measurement) or a heterogeneous one
+      (sample, atlas or profiles); set the others to null when overriding a
+      config that gives one.
     type: object
     additionalProperties: false
     default: {preset: marble}
@@ -270,6 +282,49 @@ properties:
         format: measurement
         minLength: 1
         default: null
+      sample:
+        description: >
+          A built-in heterogeneous target, made by the sample stage from
+          procedural maps of the preset table's materials (sssfab.samples):
+          marble (veined) or jade (clouded); its size, pitch and window are
+          the keys below, its noise the top-level seed.
+        enum: [marble, jade, null]
+        default: null
+      atlas:
+        description: >
+          A heterogeneous target as an EXR atlas of windows: tile (y, x) of
+          (2W+1) x (2W+1) pixels holds R_d from surface pixel (y, x) to the
+          pixels around it (mm^-2), header attributes pitch_mm, window and
+          form = windows (sssfab.io.read_window_atlas).
+        type: [string, "null"]
+        format: file
+        minLength: 1
+        default: null
+      profiles:
+        description: >
+          A heterogeneous target in SubEdit form: the same atlas with form =
+          profiles, tile (y, x) the profile P_x at each offset (symmetric).
+        type: [string, "null"]
+        format: file
+        minLength: 1
+        default: null
+      size:
+        description: Pixels (y, x) of a sample target; at most the machine's columns.
+        type: array
+        items: {type: integer, minimum: 1, maximum: 130}
+        minItems: 2
+        maxItems: 2
+        default: [32, 32]
+      pitch_mm:
+        description: Pixel size of a sample target (mm); a whole number of the machine's voxels.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      window:
+        description: Window radius of a sample target (pixels).
+        type: integer
+        minimum: 1
+        default: 12
 
   homogeneous:
     description: Homogeneous mapping of the target to a layout (paper Sec. 4.1).
@@ -289,6 +344,87 @@ properties:
         type: integer
         minimum: 1
         default: 3
+
+  mapping:
+    description: >
+      Heterogeneous mapping (paper Sec. 4.2): the optimisation of the layer
+      depths by diffusion (sssfab.mapping). The initialisation queries the
+      gamut per pixel with the homogeneous section's settings.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      method:
+        description: >
+          paper: Polak-Ribiere conjugate gradients with a projected
+          golden-section line search (Table 1); ccsaq or mma: nlopt's
+          conservative approximations on a reparametrisation whose bounds are
+          the per-column constraints (not for hardware with
+          max_boundary_step_mm, whose constraint couples the columns).
+        enum: [paper, ccsaq, mma]
+        default: paper
+      max_iterations:
+        description: Iterations of the optimisation (for ccsaq and mma, iterations that lower the error).
+        type: integer
+        minimum: 0
+        default: 3
+      max_evaluations:
+        description: Diffusion evaluations (objectives and gradients) at most.
+        type: integer
+        minimum: 1
+        default: 30
+      tolerance:
+        description: The optimisation stops when an iteration lowers E by less than this fraction.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0e-4
+      max_step_mm:
+        description: >
+          Largest move of a boundary of the paper method's first line
+          search (later ones: three times the last step), and of the nlopt
+          methods' first step (mm).
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
+      line_search_steps:
+        description: Objective evaluations of each golden-section line search (paper method).
+        type: integer
+        minimum: 2
+        default: 4
+
+  texture:
+    description: >
+      The colour texture of the top film (paper Sec. 3), iterated with the
+      volume of a heterogeneous target (sssfab.texture).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      enabled:
+        description: Make a texture (and a film); false leaves the volume as optimised.
+        type: boolean
+        default: true
+      t_min:
+        description: Lowest transmission the film's inks reach, per channel.
+        type: number
+        exclusiveMinimum: 0
+        maximum: 1
+        default: 0.2
+      tolerance:
+        description: The iteration stops when no pixel's transmission changes by more than this.
+        type: number
+        exclusiveMinimum: 0
+        default: 0.01
+      max_rounds:
+        description: Texture updates at most; between two of them the depths are re-optimised for the film.
+        type: integer
+        minimum: 1
+        default: 2
+      iterations:
+        description: Iterations of each re-optimisation of the depths.
+        type: integer
+        minimum: 0
+        default: 1
 
   diffusion:
     description: >
@@ -341,11 +477,16 @@ properties:
           0.05 mm cells they give Eq. 5 errors of 3e-6 and totals within
           0.3 percent for the reference set (as 0.1 mm cells do), 5e-5 and
           -1.0 percent for the translucent one (0.2 mm cells: 1e-5 and -0.3
-          percent), and make the probed evaluation 2.8 times faster.
+          percent), and make the probed evaluation 2.8 times faster. The
+          default, 1.3, grades the mill's 130 mm block into 23 cells (0.1 mm
+          at the top, 30 mm at the bottom) and the printer's 30 mm into 17;
+          on the mill sample's initial volume it gives Eq. 5 1.2e-4 and
+          totals 1.1 percent low against 135 cells graded by 1.03 (1.15:
+          38 cells, 3e-5 and 0.5 percent; tests/benchmarks/bench_mapping.py).
         type: number
         minimum: 1
         maximum: 2
-        default: 1.0
+        default: 1.3
       simulation_z_max_mm:
         description: Deepest cell of a graded grid (mm); null for no limit.
         type: [number, "null"]
@@ -364,6 +505,15 @@ properties:
         type: integer
         minimum: 1
         default: 2
+      direct_max_columns:
+        description: >
+          Volumes of up to this many columns are solved directly by the
+          reference implementation, every light of a channel at once (block
+          elimination in depth, sssfab.diffusion.direct: exact, about n^3
+          per cell layer for n columns); larger ones are probed.
+        type: integer
+        minimum: 0
+        default: 2500
 
   fabrication:
     description: >

@@ -2,13 +2,12 @@
 
 from sssfab import io, logs
 from sssfab.fab import film
-from sssfab.volume import Hardware
+from sssfab.volume import LayeredVolume
 
 logs.to_file(snakemake.log[0])
-params = snakemake.params
-hardware = Hardware.from_config(params.hardware)
-settings = film.FilmSettings.from_config(params.film)
-texture = io.read_texture(snakemake.input.texture, hardware.columns)
+settings = film.FilmSettings.from_config(snakemake.params.film)
+volume = LayeredVolume.load(snakemake.input.volume)
+texture, column_mm = film.texture_for(snakemake.input.texture, volume)
 calibration = film.read_ink_calibration(snakemake.input.ink_calibration)
-report = film.write_film(texture, hardware.voxel_mm[:2], calibration, settings.dpi, snakemake.output.image)
+report = film.write_film(texture, column_mm, calibration, settings.dpi, snakemake.output.image)
 io.write_json(snakemake.output.report, report)

@@ -447,33 +447,38 @@ class Gamut:
             level.group_sets = level.cluster_groups = None  # only needed while realising witnesses
 
     # ----------------------------------------------------------------- queries
-    def query(self, targets: np.ndarray, n_probe: int = 4, n_starts: int = 3, refine: bool = True, channel=None):
+    def query(self, targets: np.ndarray, n_probe: int = 4, n_starts: int = 3, refine: bool = True, channel=None,
+              sequence: int | None = None):
         """Best layouts for embedded target spectra [n_q, D].
 
         Searches the ``n_probe`` final clusters nearest to each target, takes the
         best of their layouts by exact spectra for each of the ``n_starts`` best
         material sequences among them, and refines each
         (:meth:`refine`). With ``channel`` (0, 1, 2) only that channel counts.
+        With ``sequence`` (a code of :func:`material_sequences`) only layouts of
+        that material sequence are candidates: the best of those in the probed
+        clusters, or of the whole final set where the probed clusters hold none.
         Returns (layouts [n_q, N_l, 2], Eq. 5 errors [n_q]).
         """
         dims = slice(None) if channel is None else slice(channel, None, 3)
         targets = np.atleast_2d(targets)[:, dims]
-        exact, centres = self.final_exact[:, dims], self.final_centres[:, dims]
-        n_probe = min(n_probe, len(centres))
-        centre_d = (
-            np.sum(targets**2, axis=1)[:, None] - 2.0 * targets @ centres.T + np.sum(centres**2, axis=1)[None, :]
-        )
-        probed = np.argpartition(centre_d, n_probe - 1, axis=1)[:, :n_probe]
-        order = np.argsort(self.final_labels, kind="stable")
-        bounds = np.searchsorted(self.final_labels[order], np.arange(len(self.final_centres) + 1))
+        exact = self.final_exact[:, dims]
+        probed = self.nearest_clusters(targets, n_probe, dims)
+        n_starts = 1 if sequence is not None else n_starts
         starts = np.empty((len(targets), n_starts), dtype=np.int64)
         # Refinement moves boundaries but never changes materials: start from the best
         # layout of each of the n_starts best material sequences.
-        sequence = material_sequences(self.final_layouts, len(self.materials))
+        codes = material_sequences(self.final_layouts, len(self.materials))
+        allowed = None if sequence is None else np.flatnonzero(codes == sequence)
+        if allowed is not None and allowed.size == 0:
+            raise ValueError(f"no layout of the gamut has the material sequence {sequence}")
         for q, clusters in enumerate(probed):
-            items = np.concatenate([order[bounds[c] : bounds[c + 1]] for c in clusters])
+            items = np.concatenate([self.cluster_members(c) for c in clusters])
+            if allowed is not None:
+                items = np.intersect1d(items, allowed)
+                items = allowed if items.size == 0 else items
             items = items[np.argsort(np.sum((exact[items] - targets[q]) ** 2, axis=1))]
-            _, first = np.unique(sequence[items], return_index=True)
+            _, first = np.unique(codes[items], return_index=True)
             starts[q] = np.resize(items[np.sort(first)[:n_starts]], n_starts)
         # Where fewer than n_starts sequences were found, a start repeats: it is refined once.
         first_time = np.ones(starts.shape, dtype=bool)
@@ -490,6 +495,23 @@ class Gamut:
         pick = np.argmin(errors, axis=1)
         layouts = layouts.reshape(len(targets), n_starts, self.hardware.n_layers, 2)
         return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
+
+    def nearest_clusters(self, targets: np.ndarray, count: int = 1, dims=slice(None)) -> np.ndarray:
+        """The ``count`` final clusters nearest to each embedded target [n_q, D] by their representatives:
+        indices [n_q, count] (in no particular order)."""
+        centres = self.final_centres[:, dims]
+        count = min(count, len(centres))
+        distance = (np.sum(targets**2, axis=1)[:, None] - 2.0 * targets @ centres.T
+                    + np.sum(centres**2, axis=1)[None, :])
+        return np.argpartition(distance, count - 1, axis=1)[:, :count]
+
+    def cluster_members(self, cluster: int) -> np.ndarray:
+        """The indices of the final layouts (:attr:`final_layouts`) in ``cluster``."""
+        if not hasattr(self, "_members"):
+            order = np.argsort(self.final_labels, kind="stable")
+            bounds = np.searchsorted(self.final_labels[order], np.arange(len(self.final_centres) + 1))
+            self._members = [order[bounds[c] : bounds[c + 1]] for c in range(len(self.final_centres))]
+        return self._members[cluster]
 
     def _bases(self, layouts: np.ndarray) -> list:
         """bases[l] for l >= 2: reflectance pairs [n, 2, n_k, 3] of layers l .. N_l-1 of ``layouts``.

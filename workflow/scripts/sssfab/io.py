@@ -142,15 +142,9 @@ def read_exr(path) -> tuple[np.ndarray, dict]:
     return image, dict(exr.header())
 
 
-def read_texture(path, columns: tuple[int, int]) -> np.ndarray:
-    """A film texture [Ny, Nx, 3] from an RGB EXR: the transmission of each surface column, in (0, 1].
-
-    ``columns``: the volume's (Ny, Nx), which the image must match.
-    """
+def read_texture(path) -> np.ndarray:
+    """A film texture [Ny, Nx, 3] from an RGB EXR: the transmission of each surface pixel, in (0, 1]."""
     image, _ = read_exr(path)
-    if image.shape[:2] != tuple(columns):
-        raise InputError(f"{path}: texture of {image.shape[0]} x {image.shape[1]} pixels: expected the volume's "
-                         f"{columns[0]} x {columns[1]} columns (one pixel per column)")
     bad = ~((image > 0) & (image <= 1))
     if np.any(bad):
         raise InputError(f"{path}: {int(bad.sum())} transmission values outside (0, 1], the first at "
@@ -446,3 +440,69 @@ def read_materials(path) -> list[Material]:
     except ValueError as error:
         raise InputError(str(error)) from error
     return materials
+
+
+ATLAS_FORMS = ("windows", "profiles")
+_ATLAS_KEYS = ("pitch_mm", "window", "form")
+
+
+def write_window_atlas(path, windows: np.ndarray, pitch_mm: float, form: str) -> None:
+    """Write windows [Ny, Nx, 2W+1, 2W+1, 3] as an EXR atlas: tile (y, x) of (2W+1) x (2W+1) pixels holds the
+    window of surface pixel (y, x); header attributes ``pitch_mm``, ``window`` and ``form`` ("windows": the
+    BSSRDF R_d(x_i, x_o) at x_o = x_i + (dy, dx); "profiles": the SubEdit form, P_x at the offset (dy, dx))."""
+    windows = np.asarray(windows, dtype=float)
+    if windows.ndim != 5 or windows.shape[2] != windows.shape[3] or windows.shape[2] % 2 != 1:
+        raise ValueError(f"windows {windows.shape}: expected [Ny, Nx, 2W+1, 2W+1, 3]")
+    if form not in ATLAS_FORMS:
+        raise ValueError(f"form {form!r}: expected one of {ATLAS_FORMS}")
+    ny, nx, side = windows.shape[:3]
+    image = windows.transpose(0, 2, 1, 3, 4).reshape(ny * side, nx * side, CHANNELS)
+    write_exr(path, image, {"pitch_mm": float(pitch_mm), "window": int((side - 1) // 2), "form": form})
+
+
+def read_window_atlas(path) -> tuple[np.ndarray, float, str]:
+    """Read and validate an atlas written by :func:`write_window_atlas`: (windows [Ny, Nx, 2W+1, 2W+1, 3] in
+    mm^-2, pitch_mm, form). Offsets off the surface read 0; a "profiles" atlas must be symmetric under the
+    square's eight symmetries in every tile."""
+    path = Path(path)
+    image, header = read_exr(path)
+    missing = [key for key in _ATLAS_KEYS if key not in header]
+    if missing:
+        raise InputError(f"{path}: missing header attribute(s) {', '.join(missing)}: expected pitch_mm (mm), "
+                         f"window (pixels) and form ({' or '.join(ATLAS_FORMS)})")
+    pitch = _positive(_from_float32(header["pitch_mm"]), f"{path}: pitch_mm", "mm per pixel")
+    window, form = header["window"], header["form"]
+    if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0:
+        raise InputError(f"{path}: window = {window!r}: expected a whole number of pixels >= 0")
+    if form not in ATLAS_FORMS:
+        raise InputError(f"{path}: form = {form!r}: expected one of {', '.join(ATLAS_FORMS)}")
+    side = 2 * int(window) + 1
+    height, width = image.shape[:2]
+    if height % side or width % side:
+        raise InputError(f"{path}: pixels: {width} x {height}: expected whole tiles of {side} x {side} "
+                         f"(window = {window})")
+    ny, nx = height // side, width // side
+    windows = image.reshape(ny, side, nx, side, CHANNELS).transpose(0, 2, 1, 3, 4)
+    peak = float(np.max(windows)) if windows.size else 0.0
+    if not peak > 0:
+        raise InputError(f"{path}: pixels: no positive value; expected a BSSRDF (mm^-2)")
+    negative = windows < -NEGATIVE_TOLERANCE * peak
+    if np.any(negative):
+        y, x, dy, dx, c = np.argwhere(negative)[0]
+        raise InputError(f"{path}: pixels: {int(negative.sum())} values below -{NEGATIVE_TOLERANCE:g} x the "
+                         f"maximum, the first in tile (y={y}, x={x}) at offset (dy={dy - window}, dx={dx - window}), "
+                         f"channel {CHANNEL_NAMES[c]}; expected non-negative values")
+    windows = np.clip(windows, 0.0, None)
+    if form == "profiles":
+        for name, mirrored in (("dy -> -dy", windows[:, :, ::-1]), ("dx -> -dx", windows[:, :, :, ::-1]),
+                               ("dy <-> dx", windows.transpose(0, 1, 3, 2, 4))):
+            if not np.allclose(mirrored, windows, rtol=1e-5, atol=1e-7 * peak):
+                raise InputError(f"{path}: form = profiles: the tiles are not symmetric under {name}; a profile "
+                                 "P_x(r) depends on the distance of the offset only")
+    else:
+        dy, dx = np.mgrid[-window : window + 1, -window : window + 1]
+        y, x = np.mgrid[0:ny, 0:nx]
+        outside = ((y[..., None, None] + dy < 0) | (y[..., None, None] + dy >= ny)
+                   | (x[..., None, None] + dx < 0) | (x[..., None, None] + dx >= nx))
+        windows = np.where(outside[..., None], 0.0, windows)
+    return windows, pitch, form

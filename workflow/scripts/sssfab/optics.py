@@ -128,11 +128,12 @@ def _coefficients(sigma_a, sigma_s_prime):
 def dipole_profile(sigma_a, sigma_s_prime, r, eta: float = 1.5) -> np.ndarray:
     """Classical dipole R_d(r) of a semi-infinite medium, Jensen et al. (2001), Eq. 4.
 
-    sigma_a, sigma_s_prime: [3] mm^-1; r: [n_r] mm. Returns [n_r, 3] in mm^-2 per
-    unit power entering the medium.
+    sigma_a, sigma_s_prime: [..., 3] mm^-1 (any shape: elementwise); r: [n_r] mm. Returns
+    [n_r, ..., 3] in mm^-2 per unit power entering the medium.
     """
     sigma_t, albedo, diffusion, sigma_tr = _coefficients(sigma_a, sigma_s_prime)
-    r = np.asarray(r, dtype=float)[:, None]
+    r = np.asarray(r, dtype=float)
+    r = r.reshape(r.shape + (1,) * sigma_t.ndim)
     z_r = 1.0 / sigma_t
     z_v = z_r + 4.0 * boundary_coefficient(eta) * diffusion
     d_r = np.sqrt(r**2 + z_r**2)

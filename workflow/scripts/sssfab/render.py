@@ -198,3 +198,119 @@ def plot_split(volume, volume_as_made, pieces, path) -> None:
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
     _save_png(figure, path)
+
+
+def diffuse_image(windows: np.ndarray, pitch_mm: float) -> np.ndarray:
+    """The light [Ny, Nx, 3] leaving each pixel of a local BSSRDF under uniform unit light entering every pixel:
+    sum over the lights i of R_d(x_i, x_o) times the pixel area (what the paper's diffuse renders show)."""
+    ny, nx, side = windows.shape[:3]
+    window = (side - 1) // 2
+    out = np.zeros((ny + 2 * window, nx + 2 * window, 3))
+    for dy in range(side):
+        for dx in range(side):
+            out[dy : dy + ny, dx : dx + nx] += windows[:, :, dy, dx]
+    return out[window : window + ny, window : window + nx] * pitch_mm**2
+
+
+def tone_map(image: np.ndarray, white: float | None = None) -> np.ndarray:
+    """Linear RGB to display RGB in [0, 1]: scaled so that ``white`` (default the 99th percentile) is 1, then
+    the sRGB transfer curve."""
+    white = float(np.percentile(image, 99)) if white is None else white
+    x = np.clip(image / max(white, 1e-300), 0.0, 1.0)
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * x ** (1 / 2.4) - 0.055)
+
+
+def _image_panel(ax, image, pitch_mm: float, title: str) -> None:
+    ny, nx = image.shape[:2]
+    ax.imshow(image, extent=(0.0, nx * pitch_mm, ny * pitch_mm, 0.0), interpolation="nearest")
+    ax.set_title(title, fontsize="medium")
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+
+
+def plot_sample(sample, windows: np.ndarray, path) -> None:
+    """A built-in target (:class:`sssfab.samples.SampleTarget`): under diffuse light, and its materials' maps."""
+    pitch = sample.profiles.pitch_mm
+    figure, axes = _figure(3)
+    _image_panel(axes[0], tone_map(diffuse_image(windows, pitch)), pitch, f"{sample.name} under diffuse light")
+    for ax, values, label in ((axes[1], sample.sigma_s_prime, "sigma_s' (mm$^{-1}$), red channel"),
+                              (axes[2], sample.sigma_a, "sigma_a (mm$^{-1}$), red channel")):
+        ny, nx = values.shape[:2]
+        image = ax.imshow(values[..., 0], extent=(0.0, nx * pitch, ny * pitch, 0.0), cmap="magma")
+        figure.colorbar(image, ax=ax)
+        ax.set_title(label, fontsize="medium")
+    _save_png(figure, path)
+
+
+def plot_factorization(target, profiles, pixels, path) -> None:
+    """The target and its factored form under diffuse light, and the profiles P_x(r) of ``pixels`` [(y, x)]."""
+    factored = profiles.windows()
+    pitch = target.pitch_mm
+    error = target.relative_error(factored)
+    figure, axes = _figure(3)
+    white = float(np.percentile(diffuse_image(target.windows, pitch), 99))
+    _image_panel(axes[0], tone_map(diffuse_image(target.windows, pitch), white), pitch, "target, diffuse light")
+    _image_panel(axes[1], tone_map(diffuse_image(factored.windows, pitch), white), pitch,
+                 f"factored, Eq. 5 {error:.2g}")
+    radius = profiles.classes.radius_px * pitch
+    order = np.argsort(radius)
+    for (y, x), style in zip(pixels, ("-", "--", ":")):
+        for c, colour in enumerate(CHANNEL_COLOURS):
+            axes[2].plot(radius[order], profiles.values[y, x, order, c], style, color=colour, linewidth=1.0,
+                         label=f"(y={y}, x={x})" if c == 0 else None)
+    _style_profile_axes(axes[2], "profiles $P_x(r)$ at three pixels (R, G, B)")
+    axes[2].legend(fontsize="small")
+    _save_png(figure, path)
+
+
+def plot_layers(volume, path, title: str) -> None:
+    """Each layer of a layered volume: its material and the depth of its top (mm)."""
+    n_layers = volume.materials.shape[-1]
+    figure, axes = _figure(2 * n_layers, columns=2)
+    ny, nx = volume.materials.shape[:2]
+    extent = (0.0, nx * volume.voxel_mm[0], ny * volume.voxel_mm[1], 0.0)
+    names = list(volume.material_names)
+    for layer in range(n_layers):
+        material_ax, depth_ax = axes[2 * layer], axes[2 * layer + 1]
+        image = material_ax.imshow(volume.materials[..., layer], cmap="tab10", vmin=-1, vmax=9, extent=extent,
+                                   interpolation="nearest")
+        present = sorted(set(np.unique(volume.materials[..., layer]).tolist()))
+        material_ax.set_title(f"layer {layer}: " + ", ".join(names[m] if m >= 0 else "absent" for m in present),
+                              fontsize="medium")
+        thickness = volume.thickness_mm[..., layer]
+        image = depth_ax.imshow(thickness, cmap="viridis", extent=extent)
+        figure.colorbar(image, ax=depth_ax, label="thickness (mm)")
+        depth_ax.set_title(f"layer {layer}: {thickness.min():.2f} to {thickness.max():.2f} mm thick",
+                           fontsize="medium")
+    figure.suptitle(title)
+    _save_png(figure, path)
+
+
+def plot_convergence(history: list, path, title: str) -> None:
+    """Eq. 5 and the largest boundary move of each iteration of an optimisation, over diffusion evaluations."""
+    figure, axes = _figure(2, columns=2)
+    evaluations = [entry["evaluations"] for entry in history]
+    axes[0].semilogy(evaluations, [entry["relative_error"] for entry in history], "o-")
+    axes[0].set_xlabel("diffusion evaluations")
+    axes[0].set_ylabel("relative error (Eq. 5)")
+    axes[0].grid(True, which="both", alpha=0.3)
+    axes[1].plot([entry["iteration"] for entry in history], [entry["step_mm"] for entry in history], "o-")
+    axes[1].set_xlabel("iteration")
+    axes[1].set_ylabel("largest boundary move (mm)")
+    axes[1].grid(True, alpha=0.3)
+    figure.suptitle(title)
+    _save_png(figure, path)
+
+
+def plot_texture(texture: np.ndarray, target, predicted: np.ndarray, seen: np.ndarray, path) -> None:
+    """The texture (transmission), and the target, the bare volume and the volume under the film in diffuse light."""
+    pitch = target.pitch_mm
+    figure, axes = _figure(4, columns=2)
+    _image_panel(axes[0], np.clip(texture, 0.0, 1.0), pitch, "texture (transmission)")
+    white = float(np.percentile(diffuse_image(target.windows, pitch), 99))
+    for ax, windows, title in ((axes[1], target.windows, "target"), (axes[2], predicted, "volume"),
+                               (axes[3], seen, "volume under the film")):
+        error = target.relative_error(windows)
+        _image_panel(ax, tone_map(diffuse_image(windows, pitch), white), pitch,
+                     title if windows is target.windows else f"{title}, Eq. 5 {error:.3g}")
+    _save_png(figure, path)

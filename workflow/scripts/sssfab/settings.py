@@ -16,7 +16,9 @@ from .diffusion import Engine
 from .fab import MACHINES
 from .fab.film import FilmSettings
 from .gamut import GamutSettings, HomogeneousSettings
+from .mapping import MappingSettings
 from .targets import TargetSpec
+from .texture import TextureSettings
 from .volume import Hardware
 
 
@@ -30,6 +32,8 @@ class RunSettings:
     gamut: GamutSettings
     target: TargetSpec
     homogeneous: HomogeneousSettings
+    mapping: MappingSettings
+    texture: TextureSettings
     diffusion: Engine
     machine: object  # the settings of fabrication.<hardware.kind> (:data:`sssfab.fab.MACHINES`)
     film: FilmSettings
@@ -51,6 +55,8 @@ class RunSettings:
         build("gamut", GamutSettings.from_config, cfg["gamut"])
         build("target", TargetSpec.from_config, cfg["target"])
         build("homogeneous", HomogeneousSettings.from_config, cfg["homogeneous"])
+        build("mapping", MappingSettings.from_config, cfg["mapping"])
+        build("texture", TextureSettings.from_config, cfg["texture"])
         build("diffusion", Engine.from_config, cfg["diffusion"])
         machines = {}
         for kind, settings in MACHINES.items():
@@ -58,12 +64,24 @@ class RunSettings:
             machines[kind] = built.pop(kind, None)
         build("film", FilmSettings.from_config, cfg["fabrication"]["film"])
         if "hardware" in built:
-            built["machine"] = machines[built["hardware"].kind]
+            hardware = built["hardware"]
+            built["machine"] = machines[hardware.kind]
             if "materials" in built:
                 names = built["materials"].names
-                problems.extend(built["hardware"].material_problems(names))
+                problems.extend(hardware.material_problems(names))
                 if built["machine"] is not None:
                     problems.extend(built["machine"].material_problems(names))
+            if "target" in built:
+                problems.extend(built["target"].hardware_problems(hardware))
+                if built["target"].heterogeneous:
+                    if "mapping" in built:
+                        problems.extend(built["mapping"].hardware_problems(hardware))
+                    if hardware.one_material_per_layer and hardware.max_boundary_step_mm is None:
+                        problems.append("hardware.max_boundary_step_mm: a heterogeneous volume for a mill needs the "
+                                        "step limit its finishing tool can cut (null is for printers)")
+        if "target" in built and built["target"].heterogeneous and "film" in built and built["film"].texture:
+            problems.append("fabrication.film.texture: a heterogeneous target's texture is computed by the texture "
+                            "stage; set it to null")
         if problems:
             raise config.ConfigError(problems)
         return cls(**built)

@@ -1,10 +1,13 @@
-"""Homogeneous targets: what a user asks the machine to reproduce.
+"""Targets: what a user asks the machine to reproduce.
 
-A target is a semi-infinite homogeneous material given by its coefficients
+A homogeneous target is a semi-infinite material given by its coefficients
 (a preset of a table such as Jensen et al. 2001, or sigma values) or a
 measured spot profile (the EXR format of :func:`sssfab.io.read_spot_measurement`).
 Coefficient targets have an exact spectrum (the dipole); measured ones are
-transformed numerically from their sampled profile.
+transformed numerically from their sampled profile. A heterogeneous target
+is a local BSSRDF (:class:`sssfab.bssrdf.LocalBSSRDF`): a window atlas or the
+SubEdit form of one (:func:`sssfab.io.read_window_atlas`), or a built-in
+sample (:mod:`sssfab.samples`).
 """
 
 from __future__ import annotations
@@ -78,12 +81,19 @@ def read_preset_table(table_path) -> dict:
 
 
 
+HOMOGENEOUS = ("preset", "sigma_a/sigma_s_prime", "measurement")
+HETEROGENEOUS = ("sample", "atlas", "profiles")
+
+
 @dataclass(frozen=True)
 class TargetSpec:
     """The config's ``target`` section: what to reproduce, read and checked (the preset's row looked up once).
 
-    ``source`` is "preset", "sigma_a/sigma_s_prime" or "measurement"; a preset
-    or given coefficients fill ``sigma_a``, ``sigma_s_prime`` and ``eta``.
+    ``source`` is one of :data:`HOMOGENEOUS` ("preset", "sigma_a/sigma_s_prime",
+    "measurement") or :data:`HETEROGENEOUS` ("sample", "atlas", "profiles"). A
+    preset or given coefficients fill ``sigma_a``, ``sigma_s_prime`` and ``eta``;
+    a file source names its ``path``; a sample has its ``size`` (pixels y, x),
+    ``pitch_mm``, ``window`` (pixels) and its materials' ``preset_table``.
     """
 
     source: str
@@ -91,27 +101,36 @@ class TargetSpec:
     sigma_a: tuple | None = None
     sigma_s_prime: tuple | None = None
     eta: float | None = None
-    measurement: str | None = None
+    path: str | None = None
+    size: tuple[int, int] | None = None
+    pitch_mm: float | None = None
+    window: int | None = None
+    preset_table: str | None = None
 
     @classmethod
     def from_config(cls, section: dict) -> "TargetSpec":
         values = config.with_defaults("target", section)
-        given = [source for source, present in (
-            ("preset", values["preset"] is not None),
-            ("sigma_a/sigma_s_prime", values["sigma_a"] is not None or values["sigma_s_prime"] is not None),
-            ("measurement", values["measurement"] is not None)) if present]
+        present = {"preset": values["preset"], "sigma_a/sigma_s_prime": values["sigma_a"] or values["sigma_s_prime"],
+                   "measurement": values["measurement"], "sample": values["sample"], "atlas": values["atlas"],
+                   "profiles": values["profiles"]}
+        given = [source for source, value in present.items() if value is not None]
         if len(given) != 1:
             raise config.ConfigError([
-                f"target: give exactly one of preset, sigma_a with sigma_s_prime, or measurement (found: "
-                f"{', '.join(given) if given else 'none'}); config files are merged onto config/config.yaml, so set "
-                "the others to null"])
+                f"target: give exactly one of preset, sigma_a with sigma_s_prime, measurement, sample, atlas or "
+                f"profiles (found: {', '.join(given) if given else 'none'}); config files are merged onto "
+                "config/config.yaml, so set the others to null"])
         source = given[0]
-        files = {"preset": {"preset_table": values["preset_table"]}, "measurement": {"measurement": values["measurement"]}}
+        table = {"preset_table": values["preset_table"]}
+        files = {"preset": table, "sample": table, "measurement": {"measurement": values["measurement"]},
+                 "atlas": {"atlas": values["atlas"]}, "profiles": {"profiles": values["profiles"]}}
         problems = config.missing_files(files.get(source, {}), "target")
         if problems:
             raise config.ConfigError(problems)
-        if source == "measurement":
-            return cls(source, Path(values["measurement"]).stem, measurement=values["measurement"])
+        if source in ("measurement", "atlas", "profiles"):
+            return cls(source, Path(values[source]).stem, path=values[source])
+        if source == "sample":
+            return cls(source, values["sample"], eta=values["eta"], size=tuple(values["size"]),
+                       pitch_mm=values["pitch_mm"], window=values["window"], preset_table=values["preset_table"])
         if source == "preset":
             try:
                 sigma_a, sigma_s, eta = read_preset(values["preset_table"], values["preset"])
@@ -126,8 +145,30 @@ class TargetSpec:
                                       "have 1.5)"])
         return cls(source, "target", tuple(values["sigma_a"]), tuple(values["sigma_s_prime"]), values["eta"])
 
+    @property
+    def heterogeneous(self) -> bool:
+        return self.source in HETEROGENEOUS
+
+    def hardware_problems(self, hardware) -> list[str]:
+        """What keeps a sample target from the machine: its surface must fit the volume's, its pixels be whole
+        numbers of the machine's columns."""
+        if self.source != "sample":
+            return []
+        problems = []
+        columns = self.pitch_mm / hardware.voxel_mm[0]
+        if abs(columns - round(columns)) > 1e-6 or abs(self.pitch_mm / hardware.voxel_mm[1] - columns) > 1e-6:
+            problems.append(f"target.pitch_mm = {self.pitch_mm} mm is not a whole number of the machine's columns "
+                            f"hardware.voxel_mm[0:2] = {list(hardware.voxel_mm[:2])} mm")
+        for axis, (pixels, size) in enumerate(zip(self.size, (hardware.volume_mm[1], hardware.volume_mm[0]))):
+            if pixels * self.pitch_mm > size + 1e-9:
+                problems.append(f"target.size[{axis}] = {pixels} pixels of {self.pitch_mm} mm is larger than the "
+                                f"machine's volume, {size} mm")
+        return problems
+
     def load(self) -> HomogeneousTarget:
-        """The target's profile (a measurement is read and averaged here)."""
+        """A homogeneous target's profile (a measurement is read and averaged here)."""
+        if self.heterogeneous:
+            raise ValueError(f"target.{self.source}: a heterogeneous target has no single profile")
         if self.source == "measurement":
-            return HomogeneousTarget(self.name, measured_profile(io.read_spot_measurement(self.measurement)))
+            return HomogeneousTarget(self.name, measured_profile(io.read_spot_measurement(self.path)))
         return HomogeneousTarget.from_coefficients(self.name, self.sigma_a, self.sigma_s_prime, self.eta)

@@ -27,6 +27,7 @@ class Hardware:
     min_layer_mm: float
     voxel_mm: tuple[float, float, float]
     volume_mm: tuple[float, float, float]
+    max_boundary_step_mm: float | None = None
 
     def __post_init__(self):
         object.__setattr__(self, "voxel_mm", tuple(float(v) for v in self.voxel_mm))
@@ -44,6 +45,16 @@ class Hardware:
         if self.min_layer_mm < voxel[2] * (1.0 - 1e-9):
             problems.append(f"hardware.min_layer_mm = {self.min_layer_mm} mm is thinner than one voxel, "
                             f"hardware.voxel_mm[2] = {voxel[2]} mm")
+        if self.max_boundary_step_mm is not None:
+            multiple = self.max_boundary_step_mm / voxel[2]
+            if abs(multiple - round(multiple)) > 1e-6:
+                problems.append(f"hardware.max_boundary_step_mm = {self.max_boundary_step_mm} mm is not a whole number "
+                                f"of z steps hardware.voxel_mm[2] = {voxel[2]} mm")
+            if self.n_layers * (self.min_layer_mm + self.max_boundary_step_mm) > volume[2]:
+                problems.append(f"hardware.n_layers * (hardware.min_layer_mm + hardware.max_boundary_step_mm) = "
+                                f"{self.n_layers} * ({self.min_layer_mm} + {self.max_boundary_step_mm}) mm exceeds "
+                                f"the volume thickness hardware.volume_mm[2] = {volume[2]} mm (a layer next to a "
+                                "boundary step is kept that much thicker)")
         for axis, (step, size) in enumerate(zip(voxel, volume)):
             if step > size:
                 problems.append(f"hardware.voxel_mm[{axis}] = {step} mm is larger than hardware.volume_mm[{axis}] = "
@@ -58,7 +69,8 @@ class Hardware:
 
     def to_config(self) -> dict:
         return {"name": self.name, "kind": self.kind, "n_layers": self.n_layers, "min_layer_mm": self.min_layer_mm,
-                "voxel_mm": list(self.voxel_mm), "volume_mm": list(self.volume_mm)}
+                "voxel_mm": list(self.voxel_mm), "volume_mm": list(self.volume_mm),
+                "max_boundary_step_mm": self.max_boundary_step_mm}
 
     def material_problems(self, names) -> list[str]:
         """What keeps ``names``, the basis materials, from filling the layers (adjacent layers differ)."""
@@ -66,6 +78,12 @@ class Hardware:
             return [f"hardware.n_layers = {self.n_layers} cannot be filled with the single material '{names[0]}' "
                     "(adjacent layers of one material are one layer); use n_layers: 1 or add materials"]
         return []
+
+    @property
+    def one_material_per_layer(self) -> bool:
+        """Whether each layer is one material across the whole volume: a mill cuts a layer from one block; a
+        printer places its materials voxel by voxel."""
+        return self.kind == "mill"
 
     @property
     def z_step_mm(self) -> float:
@@ -86,6 +104,8 @@ class Hardware:
         """Surface resolution (Ny, Nx)."""
         return (int(round(self.volume_mm[1] / self.voxel_mm[1])), int(round(self.volume_mm[0] / self.voxel_mm[0])))
 
+
+FACE_TOLERANCE_MM = 1e-9  # a boundary this close to a cell face lies on it (boundary_gradient)
 
 Layout = tuple[tuple[int, int], ...]
 """A column's layer layout: ((material index, thickness in z steps), ...) top first."""
@@ -153,6 +173,12 @@ class LayeredVolume:
         """Layer thicknesses [Ny, Nx, N_l] in mm."""
         return np.diff(self.boundaries, axis=-1)
 
+    @property
+    def extent_mm(self) -> tuple[float, float, float]:
+        """The block the volume fills: x, y (its columns times their pitch) and its thickness (mm)."""
+        ny, nx = self.materials.shape[:2]
+        return (nx * self.voxel_mm[0], ny * self.voxel_mm[1], float(self.boundaries[..., -1].max()))
+
     def save(self, path) -> None:
         """Write the volume as NPZ (arrays plus a JSON header)."""
         header = json.dumps({"material_names": list(self.material_names), "voxel_mm": list(self.voxel_mm)})
@@ -214,7 +240,10 @@ def boundary_gradient(volume: LayeredVolume, materials, hz, d_kappa: np.ndarray,
     Moving the boundary between layers l-1 and l down by dh changes only the cell
     that holds it, by dkappa = (kappa_{l-1} - kappa_l) dh / hz (and likewise
     sigma_a): the derivative of the blend of :func:`voxelise` (Eq. 11 and 12).
-    The outer faces and boundaries next to an absent layer get 0. ``hz``: the cells'
+    The outer faces and boundaries next to an absent layer get 0. A boundary on a
+    face between two cells (within ``FACE_TOLERANCE_MM``) gets the mean of the
+    slopes of the cells above and below: E is piecewise linear in the depth
+    there, with a kink, and this is its central derivative. ``hz``: the cells'
     depth (mm), or each layer's [nz] on a graded grid.
 
     ``channels``: what the gradients' last axis holds, entry g the sum over the channels of group g
@@ -238,12 +267,29 @@ def boundary_gradient(volume: LayeredVolume, materials, hz, d_kappa: np.ndarray,
     gradient = np.zeros(volume.boundaries.shape)
     ny, nx, n_layers = volume.materials.shape
     y, x = np.mgrid[0:ny, 0:nx]
+    inner = free_boundaries(volume.materials)
+
+    def slope(cell, a, b):
+        return np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b])
+                      + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1) / hz[cell]
+
     for l in range(1, n_layers):
         above, below = volume.materials[..., l - 1], volume.materials[..., l]
-        inner = (above >= 0) & (below >= 0)
-        cell = np.clip(np.searchsorted(tops, volume.boundaries[..., l], side="right") - 1, 0, nz - 1)
+        depth = volume.boundaries[..., l]
+        cell = np.clip(np.searchsorted(tops, depth, side="right") - 1, 0, nz - 1)
         a, b = np.where(above >= 0, above, 0), np.where(below >= 0, below, 0)
-        change = np.sum(d_kappa[cell, y, x] * (kappa_of[a] - kappa_of[b])
-                        + d_sigma_a[cell, y, x] * (sigma_of[a] - sigma_of[b]), axis=-1)
-        gradient[..., l] = np.where(inner, change / hz[cell], 0.0)
+        change = slope(cell, a, b)
+        # On a face between two cells E has a kink: take the mean of the slopes on its two sides.
+        face = np.clip(np.rint(np.interp(depth, tops, np.arange(nz + 1))).astype(int), 1, nz - 1)
+        on_face = (np.abs(depth - tops[face]) <= FACE_TOLERANCE_MM) & (nz > 1)
+        change = np.where(on_face, 0.5 * (slope(face - 1, a, b) + slope(face, a, b)), change)
+        gradient[..., l] = np.where(inner[..., l], change, 0.0)
     return gradient
+
+
+def free_boundaries(materials: np.ndarray) -> np.ndarray:
+    """[Ny, Nx, N_l + 1] True for the inner boundaries between two present layers (the depths that may move)."""
+    present = materials >= 0
+    free = np.zeros(materials.shape[:-1] + (materials.shape[-1] + 1,), dtype=bool)
+    free[..., 1:-1] = present[..., :-1] & present[..., 1:]
+    return free

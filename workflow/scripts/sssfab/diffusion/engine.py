@@ -35,8 +35,8 @@ from dataclasses import dataclass, field, fields
 import numpy as np
 
 from .. import config
-from ..volume import LayeredVolume, boundary_gradient, voxelise
-from . import probing
+from ..volume import LayeredVolume, boundary_gradient, cell_tops, free_boundaries, voxelise
+from . import direct, probing
 from .reference import Boundaries, Grid
 
 SECTION = "diffusion"
@@ -56,6 +56,7 @@ class Engine:
     simulation_z_max_mm: float | None = _DEFAULTS["simulation_z_max_mm"]
     tolerance: float = _DEFAULTS["tolerance"]
     workers: int = _DEFAULTS["workers"]
+    direct_max_columns: int = _DEFAULTS["direct_max_columns"]
     _windows: dict = field(default_factory=dict, init=False, compare=False, repr=False)  # volume digest -> W
 
     def __post_init__(self):
@@ -153,5 +154,95 @@ class Engine:
         gradient = boundary_gradient(volume, materials, grid.hz, d_kappa, d_sigma, groups if tied else None)
         return value, gradient
 
+    def uses_direct_solves(self, grid: Grid) -> bool:
+        """Whether the reference implementation solves this grid's lights all at once (:mod:`.direct`)."""
+        return self.implementation == "reference" and grid.shape[1] * grid.shape[2] <= self.direct_max_columns
+
+    def depth_objective(self, volume: LayeredVolume, materials, target: np.ndarray,
+                        boundaries: Boundaries = Boundaries()) -> "DepthObjective":
+        """E of ``volume``'s boundary depths against ``target`` windows [Ny, Nx, 2W+1, 2W+1, 3] (mm^-2), for an
+        optimiser: :class:`DepthObjective`."""
+        return DepthObjective(self, volume, materials, target, boundaries)
+
     def _opencl_options(self) -> dict:
         return {"device": self.device, "precision": None if self.precision == "auto" else self.precision}
+
+
+class DepthObjective:
+    """E (Eq. 3) of a layered volume's boundary depths against a target, and its gradient, for an optimiser.
+
+    What must not change between the iterates of one optimisation is fixed at
+    construction from the start volume: the materials of every layer, the
+    simulation grid (its z cells follow the volume's thickness, which is
+    kept), the target's window and, where lights are probed, their spacing, so
+    that E is one continuous function of the depths. Volumes of up to
+    ``direct_max_columns`` columns are solved directly (every light at once,
+    exact, :mod:`.direct`), larger ones by probing (:mod:`.probing`).
+
+    ``depths`` are the volume's boundaries [Ny, Nx, N_l + 1] (mm). Each call
+    counts as one diffusion evaluation, an objective alone or with its gradient
+    (:attr:`evaluations`).
+    """
+
+    def __init__(self, engine: Engine, volume: LayeredVolume, materials, target: np.ndarray,
+                 boundaries: Boundaries = Boundaries()):
+        self.engine, self.start, self.materials, self.boundaries = engine, volume, list(materials), boundaries
+        self.target = np.asarray(target, dtype=float)
+        ny, nx = volume.materials.shape[:2]
+        if self.target.shape[:2] != (ny, nx) or self.target.ndim != 5:
+            raise ValueError(f"target {self.target.shape}: expected the volume's {ny} x {nx} windows")
+        self.window = (self.target.shape[2] - 1) // 2
+        kappa, sigma_a, self.grid = engine.voxelise(volume, self.materials)
+        self.direct = engine.uses_direct_solves(self.grid)
+        self.spacing = None if self.direct else engine._spacing(kappa, sigma_a, self.grid, self.window, boundaries)
+        coefficients = [np.array([getattr(m, name) for m in self.materials]) for name in ("sigma_t_prime", "sigma_a")]
+        self.groups = probing.channel_groups(*coefficients)
+        self.norm = self.grid.pixel_area**2 * float(np.sum(self.target**2))
+        self.evaluations = {"objective": 0, "gradient": 0}
+
+    def volume(self, depths: np.ndarray) -> LayeredVolume:
+        """The start volume with boundary depths ``depths`` (mm)."""
+        return LayeredVolume(self.start.material_names, self.start.materials, np.asarray(depths, dtype=float),
+                             self.start.voxel_mm)
+
+    def _fields(self, depths):
+        volume = self.volume(depths)
+        kappa, sigma_a, grid = self.engine.voxelise(volume, self.materials)
+        if grid != self.grid:
+            raise ValueError("the simulation grid changed: the volume's thickness must stay fixed")
+        return volume, kappa, sigma_a
+
+    def responses(self, depths: np.ndarray) -> np.ndarray:
+        """The volume's windows [Ny, Nx, 2W+1, 2W+1, 3] (mm^-2)."""
+        _, kappa, sigma_a = self._fields(depths)
+        self.evaluations["objective"] += 1
+        if self.direct:
+            return direct.responses(kappa, sigma_a, self.grid, self.window, self.boundaries)
+        return probing.responses(kappa, sigma_a, self.grid, self.window, self.boundaries, spacing=self.spacing,
+                                 tolerance=self.engine.tolerance, workers=self.engine.workers)
+
+    def value(self, depths: np.ndarray) -> float:
+        """E at ``depths``."""
+        return self.grid.pixel_area**2 * float(np.sum((self.responses(depths) - self.target) ** 2))
+
+    def value_and_gradient(self, depths: np.ndarray) -> tuple[float, np.ndarray]:
+        """E and dE/d(depth) [Ny, Nx, N_l + 1] (per mm; 0 for the outer faces and absent layers)."""
+        volume, kappa, sigma_a = self._fields(depths)
+        self.evaluations["gradient"] += 1
+        if self.direct:
+            # The cells the free boundaries cross, and those above (a boundary on a face takes both).
+            cells = np.searchsorted(cell_tops(self.grid.hz), volume.boundaries[free_boundaries(volume.materials)],
+                                    side="right") - 1
+            layers = np.unique(np.concatenate([cells, cells - 1]))
+            value, d_kappa, d_sigma, _ = direct.objective_and_gradient(kappa, sigma_a, self.grid, self.target,
+                                                                       self.boundaries, layers=layers)
+            gradient = boundary_gradient(volume, self.materials, self.grid.hz, d_kappa, d_sigma)
+        else:
+            groups = probing.channel_groups(kappa, sigma_a)
+            tied = self.groups == groups
+            value, d_kappa, d_sigma = probing.objective_and_gradient(
+                kappa, sigma_a, self.grid, self.target, self.boundaries, spacing=self.spacing,
+                tolerance=self.engine.tolerance, workers=self.engine.workers, tied=tied)
+            gradient = boundary_gradient(volume, self.materials, self.grid.hz, d_kappa, d_sigma,
+                                         groups if tied else None)
+        return value, gradient

@@ -126,6 +126,7 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
+from ..bssrdf import window_gather
 from ..optics import boundary_coefficient, dipole_total_reflectance
 
 CHANNELS = 3
@@ -430,21 +431,10 @@ def _face_slices(axis: int) -> tuple[tuple[slice, ...], tuple[slice, ...]]:
     return tuple(lower), tuple(upper)
 
 
-def window_offsets(window: int) -> tuple[np.ndarray, np.ndarray]:
-    dy, dx = np.mgrid[-window : window + 1, -window : window + 1]
-    return dy, dx
-
-
 def _window_gather(grid: Grid, window: int, lights: np.ndarray | None = None):
     """For each light pixel (flat indices; default all), the flat indices of its window's pixels and a mask of
-    those inside the grid, each [n_lights, 2W+1, 2W+1]."""
-    _, ny, nx = grid.shape
-    dy, dx = window_offsets(window)
-    y, x = np.divmod(np.arange(ny * nx) if lights is None else np.asarray(lights), nx)
-    wy, wx = y[:, None, None] + dy, x[:, None, None] + dx
-    inside = (wy >= 0) & (wy < ny) & (wx >= 0) & (wx < nx)
-    flat = np.where(inside, wy * nx + wx, 0)
-    return flat, inside
+    those inside the grid, each [n_lights, 2W+1, 2W+1] (:func:`sssfab.bssrdf.window_gather`)."""
+    return window_gather(grid.shape[1:], window, lights)
 
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,

@@ -67,6 +67,20 @@ class FilmSettings:
         return cls(**values)
 
 
+def texture_for(path, volume) -> tuple[np.ndarray, tuple[float, float]]:
+    """The texture of an EXR [Ny, Nx, 3] for ``volume`` (a :class:`sssfab.volume.LayeredVolume`) and the size of
+    its pixels (x, y) in mm: the texture covers the volume's surface, each of its pixels a whole number of the
+    volume's columns (one where the texture is per column)."""
+    texture = io.read_texture(path)
+    rows, columns = volume.materials.shape[:2]
+    ty, tx = texture.shape[:2]
+    if rows % ty or columns % tx or rows // ty != columns // tx:
+        raise io.InputError(f"{path}: texture of {ty} x {tx} pixels: expected the volume's {rows} x {columns} "
+                            "columns, or a whole number of them per pixel (the same along x and y)")
+    factor = rows // ty
+    return texture, (volume.voxel_mm[0] * factor, volume.voxel_mm[1] * factor)
+
+
 @dataclass(frozen=True)
 class InkCalibration:
     """Measured patches: ink coverages [n, 3] in [0, 1] and transmissions [n, 3] in (0, 1]."""

@@ -148,8 +148,8 @@ def _tool_entry(tool: Tool) -> dict:
             "flute_length_mm": tool.flute_length_mm}
 
 
-def _piece_entry(piece: Piece, hardware: Hardware, stock, tools, files) -> dict:
-    block_x, block_y, thickness = hardware.volume_mm
+def _piece_entry(piece: Piece, block_mm, stock, tools, files) -> dict:
+    block_x, block_y, thickness = block_mm
     slack = 1e-9 * max(block_x, block_y)
     origin, extent = np.array(piece.origin_mm), np.array(piece.extent_mm)
     if np.any(origin < -slack) or np.any(origin + extent > np.array([block_x, block_y]) + slack):
@@ -172,11 +172,14 @@ def _piece_entry(piece: Piece, hardware: Hardware, stock, tools, files) -> dict:
     }
 
 
-def build_manifest(kind, hardware: Hardware, pieces, stock_sizes, tools, materials, files, config_hash,
+def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tools, materials, files, config_hash,
                    versions, extra=None) -> dict:
     """The job's manifest (JSON-ready), validated by :func:`validate_manifest`.
 
-    kind: "mill" or "printer" (the hardware's kind); pieces: the
+    kind: "mill" or "printer" (the hardware's kind); block_mm: the size (x,
+    y, z) of the block the job makes, the volume's
+    (:attr:`sssfab.volume.LayeredVolume.extent_mm`, at most the machine's
+    ``hardware.volume_mm``); pieces: the
     :class:`Piece` objects (none for the printer); stock_sizes: piece name ->
     stock (x, y, z) mm; tools: piece name -> the :class:`Tool` objects its
     program uses, in order; materials: :class:`sssfab.material.Material`
@@ -199,7 +202,9 @@ def build_manifest(kind, hardware: Hardware, pieces, stock_sizes, tools, materia
                "n_layers": hardware.n_layers, "min_layer_mm": hardware.min_layer_mm}
     if "envelope_mm" in extra:
         machine["envelope_mm"] = [float(v) for v in extra["envelope_mm"]]
-    size = [float(v) for v in hardware.volume_mm]
+    size = [float(v) for v in block_mm]
+    if any(s > limit * (1 + 1e-9) for s, limit in zip(size, hardware.volume_mm)):
+        raise ValueError(f"block_mm {size} exceeds the machine's hardware.volume_mm {list(hardware.volume_mm)}")
     manifest = {
         "format": FORMAT, "kind": kind, "units": "mm", "machine": machine,
         "block": {"size_mm": size, "volume_mm3": float(np.prod(size))},
@@ -220,7 +225,7 @@ def build_manifest(kind, hardware: Hardware, pieces, stock_sizes, tools, materia
                 if table.setdefault(tool.number, tool) != tool:
                     raise ValueError(f"tools[{name!r}]: tool {tool.number} differs from another of that number")
         manifest["tools"] = [_tool_entry(table[number]) for number in sorted(table)]
-        manifest["pieces"] = [_piece_entry(p, hardware, stock_sizes[p.name], tools[p.name], files["pieces"][p.name])
+        manifest["pieces"] = [_piece_entry(p, size, stock_sizes[p.name], tools[p.name], files["pieces"][p.name])
                               for p in pieces]
         manifest["assembly_order"] = assembly_order(pieces)
         manifest["assembly_step"] = files["assembly"]

@@ -97,8 +97,9 @@ def package_job(hardware: Hardware, machine: MillSettings | PrinterParams, mater
     roles["volume"], files["volume.npz"] = "volume.npz", Path(volume_path)
     if film_path is not None:
         roles["film"], files["film.png"] = "film.png", Path(film_path)
-    job = manifest.build_manifest(hardware.kind, hardware, pieces, contents.stock_sizes, contents.tools, materials,
-                                  roles, config_key, manifest.installed_versions(VERSIONED), contents.extra)
+    job = manifest.build_manifest(hardware.kind, hardware, volume.extent_mm, pieces, contents.stock_sizes,
+                                  contents.tools, materials, roles, config_key,
+                                  manifest.installed_versions(VERSIONED), contents.extra)
     sheet.write_setup_sheet(setup_path, job, pieces, material_colours(volume.material_names), volume)
     archive.write_package(archive_path, job, files, setup_path)
     archive.verify_package(archive_path)
