@@ -22,3 +22,6 @@ hardware:
 target:
   preset: null
   sample: jade
+
+mapping:
+  method: ccsaq  # per-column constraints only: nlopt's CCSAQ lowers Eq. 5 with fewer evaluations

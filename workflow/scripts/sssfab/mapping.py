@@ -816,21 +816,36 @@ _NLOPT = {"ccsaq": nlopt.LD_CCSAQ, "mma": nlopt.LD_MMA}
 
 
 def _nlopt(problem, depths, constraints: Constraints, settings: MappingSettings, run: _Run, iterations: int) -> str:
-    """nlopt's method on the stick-breaking variables (module docstring); an iteration is an improvement."""
+    """nlopt's method on the stick-breaking variables (module docstring); an iteration is an improvement.
+
+    CCSA's steps scale with the objective (its first is sigma^2 grad / rho with rho = 1), so E is handed to nlopt
+    divided by the largest |dE/du_j| sigma_j at the start: the first step then moves the most sensitive boundary
+    by about ``max_step_mm`` whatever the units of E.
+    """
     sticks = StickBreaking(constraints.materials, problem.start.boundaries[..., -1].max(), constraints.minimum)
     if sticks.size == 0:
         return "no free boundary"
     template = np.array(depths)
+    start = sticks.to_u(depths)
+    # A first step that moves no boundary by more than max_step_mm: u_j scales the stick R_j (mm).
+    sigma = np.clip(settings.max_step_mm / np.maximum(sticks.lengths(start), 1e-12), 1e-9, 0.5)
+    value, gradient = problem.value_and_gradient(sticks.to_depths(start, template))
+    first = {"u": start.copy(), "value": value, "gradient": sticks.gradient(start, gradient)}
+    scale = 1.0 / max(float(np.max(np.abs(first["gradient"]) * sigma)), 1e-300)
     state = {"depths": depths, "improvements": 0}
+    if not run.history:
+        run.record(sticks.to_depths(start, template), value, 0.0)
 
     def objective(u, grad):
         current = sticks.to_depths(u, template)
-        value, gradient = problem.value_and_gradient(current)
+        if np.array_equal(u, first["u"]):
+            value, gradient_u = first["value"], first["gradient"]
+        else:
+            value, gradient = problem.value_and_gradient(current)
+            gradient_u = sticks.gradient(u, gradient)
         if grad.size:
-            grad[:] = sticks.gradient(u, gradient)
-        if not run.history:
-            run.record(current, value, 0.0)
-        elif value < run.best_value:
+            grad[:] = scale * gradient_u
+        if value < run.best_value:
             step = float(np.max(np.abs(current - state["depths"])))
             state["depths"] = current
             state["improvements"] += 1
@@ -839,17 +854,15 @@ def _nlopt(problem, depths, constraints: Constraints, settings: MappingSettings,
                 raise nlopt.ForcedStop
         if sum(run.evaluations().values()) >= settings.max_evaluations:
             raise nlopt.ForcedStop
-        return value
+        return scale * value
 
     optimiser = nlopt.opt(_NLOPT[settings.method], sticks.size)
     optimiser.set_lower_bounds(np.zeros(sticks.size))
     optimiser.set_upper_bounds(np.ones(sticks.size))
     optimiser.set_min_objective(objective)
     optimiser.set_ftol_rel(settings.tolerance)
-    optimiser.set_maxeval(max(1, settings.max_evaluations - sum(run.evaluations().values())))
-    start = sticks.to_u(depths)
-    # A first step that moves no boundary by more than max_step_mm: u_j scales the stick R_j (mm).
-    optimiser.set_initial_step(np.clip(settings.max_step_mm / np.maximum(sticks.lengths(start), 1e-12), 1e-9, 0.5))
+    optimiser.set_maxeval(max(1, settings.max_evaluations - sum(run.evaluations().values()) + 1))
+    optimiser.set_initial_step(sigma)
     try:
         optimiser.optimize(start)
         result = optimiser.last_optimize_result()
