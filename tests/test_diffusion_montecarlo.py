@@ -16,6 +16,8 @@ import numpy as np
 import pytest
 from sssfab.diffusion import reference as diffusion
 
+pytestmark = pytest.mark.slow  # Monte Carlo photon transport
+
 DATA = np.load(Path(__file__).parent / "data" / "mc_step.npz")
 WINDOW = int(DATA["window"])
 LIGHTS_X = DATA["lights_x_mm"]

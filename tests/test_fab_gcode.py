@@ -225,11 +225,38 @@ def test_program_verifies(job):
         assert reach <= TOOLS[number].flute_length_mm
     undercut = report["undercut_mm"]
     assert 0.0 <= undercut["mean"] <= undercut["p99"] <= undercut["max"]
+    assert report["plunges"]["moves"] >= 5 and report["plunges"]["into_material"] == 0
+
+
+def _plunges(moves):
+    """Indices of the feed moves straight down (Z only)."""
+    return [k for k, m in enumerate(moves) if m.kind == "feed" and np.all(np.isfinite(m.start))
+            and m.start[:2] == m.end[:2] and m.end[2] < m.start[2]]
+
+
+def test_no_tool_plunges_into_material(job):
+    """Every Z-only feed move cuts nothing in the simulation (the stock before and after it are the same);
+    the roughing and finishing tools go down beside the stock, more than their radius away from it."""
+    piece, stock, _, _, moves, report = job
+    plunges = _plunges(moves)
+    assert len(plunges) == report["plunges"]["moves"]
+    assert {moves[k].tool for k in plunges} == {1, 2, 3}
+    for k in plunges:
+        before = machining.simulate(moves[:k], TOOLS, stock, 0.05).heights
+        after = machining.simulate(moves[:k + 1], TOOLS, stock, 0.05).heights
+        assert np.max(before - after) <= machining.CHECK_TOLERANCE_MM, f"line {moves[k].line}"
+        x, y, _ = moves[k].end
+        beside = np.hypot(max(-x, 0.0, x - stock.size_mm[0]), max(-y, 0.0, y - stock.size_mm[1]))
+        if moves[k].tool != PARAMS["rest_tools"][0]:
+            assert beside > TOOLS[moves[k].tool].radius_mm
+    # The rest tool enters inside the footprint too, where roughing left nothing under it.
+    assert any(0.0 < moves[k].end[0] < stock.size_mm[0] for k in plunges if moves[k].tool == 2)
 
 
 def _finishing_moves(moves):
+    """The finishing tool's feed moves with a horizontal part, but for its lead-ins from beside the stock."""
     return [m for m in moves if m.tool == PARAMS["finishing_tool"] and m.kind == "feed" and np.all(np.isfinite(m.start))
-            and (m.start[0], m.start[1]) != (m.end[0], m.end[1])]
+            and (m.start[0], m.start[1]) != (m.end[0], m.end[1]) and min(m.start[:2]) >= 0.0]
 
 
 def _path_above_drop_cutter(surface, moves, samples=12):
@@ -335,6 +362,7 @@ def test_a_slab_is_faced_with_the_flat_end_mill_instead_of_finished(tmp_path):
     assert facing.tool.number == PARAMS["roughing_tool"] and facing.tool.kind == "flat"
     points = facing.cuts[0].points
     assert np.all(points[:, 2] == 3.5)  # the surface's height above the flat side
+    assert points[0, 0] < -facing.tool.radius_mm and points[1, 0] == 0.0  # led in from beside the stock
     rows = np.unique(points[:, 1])
     assert rows[0] == 0.0 and rows[-1] == 12.0
     assert np.max(np.diff(rows)) <= PARAMS["roughing_stepover"] * facing.tool.diameter_mm + 1e-12
@@ -377,7 +405,14 @@ def _spindle_stopped(lines):
     return "spindle stopped"
 
 
-@pytest.mark.parametrize("breakage", [_gouge, _rapid_cut, _wrong_offset, _spindle_stopped])
+def _plunge_without_lead_in(lines):
+    """The first roughing level goes down on the stock's corner instead of beside it."""
+    start = _first_line(lines, lines.index("T1 M6"), r"X-\S+ Y0.0000$")
+    lines[start] = "X0.0000 Y0.0000"
+    return "tool 1 plunges straight down"
+
+
+@pytest.mark.parametrize("breakage", [_gouge, _rapid_cut, _wrong_offset, _spindle_stopped, _plunge_without_lead_in])
 def test_broken_program_is_caught(job, breakage):
     piece, stock, path, _, _, _ = job
     lines = path.read_text().splitlines()

@@ -8,22 +8,27 @@ import json
 import re
 import shutil
 import subprocess
+import time
 import zipfile
 
 import jsonschema
 import numpy as np
 import pytest
 import trimesh
+from matplotlib import colors
 from PIL import Image
+from sssfab import provenance
 from sssfab.fab import archive as job_archive
 from sssfab.fab import manifest as job_manifest
-from sssfab.fab import reassembly, split
+from sssfab.fab import package as job_package
+from sssfab.fab import reassembly, solids, split
 from sssfab.fab import sheet as setup_sheet
-from sssfab.fab.colours import material_colours
+from sssfab.fab.colours import PALETTE, material_colours
 from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.tools import tool_table
 from sssfab.io import InputError
 from sssfab.material import Material
+from sssfab.targets import TargetSpec
 from sssfab.volume import Hardware, LayeredVolume
 
 PITCH = (1.0, 0.9)
@@ -225,14 +230,53 @@ def test_package_holds_exactly_the_named_files(job):
 
 
 def test_installed_versions():
-    assert job_manifest.installed_versions(["numpy", "trimesh"]) == {"numpy": np.__version__, "trimesh": trimesh.__version__}
+    assert provenance.installed_versions(["numpy", "trimesh"]) == {"numpy": np.__version__, "trimesh": trimesh.__version__}
     with pytest.raises(ValueError, match="'no-such-package' is not installed"):
-        job_manifest.installed_versions(["no-such-package"])
+        provenance.installed_versions(["no-such-package"])
 
 
 def test_package_is_reproducible(job):
     again = repackage(job, job["manifest"], "again.zip")
     assert again.read_bytes() == job["archive"].read_bytes()
+
+
+def test_archive_of_real_files_is_byte_reproducible(tmp_path, monkeypatch):
+    """The same job made again later, its solids, STEP files and setup sheet included, gives the same archive
+    bytes: members in a fixed order, each with the fixed date and permissions."""
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    pieces, volume, hardware = make_job()
+
+    def made(directory):
+        directory.mkdir()
+        files = write_job_files(directory, pieces, volume)
+        for piece in pieces:
+            solids.write_step(files[piece_roles(pieces)[piece.name]["step"]], solids.piece_solid(piece), piece.name)
+        solids.write_assembly_step(files["assembly.step"], pieces, material_colours(MATERIALS))
+        manifest = mill_manifest(pieces, hardware)
+        setup_sheet.write_setup_sheet(directory / "setup.html", manifest, pieces, material_colours(MATERIALS))
+        job_archive.write_package(directory / "job.zip", manifest, files, directory / "setup.html")
+        return (directory / "job.zip").read_bytes()
+
+    first = made(tmp_path / "first")
+    time.sleep(2.1)  # zip dates have two-second steps
+    assert made(tmp_path / "second") == first
+    with zipfile.ZipFile(io.BytesIO(first)) as archive:
+        members = archive.infolist()
+    names = [member.filename for member in members]
+    assert names[:2] == ["manifest.json", "setup.html"] and names[-1] == "SHA256SUMS"
+    assert names[2:-1] == sorted(names[2:-1])
+    assert {(m.date_time, m.create_system, m.external_attr >> 16) for m in members} == {((1980, 1, 1, 0, 0, 0), 3, 0o644)}
+
+
+def test_source_date_epoch_dates_the_members(job, monkeypatch):
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    with zipfile.ZipFile(repackage(job, job["manifest"], "dated.zip")) as archive:
+        assert {member.date_time for member in archive.infolist()} == {(2023, 11, 14, 22, 13, 20)}
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "0")  # before 1980: zip cannot hold it
+    assert job_archive.source_date() == job_archive.EPOCH
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "soon")
+    with pytest.raises(ValueError, match="SOURCE_DATE_EPOCH = 'soon': expected whole seconds"):
+        job_archive.source_date()
 
 
 def test_tampered_member_is_named(job, tmp_path):
@@ -391,6 +435,9 @@ def test_printer_job_has_no_pieces_and_a_cap_note(job, tmp_path):
     assert len(embedded_images(text)) == 1
     assert "The top 0.3 mm of marble is a cap added for printing only" in text
     assert "sigma_s' = 2.19, 2.62, 3 mm^-1" in text
+    assert "<h1>Printing job: stage key 0123456789ab</h1>" in text
+    assert ("30 images in print order: slices/000.png lies on the build tray (the block's bottom face), "
+            "slices/029.png is the top slice") in text and "top slice first" not in text
     with pytest.raises(ValueError, match="a printer job has no pieces to re-assemble"):
         job_archive.write_package(tmp_path / "printer.zip", manifest, {name: sheet for name in job_manifest.manifest_files(
             manifest)}, sheet)
@@ -400,3 +447,138 @@ def test_printer_job_has_no_pieces_and_a_cap_note(job, tmp_path):
         job_manifest.validate_manifest(with_pieces)
     with pytest.raises(ValueError, match=r"\$\.printer: material 'wood' is not in \$\.materials"):
         job_manifest.validate_manifest(dict(manifest, printer=dict(manifest["printer"], cap={**cap, "material": "wood"})))
+
+
+MILL_MATERIALS = ("white", "translucent", "red")  # config/mill.yaml's
+FLAT_SIZE = (10.0, 8.0, 130.0)
+
+
+def flat_mill_job(target=None):
+    """(pieces, manifest) of a 1 mm red layer on a 129 mm white one, both pieces flat, 10 x 8 mm."""
+    nodes = np.zeros((9, 11))
+    pieces = [Piece("layer0", 0, "red", "bottom", 1.0, Heightfield(nodes, (1.0, 1.0))),
+              Piece("layer1", 1, "white", "bottom", FLAT_SIZE[2], Heightfield(nodes + 1.0, (1.0, 1.0)))]
+    hardware = Hardware("mill", "mill", 3, 1.0, (1.0, 1.0, 0.1), FLAT_SIZE)
+    tool = tool_table([{"number": 1, "kind": "flat", "diameter_mm": 6.0, "flute_length_mm": 30.0}])[1]
+    manifest = job_manifest.build_manifest(
+        "mill", hardware, FLAT_SIZE, pieces,
+        stock_sizes={p.name: (*FLAT_SIZE[:2], p.machining_heights().nodes.max() + 1.0) for p in pieces},
+        tools={p.name: [tool] for p in pieces}, materials=MILL_MATERIALS,
+        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step"},
+        config_hash=HASH, versions=VERSIONS)
+    if target:
+        manifest["target"] = target
+    return pieces, manifest
+
+
+def drawn_png(figure):
+    """Draw ``figure`` as the sheet does (so that its ticks and labels are final)."""
+    figure.savefig(io.BytesIO(), format="png")
+    return figure
+
+
+def test_material_colours_follow_the_names():
+    colours = material_colours(MILL_MATERIALS)
+    white, translucent, red = (np.array(colours[name]) for name in MILL_MATERIALS)
+    assert np.allclose(white, 0.92)  # white, but not the page's white
+    assert red[0] > 0.9 and red[1:].max() < 0.1
+    assert translucent.min() > 0.6 and translucent[2] > translucent[0]  # a pale glass blue
+    unnamed = material_colours(("red_resin", "jade", "wax"))
+    assert unnamed["red_resin"] == colours["red"]
+    for name in ("jade", "wax"):  # palette colours, unlike the named red
+        assert np.linalg.norm(np.subtract(unnamed[name], unnamed["red_resin"])) >= 0.3
+    twice = material_colours(("white", "white-2", "black"))
+    assert len(set(twice.values())) == 3 and min(max(rgb) for rgb in twice.values()) > 0  # distinct, none black
+    assert material_colours(MATERIALS) == dict(zip(MATERIALS, PALETTE[:3]))  # no colour names: the palette
+
+
+def test_mill_sheet_draws_each_material_in_its_colour():
+    pieces, manifest = flat_mill_job()
+    colours = material_colours(MILL_MATERIALS)
+    figure = setup_sheet.stack_figure(manifest, {p.name: p for p in pieces}, colours)
+    assembled, exploded = figure.axes[:2]
+    bottom_first = ["white", "red"]  # layer1, then layer0 on it
+    for axes in (assembled, exploded):
+        assert [tuple(c.get_facecolor()[0][:3]) for c in axes.collections] == [colours[m] for m in bottom_first]
+    legend = {text.get_text(): tuple(patch.get_facecolor()[:3])
+              for text, patch in zip(figure.legends[0].get_texts(), figure.legends[0].get_patches())}
+    assert legend == {"red": colours["red"], "white": colours["white"]}
+    for piece in pieces:
+        patch = setup_sheet.piece_figure(piece, colours).legends[0].get_patches()[0]
+        assert tuple(patch.get_facecolor()[:3]) == colours[piece.material]
+
+
+def test_height_map_of_a_flat_face_shows_its_one_height():
+    pieces, _ = flat_mill_job()
+    for piece, height in zip(pieces, ("1", "129")):
+        figure = drawn_png(setup_sheet.piece_figure(piece, material_colours(MILL_MATERIALS)))
+        bar = figure.axes[1]
+        low, high = bar.get_ylim()
+        assert high - low >= 0.1 - 1e-12 and low < float(height) < high
+        assert [label.get_text() for label in bar.get_yticklabels()] == [height]
+        assert bar.yaxis.get_offset_text().get_text() == ""
+        assert figure.axes[0].images[0].origin == "lower"  # y up, as the split's plot
+
+
+def test_stretched_depth_keeps_thin_layers_visible():
+    depth = setup_sheet.StretchedDepth.of([1.0, 1.0 + 1e-12], 130.0)
+    share = setup_sheet.MIN_LAYER_SHARE
+    assert np.allclose(depth.faces_mm, [0.0, 1.0, 130.0]) and np.allclose(depth.drawn, [0.0, 130 * share, 130 * share + 129])
+    assert depth.stretched and not setup_sheet.StretchedDepth.of([50.0], 100.0).stretched
+    some = np.linspace(0.0, 130.0, 27)
+    assert np.allclose(depth.depth_mm(depth.z(some)), some) and np.all(np.diff(depth.z(some)) < 0)
+
+
+def test_mill_section_shows_the_thin_layer_with_thicknesses_and_a_scale():
+    pieces, manifest = flat_mill_job()
+    figure = drawn_png(setup_sheet.stack_figure(manifest, {p.name: p for p in pieces}, material_colours(MILL_MATERIALS)))
+    assembled, exploded = figure.axes[:2]
+    span = np.ptp(assembled.get_ylim())
+    heights = [np.ptp(c.get_paths()[0].vertices[:, 1]) for c in assembled.collections]
+    assert min(heights) >= setup_sheet.MIN_LAYER_SHARE * FLAT_SIZE[2] - 1e-9 and min(heights) > 0.1 * span
+    assert [label.get_text() for label in assembled.get_yticklabels()] == ["0", "-1", "-130"]
+    assert "thin layers drawn thicker" in assembled.get_ylabel()
+    assert {text.get_text() for text in assembled.texts} == {"piece 1: 129 mm", "piece 2: 1 mm"}
+    assert sorted(label.get_text() for label in exploded.get_yticklabels()) == ["-1", "-1", "-130", "0"]
+    assert "(mm)" in exploded.get_ylabel()
+
+
+def test_sheet_heading_target_and_predicted_error(tmp_path):
+    pieces, manifest = flat_mill_job()
+    sheet = tmp_path / "setup.html"
+    setup_sheet.write_setup_sheet(sheet, manifest, pieces, material_colours(MILL_MATERIALS))
+    text = sheet.read_text()
+    assert "<h1>Milling job: stage key 0123456789ab</h1>" in text and " job on " not in text
+    assert "<th>predicted error</th><td>not recorded in the manifest</td>" in text
+    assert f"background:{colors.to_hex(material_colours(MILL_MATERIALS)['red'])}" in text
+    marble = TargetSpec("preset", "marble", (0.0021, 0.0041, 0.0071), (2.19, 2.62, 3.0), 1.5)
+    target = job_package.target_entry(marble, {"target": "marble", "relative_error": 0.0685})
+    pieces, manifest = flat_mill_job(target)
+    job_manifest.validate_manifest(manifest)
+    setup_sheet.write_setup_sheet(sheet, manifest, pieces, material_colours(MILL_MATERIALS))
+    text = sheet.read_text()
+    assert "<h1>Milling job: marble</h1>" in text and "<title>Milling job: marble</title>" in text
+    assert "<th>target</th><td>marble (preset); sigma_a = 0.0021, 0.0041, 0.0071 mm^-1 (R, G, B)" in text
+    assert "<th>predicted error</th><td>0.0685 (Eq. 5, the final volume against the target)</td>" in text
+
+
+def test_target_entry_reads_each_volume_stage_metrics():
+    sample = TargetSpec("sample", "marble", eta=1.3, size=(32, 32), pitch_mm=1.0, window=7)
+    assert job_package.target_entry(None, {"target": "marble", "relative_error": 0.0685}) == {
+        "name": "marble", "relative_error": 0.0685}
+    assert job_package.target_entry(sample, {"relative_error_initial": 0.1, "relative_error_quantised": 0.02}) == {
+        "name": "marble", "source": "sample", "relative_error": 0.02}
+    assert job_package.target_entry(sample, {"relative_error_volume": 0.03, "relative_error_with_film": 0.01}) == {
+        "name": "marble", "source": "sample", "relative_error": 0.01}
+    assert job_package.target_entry(None, None) == {}
+    for bad in ({"relative_error": -1.0}, {"name": "marble", "colour": "red"}, {}):
+        with pytest.raises(ValueError, match=r"\$\.target"):
+            job_manifest.validate_manifest(dict(flat_mill_job()[1], target=bad))
+
+
+def test_provenance_names_the_commit_the_machine_and_the_versions(tmp_path):
+    head = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    record = provenance.record(".", {"calibrate": {"key": "0" * 12, "params": {}, "files": {}}})
+    assert record["commit"] == head and isinstance(record["modified"], bool)
+    assert record["machine"]["cpus"] >= 1 and record["versions"]["numpy"] == np.__version__
+    assert provenance.git_state(tmp_path) == {"commit": None, "modified": None}  # not a git work tree

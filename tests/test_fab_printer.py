@@ -4,8 +4,10 @@ Every volume is checked against an independent voxelisation: each column's layer
 written into a z-step array by plain loops.
 """
 
+import time
 import xml.etree.ElementTree as ElementTree
 import zipfile
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -221,6 +223,18 @@ def test_job_files_agree_with_the_voxels(tmp_path):
     for name in NAMES:
         assert trimesh.load(tmp_path / f"{name}.stl").volume == pytest.approx(exact[name], rel=1e-6)
     assert (tmp_path / "job.json").is_file()
+
+
+def test_the_job_files_are_byte_reproducible(tmp_path):
+    volume = random_volume(7, ny=6, nx=8)
+    printer.write_printer_job(volume, "resin", PARAMS, tmp_path / "first")
+    time.sleep(2.1)  # zip dates have a resolution of 2 s
+    printer.write_printer_job(volume, "resin", PARAMS, tmp_path / "second")
+    files = sorted(path.relative_to(tmp_path / "first") for path in (tmp_path / "first").rglob("*") if path.is_file())
+    assert Path("job.3mf") in files and Path("resin.stl") in files
+    for name in files:
+        if name.name != "job.json":  # its timings differ
+            assert (tmp_path / "first" / name).read_bytes() == (tmp_path / "second" / name).read_bytes(), name
 
 
 def test_coarse_slices_sample_the_voxels_at_their_centres(tmp_path):

@@ -1,6 +1,7 @@
 """B-rep solids of pieces (sssfab.fab.solids): exactness against the heightfield, STEP/STL files, the assembly."""
 
 import re
+import time
 
 import cadquery as cq
 import numpy as np
@@ -203,3 +204,28 @@ def test_read_step_rejects_bad_files(tmp_path):
     solids.write_assembly_step(stack, pieces, material_colours(["wax", "milk"]))
     with pytest.raises(InputError, match="stack.step: 3 solids; expected exactly one"):
         solids.read_step(stack)
+
+
+def test_step_files_are_byte_reproducible(tmp_path, monkeypatch):
+    """The same pieces give the same STEP bytes at another time and from solids built anew: the header's
+    time stamp is fixed, the colours' presentations keep one order and the assembly usages are numbered
+    1, 2, 3 however many files the process wrote before."""
+    monkeypatch.delenv("SOURCE_DATE_EPOCH", raising=False)
+    pieces, _ = stack_of_three()
+    colours = material_colours(["wax", "milk"])
+
+    def written(name):
+        solids.write_step(tmp_path / f"{name}.step", solids.piece_solid(pieces[0]), pieces[0].name)
+        solids.write_assembly_step(tmp_path / f"{name}-stack.step", pieces, colours)
+        return (tmp_path / f"{name}.step").read_bytes(), (tmp_path / f"{name}-stack.step").read_bytes()
+
+    first = written("first")
+    time.sleep(1.1)  # the header's time stamp has whole seconds
+    assert written("second") == first
+    for data in first:
+        assert b"FILE_NAME('Open CASCADE Shape Model','1980-01-01T00:00:00'" in data
+    assert re.findall(rb"NEXT_ASSEMBLY_USAGE_OCCURRENCE\('(\d+)'", first[1]) == [b"1", b"2", b"3"]
+    monkeypatch.setenv("SOURCE_DATE_EPOCH", "1700000000")
+    dated = written("dated")
+    assert b"'2023-11-14T22:13:20'" in dated[0] and dated[1].replace(b"2023-11-14T22:13:20", b"1980-01-01T00:00:00") \
+        == first[1]

@@ -123,7 +123,7 @@ def test_queries_are_within_ten_percent_of_brute_force(small):
 def test_a_homogeneous_target_maps_to_a_valid_volume(tmp_path):
     g = build(hardware(20.0, 1.0))
     target = targets.HomogeneousTarget.from_coefficients("marble", *np.array(JENSEN["marble"][1::-1]), 1.5)
-    result = gamut.map_homogeneous(g, target, gamut.HomogeneousSettings(**MAPPING))
+    result = gamut.map_homogeneous(g, target, gamut.HomogeneousSettings(**MAPPING, warn_relative_error=0.25))
     check_layout(result.layout, g.hardware, len(MATERIALS))
     # Eq. 5 over r agrees with the frequency-domain search's value (Parseval).
     assert result.relative_error == pytest.approx(result.spectral_relative_error, rel=0.02)
@@ -135,6 +135,24 @@ def test_a_homogeneous_target_maps_to_a_valid_volume(tmp_path):
     assert volume.boundaries[0, 0, -1] == pytest.approx(20.0)
     summary = result.to_dict()
     assert sum(layer["thickness_mm"] for layer in summary["layout"]) == pytest.approx(20.0)
+
+
+def test_a_target_outside_the_gamut_is_reported_with_its_error_and_channels(caplog):
+    g = build(hardware(20.0, 1.0))
+    inside = gamut.map_homogeneous(g, targets.HomogeneousTarget.from_coefficients(
+        "marble", *np.array(JENSEN["marble"][1::-1]), 1.5), gamut.HomogeneousSettings(**MAPPING, warn_relative_error=0.25))
+    assert inside.warnings == () and inside.to_dict()["warnings"] == []
+    dark = targets.HomogeneousTarget.from_coefficients("dark", [3.0, 3.0, 0.002], [0.05, 0.05, 2.0], 1.5)
+    with caplog.at_level("WARNING"):
+        outside = gamut.map_homogeneous(g, dark, gamut.HomogeneousSettings(**MAPPING, warn_relative_error=0.25))
+    assert outside.relative_error > 0.25
+    (warning,) = outside.warnings
+    assert f"error (Eq. 5) is {outside.relative_error:.3g}" in warning and "warn_relative_error = 0.25" in warning
+    per_channel = bssrdf.channel_errors(dark.profile, outside.predicted)
+    assert per_channel[:2].min() > 0.25  # the black channels cannot be made of these materials
+    named = [name for name, value in zip("RGB", per_channel) if value > 0.25]
+    assert f"out of gamut in {len(named)} of 3 channels ({', '.join(named)})" in warning
+    assert warning in caplog.text
 
 
 def test_a_saved_gamut_answers_queries_as_the_built_one(small, tmp_path):

@@ -113,6 +113,23 @@ def test_missing_metadata(tmp_path, key):
     assert_names(error, path, "missing", key)
 
 
+def test_every_missing_metadata_key_is_named(tmp_path):
+    path = write_raw(tmp_path / "spot.exr", spot_image(), pitch_mm=None, power_g=None, eta=None)
+    with pytest.raises(io.InputError) as error:
+        io.read_spot_measurement(path)
+    assert_names(error, path, "missing pitch_mm, power_g, eta")
+
+
+@pytest.mark.parametrize("fraction", [0.99, 0.5, 0.05])
+def test_truncated_exr_says_so(tmp_path, fraction):
+    path = write_raw(tmp_path / "spot.exr", np.random.default_rng(0).random((128, 128, 3)))
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * fraction)])
+    with pytest.raises(io.InputError) as error:
+        io.read_spot_measurement(path)
+    assert_names(error, path, "truncated")
+
+
 @pytest.mark.parametrize(
     "key, value, expected",
     [

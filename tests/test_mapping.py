@@ -70,7 +70,7 @@ def mill_gamut():
 
 def test_a_homogeneous_target_initialises_to_the_homogeneous_stages_layout(mill_gamut, tmp_path):
     """The marble as a window atlas (its pixel-averaged dipole at every pixel), through factorize and initialize."""
-    query = gamut.HomogeneousSettings(n_probe=4, n_starts=3)
+    query = gamut.HomogeneousSettings.from_config({})
     expected = gamut.map_homogeneous(mill_gamut, HomogeneousTarget.from_coefficients("marble", *MARBLE, 1.5), query)
     io.write_window_atlas(tmp_path / "marble.exr", homogeneous_profiles(MARBLE, (4, 5)).windows().windows, 1.0,
                           "windows")
@@ -93,7 +93,7 @@ def test_a_printer_initialises_each_material_of_a_target_to_its_own_layout():
     skin = (np.array([0.032, 0.17, 0.48]), np.array([0.74, 0.88, 1.01]))
     left, right = homogeneous_profiles(MARBLE, (4, 3)), homogeneous_profiles(skin, (4, 3))
     profiles = PixelProfiles(np.concatenate([left.values, right.values], axis=1), 1.0, 6)
-    initial = mapping.initialize(profiles, printer, gamut.HomogeneousSettings(n_probe=4, n_starts=3))
+    initial = mapping.initialize(profiles, printer, gamut.HomogeneousSettings.from_config({}))
     assert initial.sequence is None
     for side in (initial.layouts[:, :3], initial.layouts[:, 3:]):
         np.testing.assert_array_equal(side, np.broadcast_to(side[0, 0], side.shape))
@@ -340,7 +340,7 @@ def test_on_the_marble_sample_ccsaq_reaches_the_paper_methods_error_with_half_it
     sample = samples.sample_target("marble", (8, 8), 1.0, 4, seed=0, table_path="config/reference/jensen2001.csv",
                                    eta=1.5)
     target = sample.profiles.windows()
-    initial = mapping.initialize(factorize.factorize(target), mill_gamut, gamut.HomogeneousSettings(n_probe=4, n_starts=3)).volume
+    initial = mapping.initialize(factorize.factorize(target), mill_gamut, gamut.HomogeneousSettings.from_config({})).volume
     basis = mapping.materials_of(initial, MATERIALS)
     engine = Engine(simulation_z_growth=1.3)
     hw = mill_gamut.hardware

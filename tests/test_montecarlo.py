@@ -8,6 +8,8 @@ import numpy as np
 import pytest
 from sssfab import montecarlo
 
+pytestmark = pytest.mark.slow  # Monte Carlo photon transport
+
 EDGES = np.array([0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0])
 
 

@@ -14,6 +14,8 @@ import numpy as np
 import pytest
 from sssfab import optics
 
+pytestmark = pytest.mark.slow  # Monte Carlo photon transport
+
 DATA = np.load(Path(__file__).parent / "data" / "mc_layered_stacks.npz")
 STACKS = [str(name) for name in DATA["stacks"]]
 

@@ -102,6 +102,10 @@ def test_absent_keys_take_the_schema_defaults(make, path):
     assert make({}) == make(config.defaults(path))
 
 
+#: Tools for the 4 x 4 mm block of HARDWARE: roughing with the 3 mm flat end mill.
+SMALL_TOOLS = {"mill": {"roughing_tool": 2}, "printer": {}, "film": {}}
+
+
 def run_config(**sections):
     cfg = config.load(["config/config.yaml", "tests/configs/tiny.yaml"])
     for key, value in sections.items():
@@ -110,17 +114,26 @@ def run_config(**sections):
 
 
 @pytest.mark.parametrize("sections, message", [
-    ({"materials": [GIVEN], "hardware": dict(HARDWARE, kind="mill")},
+    ({"materials": [GIVEN], "hardware": dict(HARDWARE, kind="mill"), "fabrication": SMALL_TOOLS},
      "hardware.n_layers = 2 cannot be filled with the single material 'white'"),
     ({"materials": [GIVEN, RED, dict(GIVEN, name="blue")]}, "materials: the printer builds with a resin and a support, "
                                                             "two materials; 3 are given"),
     ({"hardware": dict(HARDWARE, kind="mill"), "target": {"preset": None, "sample": "marble", "size": [4, 4],
-                                                          "pitch_mm": 1.0}},
+                                                          "pitch_mm": 1.0}, "fabrication": SMALL_TOOLS},
      "hardware.max_boundary_step_mm: a heterogeneous volume for a mill needs the step limit"),
     ({"hardware": dict(HARDWARE, kind="mill", max_boundary_step_mm=0.5),
       "target": {"preset": None, "sample": "marble", "size": [4, 4], "pitch_mm": 1.0},
-      "mapping": {"method": "ccsaq"}},
+      "mapping": {"method": "ccsaq"}, "fabrication": SMALL_TOOLS},
      "mapping.method = 'ccsaq' keeps only per-column constraints"),
+    ({"hardware": dict(HARDWARE, kind="mill", max_boundary_step_mm=0.5),
+      "target": {"preset": None, "sample": "marble", "size": [4, 4], "pitch_mm": 1.0}},
+     "fabrication.mill.roughing_tool: tool 1 (flat, 6 mm) is wider than the block it cuts, 4 x 4 mm"),
+    ({"hardware": dict(HARDWARE, kind="mill"),
+      "fabrication": {"mill": {"tools": [{"number": 1, "kind": "flat", "diameter_mm": 3.0, "flute_length_mm": 9.0},
+                                         {"number": 2, "kind": "ball", "diameter_mm": 200.0, "flute_length_mm": 9.0}],
+                               "rest_tools": [], "finishing_tool": 2},
+                      "printer": {}, "film": {}}},
+     "fabrication.mill.finishing_tool: tool 2 (ball, 200 mm) is wider than the block it cuts, 4 x 4 mm"),
 ])
 def test_checks_across_sections(sections, message):
     (problem,) = config.problems(run_config(**sections))

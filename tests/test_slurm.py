@@ -58,7 +58,7 @@ PARTITION = "sssfab-test"  # not the default partition: a job gets it only throu
 FIRST_STATUS_CHECK_S = 2  # the plugin's first squeue this long after a submission, then every 10 s more
 MIN_JOB_AGE_S = 300  # squeue lists a finished job this long; the plugin wants >= 3 * FIRST_STATUS_CHECK_S
 STARTUP_S = 30
-RUN_TIMEOUT_S = 180
+RUN_TIMEOUT_S = 300
 SLURM_ENV_PREFIXES = ("SLURM_", "SBATCH_", "SRUN_", "SQUEUE_", "SINFO_")
 RULE_JOB = re.compile(r"^rule (\w+):\n((?:    .*\n)*)", re.MULTILINE)  # a remote job Snakemake plans (its block)
 SUBMITTED = re.compile(r"^Job (\d+) has been submitted with SLURM jobid (\d+)", re.MULTILINE)

@@ -17,14 +17,19 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
+import OpenEXR
 import pytest
 import yaml
-from sssfab import config
+from sssfab import config, io
 from sssfab.gamut import Gamut
 from sssfab.volume import LayeredVolume
 
+pytestmark = pytest.mark.slow  # whole-workflow runs (dry and real) of the tiny configs
+
 REPO = Path(__file__).resolve().parents[1]
 TINY = "tests/configs/tiny.yaml"
+MEASUREMENT_ATTRIBUTES = {"pitch_mm": 0.1, "power_r": 1.0, "power_g": 1.0, "power_b": 1.0, "eta": 1.5}
 
 
 def stage_table(root: Path = REPO):
@@ -112,6 +117,7 @@ def test_a_fresh_config_plans_each_stage_once_with_the_default_profile(tmp_path)
     assert "Using workflow specific profile profiles/default" in output
     jobs = planned(output)
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == dict.fromkeys(STAGES, 1)
+    assert not (tmp_path / "results").exists() and not (tmp_path / "logs").exists()  # a dry run writes nothing
 
 
 def test_a_run_writes_its_index_pointing_at_the_keyed_outputs(made):
@@ -144,13 +150,13 @@ def test_a_made_config_plans_nothing(made):
 
 def test_changing_a_mapping_setting_reruns_the_mapping_and_what_follows_only(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"homogeneous": {"n_probe": 8}})))
-    assert set(jobs) == {"homogeneous", "cad", "package", "all"}
+    assert set(jobs) == {"homogeneous", "cad", "package", "evaluate", "all"}
     assert jobs["homogeneous"].isdisjoint({keys_of(made, "tiny")["homogeneous"]})
 
 
 def test_changing_the_layer_count_reruns_the_gamut_and_what_follows_but_not_calibrate(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "three-layers", {"hardware": {"n_layers": 3}})))
-    assert set(jobs) == {"gamut", "homogeneous", "cad", "package", "all"}
+    assert set(jobs) == {"gamut", "homogeneous", "cad", "package", "evaluate", "all"}
     assert jobs["gamut"].isdisjoint({keys_of(made, "tiny")["gamut"]})
 
 
@@ -174,8 +180,15 @@ def test_switching_back_to_an_earlier_config_reruns_nothing(tmp_path):
     first = keys_of(workdir, "tiny")
     made_first = {path: path.stat().st_mtime_ns for stage in STAGES for path in (workdir / "results" / stage).glob("*/*")}
     more_probes = overrides(workdir, "more-probes", {"homogeneous": {"n_probe": 8}})
-    snakemake(workdir, TINY, more_probes, dry_run=False)
+    snakemake(workdir, TINY, more_probes)  # a dry run changes nothing, the index included
+    assert keys_of(workdir, "tiny") == first
+    output = snakemake(workdir, TINY, more_probes, dry_run=False)
     assert keys_of(workdir, "tiny")["homogeneous"] != first["homogeneous"]
+    # the run ends with its summary: where the archive is, what was made
+    summary = output[output.index("run 'tiny':"):].splitlines()
+    assert summary[1] == "  job archive: results/runs/tiny/package/job.zip (setup sheet: results/runs/tiny/package/setup.html)"
+    assert summary[2].startswith("  layout (top first): ") and "error (Eq. 5) 0.0" in summary[2]
+    assert (workdir / "results" / "runs" / "tiny" / "package" / "job.zip").is_file()
 
     assert NOTHING_TO_DO in snakemake(workdir, TINY)
     assert NOTHING_TO_DO in snakemake(workdir, TINY, dry_run=False)
@@ -197,7 +210,7 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     # two-marble is the tiny config already made: only the other variants' new stages run,
     # and the two three-layer variants share one gamut
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
-        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3}
+        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3}
     assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
 
 
@@ -208,7 +221,7 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
         (["config/mill.yaml"], dict.fromkeys(MILL_STAGES, 1)),
         (["config/printer.yaml"], dict.fromkeys(stages_of("config/printer.yaml"), 1)),
         (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"],
-         {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4}),
+         {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4, "evaluate": 4}),
     ],
 )
 def test_the_shipped_configs_plan_their_stages(tmp_path, configfiles, counts):
@@ -225,7 +238,8 @@ def test_the_shipped_configs_plan_their_stages(tmp_path, configfiles, counts):
 def test_the_calibrate_key_follows_the_measurement_and_sidecar_content_not_timestamps(tmp_path):
     workdir = copy_workflow(tmp_path)
     measurement = workdir / "white.exr"
-    measurement.write_bytes(b"first")
+    spot = io.read_spot_measurement(REPO / "config/samples/measurements/white.exr")
+    io.write_spot_measurement(measurement, spot.image, spot.pitch_mm, spot.power, spot.eta, "white")
     tiny = yaml.safe_load((workdir / TINY).read_text())
     tiny["materials"][0] = {"name": "white", "measurement": "white.exr"}
     measured = overrides(workdir, "measured", {"materials": tiny["materials"]})
@@ -237,7 +251,7 @@ def test_the_calibrate_key_follows_the_measurement_and_sidecar_content_not_times
     first = calibrate_key()
     os.utime(measurement, ns=(0, 0))
     assert calibrate_key() == first
-    measurement.write_bytes(b"second")
+    io.write_spot_measurement(measurement, spot.image, spot.pitch_mm, 1.01 * spot.power, spot.eta, "white")
     second = calibrate_key()
     assert second != first
     (workdir / "white.exr.yaml").write_text("pitch_mm: 0.05\n")  # a sidecar overrides header values
@@ -245,11 +259,14 @@ def test_the_calibrate_key_follows_the_measurement_and_sidecar_content_not_times
 
 
 INVALID = [
-    ("wrong type", {"hardware": {"n_layers": "three"}}, ["'three' is not of type 'integer'", "['hardware']['n_layers']"]),
-    ("unknown key", {"hardware": {"n_layer": 3}}, ["'n_layer' was unexpected", "['hardware']"]),
+    ("wrong type", {"hardware": {"n_layers": "three"}},
+     ["hardware.n_layers must be of type integer, got 'three' (set in overrides/invalid.yaml)"]),
+    ("unknown key", {"hardware": {"n_layer": 3}},
+     ["hardware: unknown key 'n_layer'; expected one of name, kind, n_layers", "(set in overrides/invalid.yaml)"]),
     ("negative thickness", {"hardware": {"min_layer_mm": -1}},
-     ["-1 is less than or equal to the minimum of 0", "['min_layer_mm']"]),
-    ("zero volume", {"hardware": {"volume_mm": [4, 4, 0]}}, ["0 is less than or equal to the minimum of 0", "['volume_mm']"]),
+     ["hardware.min_layer_mm must be positive, got -1 (set in overrides/invalid.yaml)"]),
+    ("zero volume", {"hardware": {"volume_mm": [4, 4, 0]}},
+     ["hardware.volume_mm[2] must be positive, got 0 (set in overrides/invalid.yaml)"]),
     ("thickness not a whole number of voxels", {"hardware": {"volume_mm": [4, 4, 4.25]}},
      ["hardware.volume_mm[2] = 4.25 mm is not a whole number of z steps hardware.voxel_mm[2] = 0.5 mm"]),
     ("layers thicker than the volume", {"hardware": {"n_layers": 9}},
@@ -269,9 +286,15 @@ INVALID = [
      ["target: give exactly one of preset, sigma_a with sigma_s_prime, measurement, sample, atlas or profiles "
       "(found: preset, sigma_a/sigma_s_prime)"]),
     ("invalid sweep variant", {"sweep": {"bad": {"hardware": {"n_layers": 0}}}},
-     ["sweep.bad: its overrides make an invalid config", "['hardware']['n_layers']"]),
+     ["the overrides of sweep.bad make an invalid config", "sweep.bad: hardware.n_layers must be >= 1, got 0"]),
     ("impossible sweep variant", {"sweep": {"deep": {"hardware": {"n_layers": 9}}}},
-     ["Invalid config for run 'tiny/deep'", "hardware.n_layers * hardware.min_layer_mm"]),
+     ["Invalid config or input file for run 'tiny/deep'", "hardware.n_layers * hardware.min_layer_mm"]),
+    ("NaN pixels in a measurement",
+     {"materials": [{"name": "white", "measurement": "overrides/nan.exr"},
+                    {"name": "red", "sigma_a": [0, 0, 0], "sigma_s_prime": [1, 1, 1]}]},
+     ["materials[0].measurement: overrides/nan.exr: pixels: 3 pixels are NaN or infinite, the first at (x=1, y=2"]),
+    ("truncated texture", {"fabrication": {"film": {"texture": "overrides/truncated.exr"}}},
+     ["fabrication.film.texture: overrides/truncated.exr: the pixel data cannot be read: the file is truncated"]),
 ]
 
 
@@ -282,6 +305,15 @@ def pristine(tmp_path_factory) -> Path:
 
 @pytest.mark.parametrize("settings, messages", [case[1:] for case in INVALID], ids=[case[0] for case in INVALID])
 def test_an_invalid_config_stops_before_any_job_naming_the_key(pristine, settings, messages):
+    (pristine / "overrides").mkdir(exist_ok=True)
+    spot = np.stack([np.outer(*2 * [np.hanning(34)[1:-1]])] * 3, axis=-1)
+    spot[2, 1:4, 0] = np.nan
+    header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage, **MEASUREMENT_ATTRIBUTES}
+    channels = {name: np.ascontiguousarray(spot[..., c], dtype=np.float32) for c, name in enumerate("RGB")}
+    OpenEXR.File(header, channels).write(str(pristine / "overrides" / "nan.exr"))  # unchecked, unlike io.write_exr
+    io.write_exr(pristine / "overrides" / "full.exr", np.random.default_rng(0).random((64, 64, 3)), {})
+    data = (pristine / "overrides" / "full.exr").read_bytes()
+    (pristine / "overrides" / "truncated.exr").write_bytes(data[: len(data) // 2])
     with pytest.raises(SnakemakeFailed) as failure:
         snakemake(pristine, TINY, overrides(pristine, "invalid", settings))
     output = str(failure.value)

@@ -1,5 +1,6 @@
 """The fabrication stages in the workflow: a tiny milling job run end to end, with a film, and its reruns."""
 
+import hashlib
 import json
 
 import numpy as np
@@ -8,6 +9,8 @@ from sssfab import io
 from sssfab.fab import archive as job_archive
 from sssfab.fab import gcode, reassembly
 from test_workflow_dag import SnakemakeFailed, copy_workflow, keys_of, overrides, planned, snakemake
+
+pytestmark = pytest.mark.slow  # whole-workflow runs of the fabrication stages
 
 TINY_MILL = "tests/configs/tiny_mill.yaml"
 
@@ -30,13 +33,21 @@ def made(tmp_path_factory):
 def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     workdir, _ = made
     keys = keys_of(workdir, "tiny-mill")
-    assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package"}
+    assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package", "evaluate"}
     archive = workdir / f"results/package/{keys['package']}/job.zip"
     manifest = job_archive.verify_package(archive)
     assert manifest["kind"] == "mill" and manifest["config_hash"] == keys["package"]
     assert manifest["film"] == "film.png" and manifest["assembly_step"] == "assembly.step"
     assert [piece["name"] for piece in manifest["pieces"]] == list(reversed(manifest["assembly_order"]))
     assert reassembly.reassemble(archive).ok
+    # provenance: every stage that led to the archive, its key and settings (the copy is no git work tree)
+    provenance = manifest["provenance"]
+    upstream = ("calibrate", "gamut", "homogeneous", "split", "cad", "film", "package")
+    assert {stage: entry["key"] for stage, entry in provenance["stages"].items()} == {s: keys[s] for s in upstream}
+    assert provenance["stages"]["homogeneous"]["params"]["target"]["preset"] == "marble"
+    texture_sha256 = hashlib.sha256((workdir / "texture.exr").read_bytes()).hexdigest()
+    assert provenance["stages"]["film"]["files"]["texture.exr"] == texture_sha256
+    assert provenance["commit"] is None and provenance["versions"]["sssfab"]
     cad = json.loads((workdir / f"results/cad/{keys['cad']}/cad.json").read_text())
     for piece in cad["pieces"]:
         assert piece["verification"]["ok"] and piece["verification"]["overcut_mm"] <= 0.005
@@ -55,7 +66,7 @@ def test_a_feed_change_reruns_only_the_programs_and_the_package(made):
 def test_a_finishing_tool_change_reruns_the_split(made):
     workdir, film = made
     tool = overrides(workdir, "tool", {"fabrication": {"mill": {"finishing_tool": 4}}})
-    assert set(planned(snakemake(workdir, TINY_MILL, film, tool))) == {"split", "cad", "package", "all"}
+    assert set(planned(snakemake(workdir, TINY_MILL, film, tool))) == {"split", "cad", "package", "evaluate", "all"}
 
 
 def test_a_film_resolution_change_reruns_only_the_film_and_the_package(made):

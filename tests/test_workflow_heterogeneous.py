@@ -10,6 +10,8 @@ from sssfab import io
 from sssfab.volume import LayeredVolume
 from test_workflow_dag import copy_workflow, keys_of, overrides, planned, snakemake
 
+pytestmark = pytest.mark.slow  # a whole heterogeneous run
+
 TINY_HETEROGENEOUS = "tests/configs/tiny_heterogeneous.yaml"
 MAPPING = ("sample", "factorize", "initialize", "optimize", "texture")
 
@@ -27,7 +29,7 @@ def result(workdir, stage, name):
 
 def test_the_marble_goes_from_the_sample_to_a_job_archive_through_the_mapping(made):
     keys = keys_of(made, "tiny-heterogeneous")
-    assert set(MAPPING) | {"calibrate", "gamut", "split", "cad", "film", "package"} == set(keys)
+    assert set(MAPPING) | {"calibrate", "gamut", "split", "cad", "film", "package", "evaluate"} == set(keys)
     assert "homogeneous" not in keys
     optimized = json.loads(result(made, "optimize", "metrics.json").read_text())
     assert optimized["relative_error_optimised"] <= optimized["relative_error_initial"]
@@ -47,10 +49,27 @@ def test_the_marble_goes_from_the_sample_to_a_job_archive_through_the_mapping(ma
 def test_a_mapping_setting_reruns_the_optimisation_and_what_follows_only(made):
     change = overrides(made, "mapping", {"mapping": {"max_iterations": 2}})
     assert set(planned(snakemake(made, TINY_HETEROGENEOUS, change))) == {
-        "optimize", "texture", "split", "cad", "film", "package", "all"}
+        "optimize", "texture", "split", "cad", "film", "package", "evaluate", "all"}
 
 
 def test_a_texture_setting_reruns_the_texture_and_what_follows_only(made):
     change = overrides(made, "texture", {"texture": {"t_min": 0.3}})
     assert set(planned(snakemake(made, TINY_HETEROGENEOUS, change))) == {
-        "texture", "split", "cad", "film", "package", "all"}
+        "texture", "split", "cad", "film", "package", "evaluate", "all"}
+
+
+def test_the_evaluation_judges_the_volume_as_made_through_the_film(made):
+    metrics = json.loads(result(made, "evaluate", "metrics.json").read_text())
+    textured = json.loads(result(made, "texture", "metrics.json").read_text())
+    errors = metrics["relative_error"]
+    assert errors["textured"] == textured["relative_error_with_film"]
+    assert errors["as_made"] == pytest.approx(errors["textured"], rel=0.2)  # the split moves boundaries a little
+    assert 0.0 < metrics["line_scan"]["E_r"] < 1.0 and metrics["line_scan"]["columns"] == list(range(6))
+    assert 0.0 <= metrics["out_of_gamut"]["share"] <= 1.0
+    assert metrics["diffusion_evaluations"]["evaluate"] == {"objective": 1, "gradient": 0}
+    assert set(metrics["run_time_s"]) == set(MAPPING) | {"calibrate", "gamut", "split"}
+    assert all(seconds > 0 for seconds in metrics["run_time_s"].values())
+    renders, header = io.read_exr(result(made, "evaluate", "renders.exr"))
+    assert renders.shape == (6 * len(metrics["lights"]), 12, 3) and header["pitch_mm"] == 1.0
+    for picture in ("renders.png", "errors.png", "profiles.png", "gamut.png"):
+        assert result(made, "evaluate", picture).stat().st_size > 0

@@ -78,3 +78,6 @@ default-resources:
 # before it calls srun inside the job. Put an `srun` first on PATH that sets
 # SLURM_CONF and runs the real one (tests/test_slurm.py does), or ask for the
 # config in /etc/slurm or SLURM's configless mode.
+
+# After an interrupted run, outputs left incomplete are made again by the next run.
+rerun-incomplete: true

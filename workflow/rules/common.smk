@@ -11,8 +11,10 @@ config/config.yaml, and the result is validated against the schema again.
 
 Checks. Before any job runs, every variant is checked for what the schema
 cannot express (:func:`sssfab.config.problems`: layers that do not fit the
-volume, a layer count the materials cannot fill, missing files, ...); all
-problems are reported at once, each naming its key.
+volume, a layer count the materials cannot fill, missing files, ...) and every
+user file it names is read by its validating reader
+(:func:`sssfab.config.file_problems`: a NaN pixel, a missing attribute, a
+truncated EXR); all problems are reported at once, each naming its key.
 
 Keys. Every intermediate lives under ``results/<stage>/<key>/`` (the stage
 table's records). Variants whose records for a stage agree share its key,
@@ -27,11 +29,10 @@ import os
 import sys
 
 from snakemake.exceptions import WorkflowError
-from snakemake.utils import update_config, validate
+from snakemake.utils import update_config
+from snakemake_interface_executor_plugins.settings import ExecMode
 
 from sssfab import config as sssfab_config
-
-CONFIG_SCHEMA = os.path.join(workflow.basedir, "workflow", "schemas", "config.schema.yaml")
 
 
 def load_stage_table():
@@ -62,16 +63,19 @@ def resolve_variants(config):
         merged = copy.deepcopy(base)
         update_config(merged, copy.deepcopy(overrides))
         try:
-            validate(merged, CONFIG_SCHEMA)
-        except WorkflowError as error:
-            raise WorkflowError(f"sweep.{variant}: its overrides make an invalid config.", error)
+            merged = sssfab_config.validated(merged)
+        except sssfab_config.ConfigError as error:
+            listing = "\n".join(f"  - sweep.{variant}: {problem}" for problem in error.problems)
+            raise WorkflowError(f"Invalid config: the overrides of sweep.{variant} make an invalid config:\n{listing}")
         del merged["sweep"]
         variants[f"{name}/{variant}"] = merged
     for variant, cfg in variants.items():
         problems = sssfab_config.problems(cfg)
+        if not problems and workflow.exec_mode == ExecMode.DEFAULT:  # a job's process need not read them again
+            problems = sssfab_config.file_problems(cfg)
         if problems:
             listing = "\n".join(f"  - {problem}" for problem in problems)
-            raise WorkflowError(f"Invalid config for run '{variant}':\n{listing}")
+            raise WorkflowError(f"Invalid config or input file for run '{variant}':\n{listing}")
     return variants
 
 
@@ -137,6 +141,37 @@ def stage_rule_outputs(stage):
             path = report(path, caption=f"../report/{output.caption}.rst", category=spec.category)
         outputs[name] = path
     return outputs
+
+
+def upstream_chain(stage, key):
+    """Stage -> key of the job ``key`` of ``stage`` and of every job upstream of it, in the table's order."""
+    found, pending = {}, [(stage, key)]
+    while pending:
+        name, name_key = pending.pop()
+        if name not in found:
+            found[name] = name_key
+            pending.extend(stage_record(name, name_key)["upstream"].items())
+    return {name: found[name] for name in stages.STAGES if name in found}
+
+
+def stage_provenance(stage):
+    """params: stage -> {key, params, files} of the job and of every job upstream of it (what
+    :func:`sssfab.provenance.record` holds of them)."""
+    def chain(wildcards):
+        return {name: {"key": key, "params": stage_record(name, key)["params"], "files": stage_record(name, key)["files"]}
+                for name, key in upstream_chain(stage, wildcards.key).items()}
+
+    return chain
+
+
+def upstream_benchmarks(stage):
+    """params: stage -> benchmark file of every job upstream of the job (their run times, read by path: a
+    benchmark is no stage's output, so it cannot be an input)."""
+    def benchmarks(wildcards):
+        return {name: stage_benchmark(name).format(key=key)
+                for name, key in upstream_chain(stage, wildcards.key).items() if name != stage}
+
+    return benchmarks
 
 
 def stage_log(stage):

@@ -6,6 +6,8 @@ rule package:
         **stage_rule_outputs("package"),
     params:
         **stage_rule_params("package"),
+        provenance=stage_provenance("package"),
+        workflow_root=workflow.basedir,
     log:
         stage_log("package"),
     benchmark:

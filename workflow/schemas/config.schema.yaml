@@ -259,7 +259,7 @@ properties:
       preset_table:
         description: CSV of preset coefficients (the Jensen et al. 2001 table shipped with the repository).
         type: string
-        format: file
+        format: table
         minLength: 1
         default: config/reference/jensen2001.csv
       sigma_a:
@@ -297,7 +297,7 @@ properties:
           pixels around it (mm^-2), header attributes pitch_mm, window and
           form = windows (sssfab.io.read_window_atlas).
         type: [string, "null"]
-        format: file
+        format: atlas
         minLength: 1
         default: null
       profiles:
@@ -305,7 +305,7 @@ properties:
           A heterogeneous target in SubEdit form: the same atlas with form =
           profiles, tile (y, x) the profile P_x at each offset (symmetric).
         type: [string, "null"]
-        format: file
+        format: atlas
         minLength: 1
         default: null
       size:
@@ -344,6 +344,15 @@ properties:
         type: integer
         minimum: 1
         default: 3
+      warn_relative_error:
+        description: >
+          A target is reported as outside the gamut (a warning in the log, on
+          the terminal and in the run's summary) where its best layout's
+          relative error (Eq. 5) exceeds this: a homogeneous target's, or a
+          heterogeneous target's pixels' (the share of them is named).
+        type: number
+        exclusiveMinimum: 0
+        default: 0.25
 
   mapping:
     description: >
@@ -425,6 +434,57 @@ properties:
         type: integer
         minimum: 0
         default: 1
+
+  evaluate:
+    description: >
+      The evaluation of the volume as it will be made against the target
+      (sssfab.evaluation): renders under the paper's lights (Sec. 6, Figures
+      5, 7 and 8), error maps, profiles (Figure 6), the target on the gamut
+      map, and the metrics.
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      points:
+        description: >
+          Pixels [y, x] of the spot lights, the drawn line lights and the
+          profiles; null: the centre of the target and the centres of its
+          upper left and lower right quarters. Each must lie on the target.
+        oneOf:
+          - type: array
+            minItems: 1
+            items:
+              type: array
+              items: {type: integer, minimum: 0}
+              minItems: 2
+              maxItems: 2
+          - type: "null"
+        default: null
+      line_step_px:
+        description: >
+          Step (pixels) of the line light's scan across the sample: a column
+          of pixels at x = 0, step, 2 step, ...; the scan's images give E_r.
+        type: integer
+        minimum: 1
+        default: 1
+      disc_radius_mm:
+        description: Radius (mm) of the circular light at the target's centre (Figure 7).
+        type: number
+        exclusiveMinimum: 0
+        default: 4.0
+      image_px:
+        description: >
+          Pixels of the square patch of surface a homogeneous target is
+          rendered on (its windows reach across the patch).
+        type: integer
+        minimum: 3
+        maximum: 65
+        default: 31
+      image_pitch_mm:
+        description: Pixel size (mm) of a homogeneous target's renders.
+        type: number
+        exclusiveMinimum: 0
+        default: 1.0
 
   diffusion:
     description: >
@@ -703,7 +763,7 @@ properties:
               volume). Null: no film (the paper's homogeneous results carry no
               texture).
             type: [string, "null"]
-            format: file
+            format: texture
             minLength: 1
             default: null
           ink_calibration:
@@ -711,7 +771,7 @@ properties:
               Measured ink transmission: a CSV of printed patches, their ink
               coverages and their transmission under back light.
             type: string
-            format: file
+            format: ink-calibration
             minLength: 1
             default: config/samples/film/ink_calibration.csv
 

@@ -187,7 +187,9 @@ properties:
             material: {$ref: "#/$defs/name"}
             file: {$ref: "#/$defs/file"}
       slices:
-        description: Voxel slice images, top slice first.
+        description: >
+          Voxel slice images in print order: slice 0 lies on the build tray (the
+          block's bottom face), the last is the top slice.
         type: array
         minItems: 1
         items: {$ref: "#/$defs/file"}
@@ -199,6 +201,28 @@ properties:
         properties:
           material: {$ref: "#/$defs/name"}
           thickness_mm: {$ref: "#/$defs/positive"}
+  target:
+    description: >
+      What the job reproduces and how well the mapping predicts it: the
+      target's name and source (the config's target section), its coefficients
+      where given, and Eq. 5 of the final volume against it.
+    type: object
+    additionalProperties: false
+    minProperties: 1
+    properties:
+      name: {type: string, minLength: 1}
+      source:
+        description: Where the target comes from (sssfab.targets.TargetSpec.source).
+        enum: [preset, sigma_a/sigma_s_prime, measurement, sample, atlas, profiles]
+      sigma_a: {$ref: "#/$defs/rgb"}
+      sigma_s_prime: {$ref: "#/$defs/rgb"}
+      relative_error:
+        description: >
+          Eq. 5 (dimensionless) of the final volume against the target, from the
+          metrics of the stage that made it (through the film where the texture
+          stage made one).
+        type: number
+        minimum: 0
   config_hash:
     description: The key of the job's stage (hash of the settings it depends on).
     type: string
@@ -208,6 +232,29 @@ properties:
     type: object
     required: [sssfab]
     additionalProperties: {type: string, minLength: 1}
+  provenance:
+    description: >
+      Where the job came from (sssfab.provenance): the workflow's git commit
+      and whether tracked files differed from it (null outside git), the
+      machine and Python, the package versions, and per stage that led to
+      the job its key, its config sections and the sha256 of the user files
+      it read.
+    type: object
+    required: [commit, modified, machine, versions, stages]
+    properties:
+      commit: {type: [string, "null"]}
+      modified: {type: [boolean, "null"]}
+      machine: {type: object}
+      versions: {type: object, additionalProperties: {type: string}}
+      stages:
+        type: object
+        additionalProperties:
+          type: object
+          required: [key, params, files]
+          properties:
+            key: {type: string}
+            params: {type: object}
+            files: {type: object, additionalProperties: {type: string}}
 
 # A key that a kind of job must not have is `not: {}` with a description, which the
 # validator reports as the error (a plain `false` schema loses the key's path).

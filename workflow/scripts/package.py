@@ -1,7 +1,8 @@
 """Stage package: one job archive for the machine (manifest, setup sheet, files, checksums)."""
 
-from sssfab import io, logs
+from sssfab import io, logs, provenance
 from sssfab.fab import machine_settings, package, split
+from sssfab.targets import TargetSpec
 from sssfab.volume import Hardware
 
 logs.to_file(snakemake.log[0])
@@ -20,4 +21,7 @@ package.package_job(
     output.archive,
     output.manifest,
     output.setup,
+    target=TargetSpec.from_config(params.target),
+    metrics=io.read_json(inputs.metrics),
+    provenance=provenance.record(params.workflow_root, params.provenance),
 )

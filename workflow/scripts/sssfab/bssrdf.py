@@ -89,6 +89,14 @@ def relative_error(target: RadialProfile, approximation: RadialProfile) -> float
     return squared_distance(target, approximation) / norm
 
 
+def channel_errors(target: RadialProfile, approximation: RadialProfile) -> np.ndarray:
+    """Eq. 5 of each channel alone [3] (profiles on the same r grid)."""
+    squared_distance(target, approximation)  # checks the grids
+    weights = area_weights(target.r)[:, None]
+    return np.sum(weights * (approximation.values - target.values) ** 2, axis=0) / np.sum(
+        weights * target.values**2, axis=0)
+
+
 def radial_average(image: np.ndarray, pitch_mm: float, centre_px, r_edges_mm: np.ndarray) -> RadialProfile:
     """Azimuthal average of an image [H, W, 3] around ``centre_px`` (x, y in pixels).
 

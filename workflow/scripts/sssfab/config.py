@@ -11,11 +11,16 @@ raises :class:`ConfigError` naming the full key of every problem it finds.
 sections, and returns every problem at once: the workflow calls it before any
 job runs.
 
-Keys whose schema says ``format: file`` name a user file, ``format:
-measurement`` a spot measurement EXR (with an optional sidecar,
-:func:`sssfab.io.spot_sidecar_paths`): :func:`normalised_paths` and
-:func:`user_files` find them through the schema, so a new file key needs
-nothing but its ``format``.
+Keys whose schema gives a ``format`` of :data:`FILE_READERS` name a user file
+of that kind (``measurement``: a spot measurement EXR with an optional sidecar,
+:func:`sssfab.io.spot_sidecar_paths`): :func:`normalised_paths`,
+:func:`user_files` and :func:`file_problems` (which reads each file with its
+validating reader, so that a bad file is reported before any job runs) find
+them through the schema, so a new file key needs nothing but its ``format``.
+
+:func:`validated` checks a config that Snakemake merged from config files
+against the schema and names, with each problem, the config file that set the
+key.
 """
 
 from __future__ import annotations
@@ -32,7 +37,15 @@ import yaml
 from .io import InputError
 
 SCHEMA_PATH = Path(__file__).resolve().parents[2] / "schemas" / "config.schema.yaml"
-FILE_FORMATS = ("file", "measurement")
+#: A user file's ``format`` in the schema -> (module, function) of its validating reader.
+FILE_READERS = {
+    "measurement": ("sssfab.io", "read_spot_measurement"),
+    "table": ("sssfab.targets", "read_preset_table"),
+    "atlas": ("sssfab.io", "read_window_atlas"),
+    "texture": ("sssfab.io", "read_texture"),
+    "ink-calibration": ("sssfab.fab.film", "read_ink_calibration"),
+}
+FILE_FORMATS = tuple(FILE_READERS)
 
 
 class ConfigError(InputError):
@@ -235,6 +248,74 @@ def missing_files(cfg, path: str = "") -> list[str]:
     """A problem for each user file that ``cfg`` (the section at ``path``) names and that does not exist."""
     return [f"{key}: file '{value}' does not exist (no such file; relative paths are relative to {os.getcwd()})"
             for key, _, value in file_keys(cfg, path) if not os.path.isfile(value)]
+
+
+_READ_FILES: dict = {}  # (format, path, mtime, size) -> the reader's problem or None: each file is read once
+
+
+def file_problems(cfg, path: str = "") -> list[str]:
+    """A problem for each user file that ``cfg`` (the section at ``path``) names, exists and that its reader
+    (:data:`FILE_READERS`) rejects: '<key>: <the reader's message, naming the file and the field>'."""
+    import importlib
+
+    from .io import InputError
+
+    found = []
+    for key, kind, value in file_keys(cfg, path):
+        if not os.path.isfile(value):
+            continue  # missing_files reports it
+        stat = os.stat(value)
+        cache = (kind, os.path.abspath(value), stat.st_mtime_ns, stat.st_size)
+        if cache not in _READ_FILES:
+            module, function = FILE_READERS[kind]
+            try:
+                getattr(importlib.import_module(module), function)(value)
+                _READ_FILES[cache] = None
+            except InputError as error:
+                _READ_FILES[cache] = str(error)
+        if _READ_FILES[cache] is not None:
+            found.append(f"{key}: {_READ_FILES[cache]}")
+    return found
+
+
+def origin(key: str, files) -> str | None:
+    """The last of the config ``files`` that sets ``key`` (dotted, as :func:`key_of` writes it), or None.
+
+    A list is set by the file that sets it as a whole (config files replace lists)."""
+    parts = [int(p) if p.isdigit() else p for p in key.replace("[", ".").replace("]", "").split(".") if p]
+    for path in reversed(list(files)):
+        try:
+            node = read_yaml(path)
+        except InputError:
+            continue
+        for part in parts:
+            if isinstance(node, list):
+                return str(path)
+            if not isinstance(node, dict) or part not in node:
+                break
+            node = node[part]
+        else:
+            return str(path)
+    return None
+
+
+def validated(cfg: dict, files=()) -> dict:
+    """``cfg`` (merged from the config ``files``, in order) with the schema's defaults, checked by the schema.
+
+    Raises :class:`ConfigError` whose problems each name the key, the bad value, what is expected and the config
+    file that set the key (where one of ``files`` did)."""
+    try:
+        return with_defaults("", cfg)
+    except ConfigError as error:
+        raise ConfigError(_with_origin(problem, files) for problem in error.problems) from None
+
+
+def _with_origin(problem: str, files) -> str:
+    key = problem.split(" ", 1)[0].rstrip(":")
+    if ": unknown key '" in problem:  # the file that has the unknown key, not the last one that sets its section
+        key = key_of(key, [problem.split(": unknown key '", 1)[1].split("'", 1)[0]])
+    source = origin(key, files) if key else None
+    return f"{problem} (set in {source})" if source else problem
 
 
 def non_finite_numbers(value, key: str = ""):

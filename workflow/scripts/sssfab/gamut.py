@@ -43,7 +43,8 @@ import numpy as np
 from sklearn.cluster import KMeans
 
 from . import config, io, optics
-from .bssrdf import RadialProfile, relative_error
+from .bssrdf import RadialProfile, channel_errors, relative_error
+from .logs import Progress
 from .material import Material
 from .volume import Hardware, LayeredVolume, Layout, check_layout
 
@@ -93,10 +94,12 @@ class GamutSettings:
 
 @dataclass(frozen=True)
 class HomogeneousSettings:
-    """The config's ``homogeneous`` section: how the query searches the gamut (:meth:`Gamut.query`)."""
+    """The config's ``homogeneous`` section: how the query searches the gamut (:meth:`Gamut.query`), and the error
+    beyond which a target (or a pixel) is reported as outside the gamut."""
 
     n_probe: int
     n_starts: int
+    warn_relative_error: float
 
     @classmethod
     def from_config(cls, section: dict) -> "HomogeneousSettings":
@@ -288,11 +291,14 @@ class Gamut:
         self._cap = int(self.settings["max_clusters"])
         n, n_min = hw.total_steps, hw.min_steps
         self.counts = {"slab_spectra": len(self.materials) * (n - n_min + 1), "group_spectra": 0}
+        progress = Progress("gamut: layouts", hw.n_layers + 1, "steps (layers, then the final set)")
         self.levels = [self._first_level(tol, seed)]
         log.info("M^1: %d slabs in %d clusters", self.counts["slab_spectra"], len(self.levels[0].top_material))
+        progress.advance()
         finals = [("slab", mat) for mat in range(len(self.materials))]
         for level_index in range(1, hw.n_layers):
             groups, reaches_n = self._next_level(self.levels[-1], tol, seed)
+            progress.advance()
             if groups is None:
                 break
             self.levels.append(groups)
@@ -303,6 +309,7 @@ class Gamut:
                 level_index + 1, len(groups.group_top), len(groups.top_material), len(groups_final),
             )
         self._finalise(finals, tol, seed)
+        progress.finish()
         return self
 
     def _first_level(self, tol: float, seed: int) -> _Level:
@@ -618,6 +625,7 @@ class HomogeneousResult:
     predicted: RadialProfile
     relative_error: float
     spectral_relative_error: float
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         names = self.volume.material_names
@@ -627,6 +635,7 @@ class HomogeneousResult:
                        for m, steps in self.layout],
             "relative_error": self.relative_error,
             "spectral_relative_error": self.spectral_relative_error,
+            "warnings": list(self.warnings),
         }
 
 
@@ -650,10 +659,19 @@ def map_homogeneous(gamut: Gamut, target, settings: HomogeneousSettings) -> Homo
         ),
     )
     names = [m.name for m in gamut.materials]
+    error = relative_error(target.profile, predicted)
+    warnings = []
+    if error > settings.warn_relative_error:
+        channels = [name for name, value in zip("RGB", channel_errors(target.profile, predicted))
+                    if value > settings.warn_relative_error]
+        warnings.append(f"target '{target.name}' is outside the gamut of these materials on this machine: its best "
+                        f"layout's error (Eq. 5) is {error:.3g} (homogeneous.warn_relative_error = "
+                        f"{settings.warn_relative_error:g}); out of gamut in {len(channels)} of 3 channels "
+                        f"({', '.join(channels) or 'none alone'})")
+        log.warning("%s", warnings[-1])
     return HomogeneousResult(
         target=target, layout=layout, volume=LayeredVolume.homogeneous(layout, gamut.hardware, names),
-        predicted=predicted, relative_error=relative_error(target.profile, predicted),
-        spectral_relative_error=float(errors[0]),
+        predicted=predicted, relative_error=error, spectral_relative_error=float(errors[0]), warnings=tuple(warnings),
     )
 
 
@@ -695,6 +713,12 @@ class GamutMap:
         with io.atomic_path(path) as tmp:
             np.savez_compressed(tmp, **{name: getattr(self, name) for name in self.__dataclass_fields__})
 
+    @classmethod
+    def load(cls, path) -> "GamutMap":
+        with np.load(path) as data:
+            arrays = {name: data[name] for name in cls.__dataclass_fields__}
+        return cls(**dict(arrays, max_relative_error=float(arrays["max_relative_error"])))
+
 
 def gamut_map(gamut: Gamut, settings: GamutMapSettings) -> GamutMap:
     """Map a grid of grey homogeneous materials per channel."""
@@ -707,7 +731,12 @@ def gamut_map(gamut: Gamut, settings: GamutMapSettings) -> GamutMap:
         gamut.space.embed(optics.layered_spectrum(a[None], s[None], [np.inf], gamut.space.k, gamut.eta))
         for a, s in grey
     ])
-    errors = np.stack([gamut.query(spectra, channel=c)[1] for c in range(3)]).reshape(3, *grid_s.shape)
+    progress = Progress("gamut map", 3, "channels")
+    errors = []
+    for channel in range(3):
+        errors.append(gamut.query(spectra, channel=channel)[1])
+        progress.advance()
+    errors = np.stack(errors).reshape(3, *grid_s.shape)
     log.info("gamut map: %d of %d grid points inside per channel", int((errors < settings.max_relative_error).sum() / 3),
              grid_s.size)
     return GamutMap(

@@ -126,7 +126,10 @@ def read_exr(path) -> tuple[np.ndarray, dict]:
     try:
         exr = OpenEXR.File(str(path), separate_channels=True)
     except RuntimeError as error:
-        raise InputError(f"{path}: unreadable OpenEXR file ({error})") from error
+        raise InputError(f"{path}: unreadable OpenEXR file, truncated or damaged ({error})") from error
+    if not exr.parts:  # the header was read, its pixel data were not
+        raise InputError(f"{path}: the pixel data cannot be read: the file is truncated or damaged "
+                         f"({path.stat().st_size} bytes)")
     if len(exr.parts) != 1:
         raise InputError(f"{path}: {len(exr.parts)} parts: expected a single-part image")
     channels = {name: channel.pixels for name, channel in exr.channels().items()}
@@ -363,10 +366,10 @@ def read_spot_measurement(path) -> SpotMeasurement:
         extra = _read_spot_sidecar(sidecar)
         values.update(extra)
         origin.update({key: sidecar for key in extra})
-    for key in ("pitch_mm", "power_r", "power_g", "power_b", "eta"):
-        if key not in values:
-            raise InputError(f"{path}: missing {key}: expected it as an EXR header attribute or in a sidecar "
-                             f"{path.name}.yaml")
+    missing = [key for key in ("pitch_mm", "power_r", "power_g", "power_b", "eta") if key not in values]
+    if missing:
+        raise InputError(f"{path}: missing {', '.join(missing)}: expected each as an EXR header attribute or in a "
+                         f"sidecar {path.name}.yaml")
     name = values.get("material", path.stem)
     if not isinstance(name, str) or not name:
         raise InputError(f"{origin['material']}: material = {name!r}: expected a non-empty string")

@@ -83,6 +83,7 @@ from . import config, io, optics
 from .bssrdf import CHANNELS, PixelProfiles, WindowClasses, pixel_windows
 from .calibration import SIGMA_A_BOUNDS, SIGMA_S_PRIME_BOUNDS
 from .gamut import Gamut, HomogeneousSettings, material_sequences, relative_errors
+from .logs import Progress
 from .volume import Hardware, LayeredVolume, free_boundaries
 
 LOG = logging.getLogger(__name__)
@@ -203,9 +204,11 @@ class Initialization:
     layouts: np.ndarray
     errors: np.ndarray
     sequence: tuple[str, ...] | None
+    warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
         return {
+            "warnings": list(self.warnings),
             "sequence": list(self.sequence) if self.sequence is not None else None,
             "gamut_relative_error": {"median": float(np.median(self.errors)), "max": float(np.max(self.errors))},
             "fit_relative_misfit": {"median": float(np.median(self.fit.misfit)), "max": float(np.max(self.fit.misfit))},
@@ -287,8 +290,15 @@ def initialize(profiles: PixelProfiles, gamut: Gamut, settings: HomogeneousSetti
                  "%.3g mm at most, %.3g mm RMS", constraints.max_step_mm, moved.max(), np.sqrt(np.mean(moved**2)))
         volume = LayeredVolume(volume.material_names, volume.materials, depths, volume.voxel_mm)
     check_constraints(volume, hardware)
+    outside = errors > settings.warn_relative_error
+    warnings = []
+    if outside.any():
+        warnings.append(f"{outside.mean():.0%} of the target's pixels ({outside.sum()} of {outside.size}) are outside "
+                        f"the gamut of these materials on this machine: their best layout's error (Eq. 5) exceeds "
+                        f"homogeneous.warn_relative_error = {settings.warn_relative_error:g} (at most {errors.max():.3g})")
+        LOG.warning("%s", warnings[-1])
     return Initialization(volume, fit, layouts.reshape(ny, nx, hardware.n_layers, 2), errors.reshape(ny, nx),
-                          sequence)
+                          sequence, tuple(warnings))
 
 
 def _sequence_names(gamut: Gamut, layout: np.ndarray) -> tuple[str, ...]:
@@ -605,8 +615,9 @@ class OptimizationResult:
 class _Run:
     """The bookkeeping of one optimisation: the best iterate, the log, the history and the checkpoint."""
 
-    def __init__(self, problem, method: str, checkpoint: Path | None, start_digest: str):
+    def __init__(self, problem, method: str, checkpoint: Path | None, start_digest: str, max_evaluations: int):
         self.problem, self.method, self.checkpoint, self.digest = problem, method, checkpoint, start_digest
+        self.progress = Progress(f"optimisation ({method})", max_evaluations, "diffusion evaluations at most")
         self.started = time.perf_counter()
         self.history: list[dict] = []
         self.best_depths, self.best_value = None, math.inf
@@ -625,6 +636,7 @@ class _Run:
         LOG.info("%s iteration %d: Eq. 5 %.5g (E %.5g), largest move %.3g mm, %d diffusion evaluations, %.0f s",
                  self.method, entry["iteration"], entry["relative_error"], value, step_mm, entry["evaluations"],
                  entry["seconds"])
+        self.progress.update(entry["evaluations"], f"Eq. 5 {entry['relative_error']:.5g}")
         if self.checkpoint is not None:
             state = json.dumps({"digest": self.digest, "history": self.history, "evaluations": self.evaluations()})
             with io.atomic_path(self.checkpoint) as temporary:
@@ -690,7 +702,7 @@ def optimize(problem, start: np.ndarray, hardware: Hardware, settings: MappingSe
         raise ValueError("; ".join(problems))
     constraints = Constraints.of(problem.start.materials, hardware)
     depths = constraints.project(start)
-    run = _Run(problem, settings.method, checkpoint, _digest(depths, settings, problem.target))
+    run = _Run(problem, settings.method, checkpoint, _digest(depths, settings, problem.target), settings.max_evaluations)
     resumed = run.resume()
     if resumed is not None:
         depths = resumed

@@ -12,13 +12,22 @@ import math
 import matplotlib.patches
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.colorbar import Colorbar
 from matplotlib.figure import Figure
+from matplotlib.lines import Line2D
+from matplotlib.ticker import ScalarFormatter
 
 from .io import CHANNEL_NAMES, atomic_path
 
 CHANNEL_COLOURS = ("tab:red", "tab:green", "tab:blue")
 PANEL_SIZE_IN = (4.2, 3.2)
 DPI = 120
+#: The narrowest colour range of a map of lengths (mm): a flat field shows its value, not its rounding noise.
+MIN_COLOUR_SPAN_MM = 0.1
+#: Share of a profile's energy, the integral of 2 pi r R(r) dr, inside the range of the profiles' energy panel.
+SHOWN_ENERGY = 0.98
+GAMUT_COLOUR = "tab:orange"
+TARGET_STYLE = {"color": "gold", "markeredgecolor": "black", "markersize": 14}
 
 
 def _figure(n_panels: int, columns: int = 3) -> tuple[Figure, list]:
@@ -42,8 +51,29 @@ def _message_figure(text: str) -> Figure:
 
 
 def _save_png(figure: Figure, path) -> None:
+    """Write ``figure`` as PNG, cropped to what it draws (nothing clipped at its edges)."""
     with atomic_path(path) as temporary:
-        figure.savefig(temporary, format="png")
+        figure.savefig(temporary, format="png", bbox_inches="tight", pad_inches=0.1)
+
+
+def colour_range(values, min_span: float) -> tuple[float, float]:
+    """(low, high) of a colour scale for ``values``: their range, widened about its middle to ``min_span``."""
+    low, high = float(np.min(values)), float(np.max(values))
+    middle, half = 0.5 * (low + high), 0.5 * max(high - low, min_span)
+    return middle - half, middle + half
+
+
+def plain_colourbar(figure: Figure, mappable, ax, label: str, values) -> Colorbar:
+    """A colourbar beside ``ax`` with plain tick labels (no offset, no powers of ten); if ``values`` (the mapped
+    data) are all equal, its one tick is at their value."""
+    bar = figure.colorbar(mappable, ax=ax, label=label)
+    formatter = ScalarFormatter(useOffset=False)
+    formatter.set_scientific(False)
+    bar.formatter = formatter
+    low, high = float(np.min(values)), float(np.max(values))
+    if high - low <= 1e-9 * max(1.0, abs(high)):
+        bar.set_ticks([0.5 * (low + high)])
+    return bar
 
 
 def _style_profile_axes(axes, title: str) -> None:
@@ -97,28 +127,39 @@ def plot_calibration(results, path) -> None:
     _save_png(figure, path)
 
 
-def plot_profiles(target, predicted, path, title: str) -> None:
-    """Target and predicted R(r) per channel (log scale), with r R(r) on a linear scale beside it.
+def plot_profiles(target, predicted, path, title: str, layout) -> Figure:
+    """Target and predicted R(r) per channel (log scale), and beside it where they carry their energy.
 
     ``target``: a :class:`sssfab.targets.HomogeneousTarget`; ``predicted``: a
-    :class:`sssfab.bssrdf.RadialProfile` on the target's r grid.
+    :class:`sssfab.bssrdf.RadialProfile` on the target's r grid; ``layout``:
+    the layers (material name, thickness mm), top first, in the figure's title.
+    The second panel is 2 pi r^2 R(r) over log r, the energy per unit ln r
+    (its area is the energy, the integral of 2 pi r R(r) dr), over the radii
+    that hold the middle :data:`SHOWN_ENERGY` of every channel's energy
+    (:func:`energy_range`). Returns the figure.
     """
-    figure, (log_axes, linear_axes) = _figure(2, columns=2)
+    figure, (log_axes, energy_axes) = _figure(2, columns=2)
     profile = target.profile
     shown = profile.r <= _profile_extent(profile)
     for c, (name, colour) in enumerate(zip(CHANNEL_NAMES, CHANNEL_COLOURS)):
-        for axes, scale in ((log_axes, np.ones_like(profile.r)), (linear_axes, profile.r)):
-            axes.plot(profile.r[shown], (scale * profile.values[:, c])[shown], "-", color=colour, linewidth=1.4,
-                      label=f"{name} target")
-            axes.plot(predicted.r[shown], (scale * predicted.values[:, c])[shown], "--", color=colour,
-                      linewidth=1.0, label=f"{name} layered volume")
+        for curve, style, width, label in ((profile, "-", 1.4, "target"), (predicted, "--", 1.0, "layered volume")):
+            log_axes.plot(curve.r[shown], curve.values[shown, c], style, color=colour, linewidth=width,
+                          label=f"{name} {label}")
+            energy_axes.plot(curve.r[1:], 2.0 * np.pi * curve.r[1:] ** 2 * curve.values[1:, c], style, color=colour,
+                             linewidth=width)
     _style_profile_axes(log_axes, title)
-    linear_axes.set_xlabel("r (mm)")
-    linear_axes.set_ylabel("r R(r) (mm$^{-1}$)")
-    linear_axes.set_title("weighted by r (what Eq. 3 integrates)", fontsize="medium")
-    linear_axes.grid(True, alpha=0.3)
     log_axes.legend(fontsize="x-small", ncols=2)
+    ranges = np.array([energy_range(profile), energy_range(predicted)])
+    energy_axes.set_xscale("log")
+    energy_axes.set_xlim(ranges[:, 0].min(), ranges[:, 1].max())
+    energy_axes.set_ylim(bottom=0.0)
+    energy_axes.set_xlabel("r (mm)")
+    energy_axes.set_ylabel("2$\\pi$ r$^2$ R(r) (energy per unit ln r)")
+    energy_axes.set_title("where the light leaves: area = energy", fontsize="medium")
+    energy_axes.grid(True, which="major", alpha=0.3)
+    figure.suptitle("layout, top first: " + ", ".join(f"{material} {thickness:g} mm" for material, thickness in layout))
     _save_png(figure, path)
+    return figure
 
 
 def _profile_extent(profile) -> float:
@@ -127,46 +168,75 @@ def _profile_extent(profile) -> float:
     return float(profile.r[significant].max())
 
 
-def plot_gamut_map(gamut_map, materials, path) -> None:
+def energy_range(profile) -> tuple[float, float]:
+    """Radii (mm) between which every channel holds the middle :data:`SHOWN_ENERGY` of its energy, the
+    integral of 2 pi r R(r) dr (trapezoids on the profile's r grid): (smallest low, largest high)."""
+    density = 2.0 * np.pi * profile.r[:, None] * np.maximum(profile.values, 0.0)
+    rings = 0.5 * (density[1:] + density[:-1]) * np.diff(profile.r)[:, None]
+    cumulative = np.cumsum(rings, axis=0) / rings.sum(axis=0)
+    outer = profile.r[1:]
+    low = outer[np.argmax(cumulative >= 0.5 * (1.0 - SHOWN_ENERGY), axis=0)].min()
+    high = outer[np.argmax(cumulative >= 0.5 * (1.0 + SHOWN_ENERGY), axis=0)].max()
+    return float(low), float(high)
+
+
+def plot_gamut_map(gamut_map, materials, path, target=None) -> Figure:
     """Gamut over (sigma_s', sigma_a) per channel like the paper's Fig. 4.
 
-    Colour: log10 of the Eq. 5 error of the best layout for each grey
-    homogeneous material; white outline: the gamut (error below the
-    threshold); grey: materials scattering within 1 mm (90 percent radius),
-    not the method's main targets; red points: the basis materials.
+    Each cell is a grey semi-infinite material with those coefficients (mm^-1)
+    in that channel. Colour: log10 of the Eq. 5 error of the best layout for
+    it; orange outline: the gamut (error below the threshold); grey: materials
+    scattering within 1 mm (90 percent radius), not the method's main targets;
+    red points: the basis materials (``materials``); a star: ``target`` (a
+    :class:`sssfab.targets.HomogeneousTarget`) where its coefficients are
+    known. A legend below the panels says so. Returns the figure.
     """
     figure, panels = _figure(3)
     s, a = gamut_map.sigma_s_prime, gamut_map.sigma_a
     log_error = np.log10(np.maximum(gamut_map.errors, 1e-12))
     threshold = np.log10(gamut_map.max_relative_error)
+    marked = target is not None and target.sigma_a is not None
     for c, axes in enumerate(panels):
         mesh = axes.pcolormesh(s, a, log_error[c].T, cmap="Blues_r", vmin=threshold - 1, vmax=threshold + 4,
                                shading="nearest")
         if gamut_map.inside[c].any():
-            axes.contour(s, a, gamut_map.inside[c].T.astype(float), levels=[0.5], colors="white", linewidths=1.5)
+            axes.contour(s, a, gamut_map.inside[c].T.astype(float), levels=[0.5], colors=GAMUT_COLOUR, linewidths=1.5)
         axes.contourf(s, a, (gamut_map.radius_mm < 1.0).T.astype(float), levels=[0.5, 1.5], colors="0.6", alpha=0.8)
         axes.plot(gamut_map.basis_sigma_s_prime[:, c], gamut_map.basis_sigma_a[:, c], "o", color="tab:red")
         for material in materials:
             axes.annotate(material.name, (material.sigma_s_prime[c], material.sigma_a[c]), fontsize="x-small",
                           xytext=(4, 4), textcoords="offset points")
+        if marked:
+            axes.plot(target.sigma_s_prime[c], target.sigma_a[c], "*", **TARGET_STYLE)
         axes.set_xscale("log")
         axes.set_yscale("log")
         axes.set_xlabel("$\\sigma_s'$ (mm$^{-1}$)")
         axes.set_ylabel("$\\sigma_a$ (mm$^{-1}$)")
         inside = int(gamut_map.inside[c].sum())
-        axes.set_title(f"{CHANNEL_NAMES[c]}: {inside} of {gamut_map.inside[c].size} inside "
-                       f"(Eq. 5 < {gamut_map.max_relative_error:g})", fontsize="medium")
+        axes.set_title(f"{CHANNEL_NAMES[c]} channel: {inside} of the {gamut_map.inside[c].size} grid materials "
+                       f"reproduced\nto Eq. 5 < {gamut_map.max_relative_error:g} (best {gamut_map.errors[c].min():.2g}, "
+                       f"median {np.median(gamut_map.errors[c]):.2g})", fontsize="medium")
         figure.colorbar(mesh, ax=axes, label="log$_{10}$ Eq. 5 error of the best layout")
+    handles = [Line2D([], [], color=GAMUT_COLOUR, label=f"gamut: Eq. 5 < {gamut_map.max_relative_error:g}"),
+               matplotlib.patches.Patch(facecolor="0.6", alpha=0.8,
+                                        label="scatters within 1 mm (90 % radius): not a main target"),
+               Line2D([], [], marker="o", linestyle="", color="tab:red", label="basis materials")]
+    if marked:
+        handles.append(Line2D([], [], marker="*", linestyle="", label=f"target {target.name}", **TARGET_STYLE))
+    figure.legend(handles=handles, loc="outside lower center", ncols=len(handles), fontsize="small")
     _save_png(figure, path)
+    return figure
 
 
-def plot_split(volume, volume_as_made, pieces, path) -> None:
+def plot_split(volume, volume_as_made, pieces, path) -> Figure:
     """Maps of how far each inner boundary moved to be cuttable (mm), and of the pieces' thickness (mm).
 
     ``volume`` and ``volume_as_made``: :class:`sssfab.volume.LayeredVolume`
     before and after; ``pieces``: :class:`sssfab.fab.heightfield.Piece` list.
-    Each piece is drawn at its place in the block; the pieces of one layer with
-    the same flat side (the tiles of a tiled layer) share one panel, outlined.
+    Each piece is drawn at its place in the block, y up (as on the setup
+    sheet); the pieces of one layer with the same flat side (the tiles of a
+    tiled layer) share one panel, outlined. Colour ranges span at least
+    :data:`MIN_COLOUR_SPAN_MM`. Returns the figure.
     """
     panels: dict[tuple[int, str], list] = {}
     for piece in pieces:
@@ -176,28 +246,36 @@ def plot_split(volume, volume_as_made, pieces, path) -> None:
     width, height = volume.materials.shape[1] * volume.voxel_mm[0], volume.materials.shape[0] * volume.voxel_mm[1]
     for boundary, ax in zip(range(1, n_boundaries + 1), axes):
         shift = volume_as_made.boundaries[..., boundary] - volume.boundaries[..., boundary]
-        limit = max(float(np.abs(shift).max()), 1e-6)
-        image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, extent=(0.0, width, height, 0.0))
-        figure.colorbar(image, ax=ax, label="shift (mm, + deeper)")
-        ax.set_title(f"boundary {boundary}: max |shift| {float(np.abs(shift).max()):.3f} mm")
+        limit = max(float(np.abs(shift).max()), 0.5 * MIN_COLOUR_SPAN_MM)
+        image = ax.imshow(shift, cmap="RdBu_r", vmin=-limit, vmax=limit, origin="lower", extent=(0.0, width, 0.0, height))
+        plain_colourbar(figure, image, ax, "shift (mm, + deeper)", shift)
+        ax.set_title(f"boundary {boundary}: max |shift| {float(np.abs(shift).max()):.3f} mm", fontsize="medium")
     for ((layer, flat), group), ax in zip(panels.items(), axes[n_boundaries:]):
         thickness = [piece.thickness().nodes for piece in group]
-        low, high = min(float(t.min()) for t in thickness), max(float(t.max()) for t in thickness)
+        every = np.concatenate([t.ravel() for t in thickness])
+        low, high = colour_range(every, MIN_COLOUR_SPAN_MM)
         for piece, nodes in zip(group, thickness):
             (ox, oy), (ex, ey) = piece.origin_mm, piece.extent_mm
-            image = ax.imshow(nodes, cmap="viridis", vmin=low, vmax=max(high, low + 1e-9),
-                              extent=(ox, ox + ex, oy + ey, oy))
+            image = ax.imshow(nodes, cmap="viridis", vmin=low, vmax=high, origin="lower",
+                              extent=(ox, ox + ex, oy, oy + ey))
             if len(group) > 1:
                 ax.add_patch(matplotlib.patches.Rectangle((ox, oy), ex, ey, fill=False, edgecolor="white"))
         ax.set_xlim(0.0, width)
-        ax.set_ylim(height, 0.0)
-        figure.colorbar(image, ax=ax, label="thickness (mm)")
+        ax.set_ylim(0.0, height)
+        plain_colourbar(figure, image, ax, "thickness (mm)", every)
         name = group[0].name if len(group) == 1 else f"layer{layer}, {len(group)} tiles"
-        ax.set_title(f"{name} ({group[0].material})\nflat {flat}")
+        ax.set_title(f"{name} ({group[0].material}), flat {flat}\n{thickness_text(every)} thick", fontsize="medium")
     for ax in axes:
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")
     _save_png(figure, path)
+    return figure
+
+
+def thickness_text(values) -> str:
+    """A thickness (mm) as text: "129 mm", or "0.8 to 1.2 mm" where ``values`` differ by a micron or more."""
+    low, high = float(np.min(values)), float(np.max(values))
+    return f"{low:.4g} mm" if high - low < 1e-3 else f"{low:.4g} to {high:.4g} mm"
 
 
 def diffuse_image(windows: np.ndarray, pitch_mm: float) -> np.ndarray:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from . import config
 from .calibration import BasisMaterials, CalibrationSettings
 from .diffusion import Engine
+from .evaluation import EvaluationSettings
 from .fab import MACHINES
 from .fab.film import FilmSettings
 from .gamut import GamutSettings, HomogeneousSettings
@@ -35,6 +36,7 @@ class RunSettings:
     mapping: MappingSettings
     texture: TextureSettings
     diffusion: Engine
+    evaluate: EvaluationSettings
     machine: object  # the settings of fabrication.<hardware.kind> (:data:`sssfab.fab.MACHINES`)
     film: FilmSettings
 
@@ -58,6 +60,7 @@ class RunSettings:
         build("mapping", MappingSettings.from_config, cfg["mapping"])
         build("texture", TextureSettings.from_config, cfg["texture"])
         build("diffusion", Engine.from_config, cfg["diffusion"])
+        build("evaluate", EvaluationSettings.from_config, cfg["evaluate"])
         machines = {}
         for kind, settings in MACHINES.items():
             build(kind, settings.from_config, cfg["fabrication"][kind])
@@ -73,6 +76,8 @@ class RunSettings:
                     problems.extend(built["machine"].material_problems(names))
             if "target" in built:
                 problems.extend(built["target"].hardware_problems(hardware))
+                if hardware.one_material_per_layer and built["machine"] is not None:
+                    problems.extend(built["machine"].block_problems(built["target"].block_mm(hardware)))
                 if built["target"].heterogeneous:
                     if "mapping" in built:
                         problems.extend(built["mapping"].hardware_problems(hardware))
@@ -82,6 +87,8 @@ class RunSettings:
         if "target" in built and built["target"].heterogeneous and "film" in built and built["film"].texture:
             problems.append("fabrication.film.texture: a heterogeneous target's texture is computed by the texture "
                             "stage; set it to null")
+        if "target" in built and "evaluate" in built:
+            problems.extend(built["evaluate"].target_problems(built["target"]))
         if problems:
             raise config.ConfigError(problems)
         return cls(**built)

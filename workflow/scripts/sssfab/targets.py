@@ -165,6 +165,13 @@ class TargetSpec:
                                 f"machine's volume, {size} mm")
         return problems
 
+    def block_mm(self, hardware) -> tuple[float, float]:
+        """The (x, y) extent of the volume made for this target (mm): a sample's surface, else the machine's
+        volume (an atlas's surface is known once it is read; it is at most that)."""
+        if self.source == "sample":
+            return (self.size[1] * self.pitch_mm, self.size[0] * self.pitch_mm)
+        return (hardware.volume_mm[0], hardware.volume_mm[1])
+
     def load(self) -> HomogeneousTarget:
         """A homogeneous target's profile (a measurement is read and averaged here)."""
         if self.heterogeneous:

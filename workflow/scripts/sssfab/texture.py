@@ -45,6 +45,7 @@ import numpy as np
 
 from . import config
 from .bssrdf import window_gather
+from .logs import Progress
 
 LOG = logging.getLogger(__name__)
 
@@ -155,6 +156,7 @@ def iterate(problem_for, depths: np.ndarray, target: np.ndarray, settings: Textu
     rounds = []
     problem = problem_for(target)
     predicted = problem.responses(depths)
+    progress = Progress("texture", settings.max_rounds, "rounds at most", interval_s=0.0)
     for round_index in range(settings.max_rounds):
         new = update(target, predicted, texture, settings.t_min)
         change = float(np.max(np.abs(new - texture)))
@@ -165,7 +167,9 @@ def iterate(problem_for, depths: np.ndarray, target: np.ndarray, settings: Textu
                        "texture_range": [float(texture.min()), float(texture.max())]})
         LOG.info("texture round %d: largest change %.4g, Eq. 5 through the film %.5g", round_index, change, error)
         if change < settings.tolerance or round_index == settings.max_rounds - 1:
+            progress.finish()
             break
+        progress.advance(note=f"Eq. 5 through the film {error:.5g}")
         problem = problem_for(modulated(target, texture))
         depths = optimise(problem, depths)
         predicted = problem.responses(depths)

@@ -3,16 +3,19 @@
 An archive holds ``manifest.json`` (:mod:`sssfab.fab.manifest`),
 ``setup.html`` (:mod:`sssfab.fab.sheet`), the job's files under the relative
 names the manifest gives, and ``SHA256SUMS`` (``sha256sum -c`` format) over
-every other member. Members are written in a fixed order with a fixed
-timestamp, so the same job gives the same bytes.
+every other member. Members are written in a fixed order with fixed
+permissions and the fixed date of :func:`source_date`, so the same job gives
+the same bytes.
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import re
 import zipfile
+from datetime import UTC, datetime
 from pathlib import Path
 
 from ..io import InputError, atomic_path
@@ -22,12 +25,30 @@ MANIFEST = "manifest.json"
 SETUP_SHEET = "setup.html"
 CHECKSUMS = "SHA256SUMS"
 RESERVED = (MANIFEST, SETUP_SHEET, CHECKSUMS)
-ZIP_DATE = (1980, 1, 1, 0, 0, 0)
+#: The earliest date a zip member can carry: the date of the job's files unless SOURCE_DATE_EPOCH says otherwise.
+EPOCH = datetime(1980, 1, 1, tzinfo=UTC)
 
 
-def _zip_info(name: str) -> zipfile.ZipInfo:
-    info = zipfile.ZipInfo(name, date_time=ZIP_DATE)
+def source_date() -> datetime:
+    """The date (UTC) written into the job's files (zip members, STEP headers) in place of the time of writing.
+
+    SOURCE_DATE_EPOCH (seconds since 1970-01-01 UTC, the reproducible-builds
+    convention) where set, no earlier than :data:`EPOCH`; else :data:`EPOCH`.
+    """
+    value = os.environ.get("SOURCE_DATE_EPOCH")
+    if value is None:
+        return EPOCH
+    if not (value.isascii() and value.isdigit()):
+        raise ValueError(f"SOURCE_DATE_EPOCH = {value!r}: expected whole seconds since 1970-01-01 UTC")
+    return max(EPOCH, datetime.fromtimestamp(int(value), UTC))
+
+
+def zip_member(name: str) -> zipfile.ZipInfo:
+    """A deflated zip member ``name`` dated :func:`source_date`, permissions 0644: the same bytes for the same
+    content (the job archive's members, the 3MF's parts)."""
+    info = zipfile.ZipInfo(name, date_time=source_date().timetuple()[:6])
     info.compress_type = zipfile.ZIP_DEFLATED
+    info.create_system = 3  # Unix, on every platform: the permissions below are read as such
     info.external_attr = 0o644 << 16
     return info
 
@@ -50,7 +71,7 @@ def write_package(path, manifest: dict, files, setup_sheet) -> None:
     sums = "".join(f"{hashlib.sha256(data).hexdigest()}  {name}\n" for name, data in members)
     with atomic_path(path) as temporary, zipfile.ZipFile(temporary, "w") as archive:
         for name, data in members + [(CHECKSUMS, sums.encode())]:
-            archive.writestr(_zip_info(name), data)
+            archive.writestr(zip_member(name), data)
 
 
 def _read_member(archive: zipfile.ZipFile, name: str, path) -> bytes:

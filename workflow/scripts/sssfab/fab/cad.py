@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import singledispatch
 from pathlib import Path
 
+from ..logs import Progress
 from ..volume import LayeredVolume
 from . import gcode, machining, printer, solids
 from .colours import material_colours
@@ -86,10 +87,12 @@ def mill_job(machine: MillSettings, volume: LayeredVolume, pieces: list[Piece], 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     made = {}
+    progress = Progress("cad", len(pieces), "pieces (solid, STEP, STL, verified program)")
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = {piece.name: pool.submit(_make_piece, piece, machine, out_dir) for piece in pieces}
-        for name, future in futures.items():
-            made[name] = future.result()
+        futures = {pool.submit(_make_piece, piece, machine, out_dir): piece.name for piece in pieces}
+        for future in as_completed(futures):
+            made[futures[future]] = future.result()
+            progress.advance()
     solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(volume.material_names),
                                solids={name: solid for name, (solid, _) in made.items()})
     log.info("assembly STEP of %d pieces written", len(pieces))

@@ -1,9 +1,19 @@
 """One display colour per basis material (assembly STEP, 3MF, slices, pictures).
 
-Colours are RGB in [0, 1], taken from a fixed palette by the material's index
-in the volume, so a material keeps its colour across every file of a job; none
-is black or white (voxel printers read black as empty).
+Colours are sRGB in [0, 1] and follow from the materials' names alone, so a
+material keeps its colour across every file of a job. A material named for a
+colour ("white", "red", or a part of its name between ``_``, ``-`` or ``.``
+such as "red_resin"; any CSS colour name) is drawn in that colour; one named
+"translucent", "transparent" or "clear" in a pale glass blue; any other in
+the next colour of a fixed palette that is unlike those already taken. A
+named colour is pulled into [0.08, 0.92] per channel, so that none is black
+(voxel printers read black as empty) or white (it would vanish on the page).
 """
+
+import re
+
+import numpy as np
+from matplotlib.colors import CSS4_COLORS, to_rgb
 
 PALETTE = (
     (0.12, 0.47, 0.71),
@@ -15,11 +25,36 @@ PALETTE = (
     (0.89, 0.47, 0.76),
     (0.74, 0.74, 0.13),
 )
+GLASS = (0.70, 0.86, 0.93)
+CLEAR_WORDS = ("translucent", "transparent", "clear")
+#: Shortest RGB distance from a palette colour to a colour already taken.
+MIN_DISTANCE = 0.3
+CHANNEL_RANGE = (0.08, 0.92)
+
+
+def named_colour(name: str) -> tuple[float, float, float] | None:
+    """The colour a material's name calls for (module docstring), or None where it names none."""
+    low, high = CHANNEL_RANGE
+    for word in [name.lower()] + re.split(r"[_.-]", name.lower()):
+        if word in CLEAR_WORDS or word in CSS4_COLORS:
+            rgb = GLASS if word in CLEAR_WORDS else to_rgb(CSS4_COLORS[word])
+            return tuple(low + (high - low) * c for c in rgb)
+    return None
 
 
 def material_colours(names) -> dict[str, tuple[float, float, float]]:
-    """Material name -> RGB in [0, 1], by position in ``names``."""
+    """Material name -> sRGB in [0, 1] (module docstring); ValueError when the palette runs out."""
     names = list(names)
-    if len(names) > len(PALETTE):
-        raise ValueError(f"{len(names)} materials; the palette has colours for {len(PALETTE)}")
-    return {name: PALETTE[index] for index, name in enumerate(names)}
+    colours = {}
+    for name in names:
+        colour = named_colour(name)
+        if colour is not None and colour not in colours.values():
+            colours[name] = colour
+    free = [c for c in PALETTE if all(np.linalg.norm(np.subtract(c, taken)) >= MIN_DISTANCE for taken in colours.values())]
+    unnamed = [name for name in names if name not in colours]
+    if len(unnamed) > len(free):
+        raise ValueError(
+            f"{len(unnamed)} materials without a colour name; the palette has {len(free)} colours unlike the named ones"
+        )
+    colours.update(zip(unnamed, free))
+    return {name: colours[name] for name in names}

@@ -15,8 +15,13 @@ the tools, the safe height above the stock top (every rapid across the piece
 happens there), the work offset, the coolant, the rapid speed of the time
 estimate and the cutting data of the piece's material.
 
-Feed moves use the plunge feed where they go down more steeply than 45
-degrees, the cutting feed otherwise. Numbers have four decimals (0.0001 mm).
+A cut is reached by a rapid to the safe height, across, and down to just
+above the material near its first point, then a plunge at the plunge feed
+to that point, which lies beside the stock or where no material is left
+(:mod:`sssfab.fab.toolpath`): tools enter material sideways, never
+straight down. Feed moves use the plunge feed where they go down more
+steeply than 45 degrees, the cutting feed otherwise. Numbers have four
+decimals (0.0001 mm).
 """
 
 from __future__ import annotations

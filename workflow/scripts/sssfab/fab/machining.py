@@ -26,10 +26,11 @@ next.
 
 The moves are swept pass by pass (a pass: consecutive moves of one kind,
 rapid or feed, and one tool; a cut between two retracts, or the rapids
-between two cuts), in program order; what a pass removes (its depth of cut,
-how far up the flutes the stock it met reached) is known exactly at the
-nodes. Moves from an unknown position (the first after a tool change, whose
-machine position is the tool-change position above the stock) are not swept;
+between two cuts; a plunge, a feed move straight down, is a pass of its
+own), in program order; what a pass removes (its depth of cut, how far up
+the flutes the stock it met reached) is known exactly at the nodes. Moves
+from an unknown position (the first after a tool change, whose machine
+position is the tool-change position above the stock) are not swept;
 :func:`verify` checks that they travel above the stock.
 """
 
@@ -145,9 +146,10 @@ def _envelope(tool: Tool, vertical: bool, x1, y1, z1, ux, uy, dz, x, y):
 class Pass:
     """Consecutive moves [first, stop) of one kind and one tool, and what they removed (mm).
 
-    depth_mm: the most the pass lowered the stock anywhere; engagement_mm: how
-    far above the tool's lowest tip the stock it cut stood when the pass began
-    (an upper bound of the flute length in use).
+    kind: "rapid", "feed" or "plunge" (one feed move straight down); depth_mm:
+    the most the pass lowered the stock anywhere; engagement_mm: how far above
+    the tool's lowest tip the stock it cut stood when the pass began (an upper
+    bound of the flute length in use).
     """
 
     first: int
@@ -158,16 +160,25 @@ class Pass:
     engagement_mm: float
 
 
-def _passes(moves: "list[Move]", swept: np.ndarray) -> list[tuple[int, int]]:
-    """[first, stop) of each run of swept moves with the same kind and tool."""
+def _pass_kind(move: "Move") -> str:
+    """The pass kind of a move: "plunge" for a feed move straight down, else its own kind."""
+    if move.kind == "feed" and move.start[:2] == move.end[:2] and move.end[2] < move.start[2]:
+        return "plunge"
+    return move.kind
+
+
+def _passes(moves: "list[Move]", swept: np.ndarray) -> list[tuple[int, int, str]]:
+    """[first, stop) and kind of each run of swept moves of one pass kind and one tool; a plunge runs alone."""
     bounds = []
     for k, move in enumerate(moves):
         if not swept[k]:
             continue
-        if bounds and bounds[-1][1] == k and (moves[k - 1].kind, moves[k - 1].tool) == (move.kind, move.tool):
+        kind = _pass_kind(move)
+        if (bounds and bounds[-1][1] == k and kind != "plunge" and bounds[-1][2] == kind
+                and moves[k - 1].tool == move.tool):
             bounds[-1][1] = k + 1
         else:
-            bounds.append([k, k + 1])
+            bounds.append([k, k + 1, kind])
     return [tuple(b) for b in bounds]
 
 
@@ -227,9 +238,9 @@ def _remove(moves: "list[Move]", tools: dict[int, Tool], stock: Stock,
                              f"{sorted(tools)}")
     passes = []
     clock = time.monotonic()
-    for first, stop in _passes(moves, swept):
+    for first, stop, kind in _passes(moves, swept):
         depth, engagement = _sweep(tools[moves[first].tool], starts[first:stop], ends[first:stop], zmap)
-        passes.append(Pass(first, stop, moves[first].kind, moves[first].tool, depth, engagement))
+        passes.append(Pass(first, stop, kind, moves[first].tool, depth, engagement))
         if time.monotonic() - clock > PROGRESS_SECONDS:
             log.info("simulated %d of %d moves", stop, len(moves))
             clock = time.monotonic()
@@ -253,11 +264,13 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
     program); "overcut_mm" (most removed below the surface, the exact surface
     :meth:`Heightfield.at` at each node; at most ``OVERCUT_LIMIT_MM``);
     "undercut_mm" (left above the surface: max, mean, p99); "rapids" (passes
-    of rapid moves and the most they removed: nothing); "depth_of_cut_mm" (per
-    tool, the deepest pass; for the roughing and rest tools at most
-    stepdown_mm); "flute_engagement_mm" (per tool; at most its flute length);
-    "positioning_moves" (moves from an unknown position, which must be rapids
-    above the stock); "pitch_mm", "moves", "passes".
+    of rapid moves and the most they removed: nothing); "plunges" (feed moves
+    straight down, how many removed material and the most one removed: none
+    may, since the tool table does not say which tools cut at their centre);
+    "depth_of_cut_mm" (per tool, the deepest pass; for the roughing and rest
+    tools at most stepdown_mm); "flute_engagement_mm" (per tool; at most its
+    flute length); "positioning_moves" (moves from an unknown position, which
+    must be rapids above the stock); "pitch_mm", "moves", "passes".
     """
     tools = mill.tools
     zmap, passes, swept = _remove(moves, tools, stock, pitch_mm)
@@ -278,6 +291,7 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
     roughing_tools = {tool.number for tool in mill.roughing_tools}
     depth, flutes = {}, {}
     rapid_removed = 0.0
+    plunged = [p.depth_mm for p in passes if p.kind == "plunge"]
     for p in passes:
         where = _lines(moves, p.first, p.stop)
         if p.kind == "rapid":
@@ -285,6 +299,9 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
             if p.depth_mm > CHECK_TOLERANCE_MM:
                 problems.append(f"{where}: rapid moves remove {p.depth_mm:.4f} mm of material")
             continue
+        if p.kind == "plunge" and p.depth_mm > CHECK_TOLERANCE_MM:
+            problems.append(f"{where}: tool {p.tool} plunges straight down {p.depth_mm:.4f} mm into material; a cut "
+                            "must enter from beside the stock, sideways, or where the material is cleared")
         depth[p.tool] = max(depth.get(p.tool, 0.0), p.depth_mm)
         flutes[p.tool] = max(flutes.get(p.tool, 0.0), p.engagement_mm)
         if p.tool in roughing_tools and p.depth_mm > mill.stepdown_mm + CHECK_TOLERANCE_MM:
@@ -311,6 +328,8 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
         "undercut_mm": {"max": float(left.max()), "mean": float(np.clip(left, 0.0, None).mean()),
                         "p99": float(np.percentile(left, 99))},
         "rapids": {"passes": sum(p.kind == "rapid" for p in passes), "max_removed_mm": rapid_removed},
+        "plunges": {"moves": len(plunged), "into_material": sum(d > CHECK_TOLERANCE_MM for d in plunged),
+                    "max_removed_mm": max(plunged, default=0.0)},
         "depth_of_cut_mm": depth,
         "flute_engagement_mm": flutes,
         "positioning_moves": int((~swept).sum()),

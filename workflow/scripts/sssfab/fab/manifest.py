@@ -14,7 +14,6 @@ bottom piece first with UV-sensitive glass glue (paper Sec. 5).
 from __future__ import annotations
 
 from functools import lru_cache
-from importlib import metadata
 from pathlib import Path
 
 import jsonschema
@@ -27,17 +26,6 @@ from .tools import Tool
 
 FORMAT = "sssfab-job/1"
 SCHEMA_PATH = Path(__file__).resolve().parents[3] / "schemas" / "manifest.schema.yaml"
-
-
-def installed_versions(packages) -> dict[str, str]:
-    """Package name -> installed version, for the manifest's ``versions``; ValueError if one is missing."""
-    versions = {}
-    for name in packages:
-        try:
-            versions[name] = metadata.version(name)
-        except metadata.PackageNotFoundError as error:
-            raise ValueError(f"versions: package {name!r} is not installed") from error
-    return versions
 
 
 @lru_cache(maxsize=1)
@@ -187,8 +175,8 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
     "volume" (the LayeredVolume NPZ), optionally "film"; for the mill
     "pieces": piece name -> {"gcode", "step", "stl"} and "assembly" (the
     stack's STEP); for the printer
-    "model_3mf", "meshes" (material name -> mesh file) and "slices" (top slice
-    first); config_hash: the stage's key; versions: package -> version
+    "model_3mf", "meshes" (material name -> mesh file) and "slices" (in print
+    order, slice 0 on the build tray); config_hash: the stage's key; versions: package -> version
     ("sssfab" among them); extra: optionally "envelope_mm" (the machine's
     working range) and, for the printer, "cap" ({"material", "thickness_mm"}).
     """

@@ -93,6 +93,16 @@ class MillSettings:
         """What keeps ``names``, the basis materials, from this machine: nothing (each layer is milled from a block)."""
         return []
 
+    def block_problems(self, block_mm: tuple[float, float]) -> list[str]:
+        """What keeps the chosen tools from a block of ``block_mm`` (x, y) in mm: no tool may be wider than the
+        block's smaller side (it would cut only air beside the piece, its height maps outgrow memory)."""
+        side = min(block_mm)
+        chosen = [("roughing_tool", self.roughing_tool), ("finishing_tool", self.finishing_tool)]
+        chosen += [(f"rest_tools[{k}]", tool) for k, tool in enumerate(self.rest_tools)]
+        return [f"{SECTION}.{key}: tool {tool.number} ({tool.kind}, {tool.diameter_mm:g} mm) is wider than the "
+                f"block it cuts, {block_mm[0]:g} x {block_mm[1]:g} mm; choose one of at most {side:g} mm"
+                for key, tool in chosen if tool.diameter_mm > side]
+
     def cutting(self, material: str) -> CuttingData:
         """The cutting data of ``material`` (``cutting.materials``), else the default."""
         return self.cutting_materials.get(material, self.cutting_default)

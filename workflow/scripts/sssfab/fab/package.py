@@ -16,6 +16,8 @@ from functools import singledispatch
 from pathlib import Path
 
 from ..io import write_json
+from ..provenance import installed_versions
+from ..targets import TargetSpec
 from ..volume import Hardware, LayeredVolume
 from . import archive, manifest, reassembly, sheet
 from .colours import material_colours
@@ -25,7 +27,9 @@ from .printer import PrinterParams
 
 log = logging.getLogger(__name__)
 
-VERSIONED = ("sssfab", "numpy", "scipy", "cadquery", "cadquery-ocp", "trimesh", "manifold3d", "snakemake")
+#: The metrics' key of Eq. 5 of the final volume, by the stage that made it: texture (seen through the film),
+#: optimize (on the z grid), homogeneous.
+ERROR_KEYS = ("relative_error_with_film", "relative_error_quantised", "relative_error")
 
 
 @dataclass
@@ -80,14 +84,37 @@ def _printer_contents(machine: PrinterParams, cad_report: dict, cad_dir: Path) -
     )
 
 
+def target_entry(target: TargetSpec | None, metrics: dict | None) -> dict:
+    """The manifest's ``target``: name, source and given coefficients from the config's target section, and
+    Eq. 5 of the final volume from its stage's metrics (:data:`ERROR_KEYS`); {} when neither is known.
+
+    Without the section, a homogeneous stage's metrics still name the target.
+    """
+    entry = {}
+    if target is not None:
+        entry.update(name=target.name, source=target.source)
+        if target.sigma_a is not None:
+            entry.update(sigma_a=list(target.sigma_a), sigma_s_prime=list(target.sigma_s_prime))
+    elif metrics and metrics.get("target"):
+        entry["name"] = metrics["target"]
+    errors = [metrics[key] for key in ERROR_KEYS if (metrics or {}).get(key) is not None]
+    if errors:
+        entry["relative_error"] = float(errors[0])
+    return entry
+
+
 def package_job(hardware: Hardware, machine: MillSettings | PrinterParams, materials, cad_report: dict, cad_dir,
                 volume_path, pieces: list[Piece], film_path, config_key: str, archive_path, manifest_path,
-                setup_path) -> dict:
+                setup_path, target: TargetSpec | None = None, metrics: dict | None = None,
+                provenance: dict | None = None) -> dict:
     """The ``package`` stage: write the job archive, its manifest and setup sheet; return the manifest.
 
     ``machine``: the settings the cad stage ran with; ``materials``:
     :class:`sssfab.material.Material` list; ``pieces``: the mill's pieces
-    (none for the printer); ``film_path``: the film image or None. Raises
+    (none for the printer); ``film_path``: the film image or None;
+    ``target`` and ``metrics`` (of the stage that made the final volume),
+    where given, fill the manifest's ``target`` (:func:`target_entry`);
+    ``provenance`` (:func:`sssfab.provenance.record`) is kept as it is. Raises
     ValueError if a job's pieces do not re-assemble into the block.
     """
     cad_dir = Path(cad_dir)
@@ -99,7 +126,13 @@ def package_job(hardware: Hardware, machine: MillSettings | PrinterParams, mater
         roles["film"], files["film.png"] = "film.png", Path(film_path)
     job = manifest.build_manifest(hardware.kind, hardware, volume.extent_mm, pieces, contents.stock_sizes,
                                   contents.tools, materials, roles, config_key,
-                                  manifest.installed_versions(VERSIONED), contents.extra)
+                                  installed_versions(), contents.extra)
+    described = target_entry(target, metrics)
+    if described:
+        job["target"] = described
+    if provenance is not None:
+        job["provenance"] = provenance
+    manifest.validate_manifest(job)
     sheet.write_setup_sheet(setup_path, job, pieces, material_colours(volume.material_names), volume)
     archive.write_package(archive_path, job, files, setup_path)
     archive.verify_package(archive_path)

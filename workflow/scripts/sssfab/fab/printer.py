@@ -44,7 +44,9 @@ import trimesh
 from PIL import Image
 
 from .. import config, io
+from ..logs import Progress
 from ..volume import LayeredVolume
+from .archive import zip_member
 from .colours import material_colours
 
 log = logging.getLogger(__name__)
@@ -55,8 +57,6 @@ GRID_TOLERANCE = 1e-6
 WALL_ROWS_PER_CHUNK = 64
 #: Relative tolerance of the job's volume checks.
 VOLUME_TOLERANCE = 1e-9
-#: Seconds between progress lines.
-PROGRESS_S = 5.0
 
 
 @dataclass(frozen=True)
@@ -608,9 +608,9 @@ def write_3mf(path, meshes: list[MaterialMesh], material_names, colours: dict, d
         "</Relationships>"
     )
     with io.atomic_path(path) as temporary, zipfile.ZipFile(temporary, "w", zipfile.ZIP_DEFLATED) as package:
-        package.writestr("[Content_Types].xml", content_types)
-        package.writestr("_rels/.rels", relationships)
-        with package.open("3D/3dmodel.model", "w", force_zip64=True) as model:
+        package.writestr(zip_member("[Content_Types].xml"), content_types)
+        package.writestr(zip_member("_rels/.rels"), relationships)
+        with package.open(zip_member("3D/3dmodel.model"), "w", force_zip64=True) as model:
             model.write((
                 f'<?xml version="1.0" encoding="UTF-8"?>\n<model unit="millimeter" xml:lang="en-US" xmlns="{core}">\n'
                 f'<metadata name="Title">sssfab printer job</metadata>\n'
@@ -668,7 +668,7 @@ def write_slices(stack: PrintStack, params: PrinterParams, directory, colours: d
         raise ValueError("a material's slice colour is black, which voxel printers read as empty")
     dpi = 25.4 / params.pixel_mm
     counts = np.zeros(len(stack.material_names), np.int64)
-    last_report = time.perf_counter()
+    progress = Progress("cad: slices", n_slices, "slices")
     for s in range(n_slices):
         depth_steps = stack.thickness_steps - (s + 0.5) * params.slice_mm / stack.z_step_mm
         level = np.full(stack.columns + (1,), math.floor(depth_steps + GRID_TOLERANCE), np.int32)
@@ -679,9 +679,7 @@ def write_slices(stack: PrintStack, params: PrinterParams, directory, colours: d
         counts += np.bincount(pixels.ravel(), minlength=len(counts))
         with io.atomic_path(directory / f"slice_{s:05d}.png") as temporary:
             Image.fromarray(palette[pixels]).save(temporary, dpi=(dpi, dpi), compress_level=1)
-        if time.perf_counter() - last_report > PROGRESS_S:
-            log.info("slice %d of %d", s + 1, n_slices)
-            last_report = time.perf_counter()
+        progress.advance()
     for stale in directory.glob("slice_*.png"):
         if int(stale.stem.split("_")[1]) >= n_slices:
             stale.unlink()

@@ -13,19 +13,25 @@ volume, and its top surface, probed by vertical lines, against the heightfield.
 
 The assembly STEP holds every piece placed in the stack frame (x, y, Z = -depth)
 by :meth:`Piece.to_stack`, named by the piece and coloured by its material.
+The same pieces give the same STEP bytes: the header's time stamp is
+:func:`sssfab.fab.archive.source_date`, not the time of writing, and what OCCT
+orders or numbers by its process is put in a fixed order (:func:`_number_usages`,
+:func:`_order_styles`).
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import re
 import time
 from pathlib import Path
 
 import cadquery as cq
 import numpy as np
 import trimesh
-from cadquery.occ_impl.exporters.assembly import exportAssembly
+from cadquery.occ_impl.assembly import toCAF
+from OCP.APIHeaderSection import APIHeaderSection_MakeHeader
 from OCP.Bnd import Bnd_Box
 from OCP.BRep import BRep_Builder
 from OCP.BRepBndLib import BRepBndLib
@@ -42,7 +48,9 @@ from OCP.Poly import Poly_Triangle, Poly_Triangulation
 from OCP.ShapeUpgrade import ShapeUpgrade_UnifySameDomain
 from OCP.STEPCAFControl import STEPCAFControl_Writer
 from OCP.STEPControl import STEPControl_AsIs, STEPControl_Controller, STEPControl_Reader
-from OCP.TCollection import TCollection_ExtendedString
+from OCP.StepData import StepData_StepModel
+from OCP.StepRepr import StepRepr_NextAssemblyUsageOccurrence
+from OCP.TCollection import TCollection_ExtendedString, TCollection_HAsciiString
 from OCP.TDataStd import TDataStd_Name
 from OCP.TDocStd import TDocStd_Document
 from OCP.TopAbs import TopAbs_FACE, TopAbs_SOLID
@@ -51,6 +59,7 @@ from OCP.TopoDS import TopoDS, TopoDS_Shell, TopoDS_Solid
 from OCP.XCAFDoc import XCAFDoc_DocumentTool
 
 from ..io import InputError, atomic_path
+from .archive import source_date
 from .heightfield import Piece
 
 log = logging.getLogger(__name__)
@@ -239,19 +248,93 @@ def _step_settings(settings: dict):
             Interface_Static.SetCVal_s(key, value)
 
 
+_MDGPR = "MECHANICAL_DESIGN_GEOMETRIC_PRESENTATION_REPRESENTATION("
+#: An entity of a STEP file's data section as OCCT writes it, from the start of a line: number, body.
+_STEP_ENTITY = re.compile(r"^#(\d+) = (.*?);$", re.MULTILINE | re.DOTALL)
+#: A string (skipped) or a reference (group 1) in an entity's body.
+_STEP_TOKEN = re.compile(r"'(?:[^']|'')*'|#(\d+)")
+
+
+def _number_usages(model: StepData_StepModel) -> None:
+    """Number the assembly usages (NAUO ids, which OCCT counts per process) 1, 2, ... in the model's order."""
+    entities = (model.Value(k) for k in range(1, model.NbEntities() + 1))
+    usages = [e for e in entities if isinstance(e, StepRepr_NextAssemblyUsageOccurrence)]
+    for number, usage in enumerate(usages, start=1):
+        usage.SetId(TCollection_HAsciiString(str(number)))
+
+
+def _order_styles(text: str) -> str:
+    """The STEP file ``text`` with its colours' presentations in a fixed order.
+
+    OCCT writes the presentations (MDGPR) and the entities they bring last, in
+    the order of a map hashed by the shapes' addresses. Here they follow in
+    the order of the entities they colour, each with what it brings in
+    depth-first order (as OCCT adds them), renumbered from where the first one
+    stood; entities after them that they do not reach keep their order. (The
+    text, not OCP's model: there, Number and AddWithRefs miss the model's own
+    entities, so it cannot be reordered.)
+    """
+    start = text.find(" = " + _MDGPR)
+    if start < 0:
+        return text
+    start = text.rindex("\n", 0, start) + 1
+    end = text.index("ENDSEC;", start)
+    tail = {int(number): body for number, body in _STEP_ENTITY.findall(text, start, end)}
+
+    def references(number):
+        return [int(m.group(1)) for m in _STEP_TOKEN.finditer(tail[number]) if m.group(1)]
+
+    def closure(number):  # the tail entities it reaches, depth first
+        order, stack = {}, [number]
+        while stack:
+            current = stack.pop()
+            if current not in order:
+                order[current] = None
+                stack.extend(reversed([n for n in references(current) if n in tail]))
+        return list(order)
+
+    def coloured(number):  # the entities outside the tail that a presentation reaches
+        return [n for m in closure(number) for n in references(m) if n not in tail]
+
+    styles = sorted((n for n, body in tail.items() if body.startswith(_MDGPR)), key=coloured)
+    order = list(dict.fromkeys([m for n in styles for m in closure(n)] + sorted(tail)))
+    new = {old: min(tail) + k for k, old in enumerate(order)}
+
+    def renumbered(match):
+        return f"#{new.get(int(match.group(1)), int(match.group(1)))}" if match.group(1) else match.group(0)
+
+    rows = "".join(f"#{new[n]} = {_STEP_TOKEN.sub(renumbered, tail[n])};\n" for n in order)
+    return text[:start] + rows + text[end:]
+
+
+def _write_document(path, document: TDocStd_Document, what: str) -> None:
+    """Write an XCAF document (its shapes, names and colours) to a STEP file (AP214, mm), reproducibly.
+
+    The header's time stamp is :func:`source_date` (ISO 8601, seconds); ``what``
+    names the document in errors.
+    """
+    writer = STEPCAFControl_Writer()
+    writer.SetColorMode(True)
+    writer.SetNameMode(True)
+    with _step_settings(STEP_WRITE_SETTINGS):
+        if not writer.Transfer(document, STEPControl_AsIs):
+            raise ValueError(f"{path}: {what} could not be translated to STEP")
+    model = writer.ChangeWriter().Model()
+    _number_usages(model)
+    header = APIHeaderSection_MakeHeader(model)
+    header.SetTimeStamp(TCollection_HAsciiString(source_date().strftime("%Y-%m-%dT%H:%M:%S")))
+    with atomic_path(path) as temporary:
+        if writer.Write(str(temporary)) != IFSelect_RetDone:
+            raise OSError(f"{path}: the STEP writer failed")
+        temporary.write_bytes(_order_styles(temporary.read_bytes().decode("latin-1")).encode("latin-1"))
+
+
 def write_step(path, solid: cq.Solid, name: str) -> None:
     """Write one solid to a STEP file (AP214, mm), its product named ``name``."""
     document = TDocStd_Document(TCollection_ExtendedString("XmlXCAF"))
     label = XCAFDoc_DocumentTool.ShapeTool_s(document.Main()).AddShape(solid.wrapped, False)
     TDataStd_Name.Set_s(label, TCollection_ExtendedString(name))
-    writer = STEPCAFControl_Writer()
-    writer.SetNameMode(True)
-    with _step_settings(STEP_WRITE_SETTINGS):
-        if not writer.Transfer(document, STEPControl_AsIs):
-            raise ValueError(f"{path}: piece {name}: the solid could not be translated to STEP")
-    with atomic_path(path) as temporary:
-        if writer.Write(str(temporary)) != IFSelect_RetDone:
-            raise OSError(f"{path}: the STEP writer failed")
+    _write_document(path, document, f"piece {name}: the solid")
 
 
 def read_step(path) -> cq.Solid:
@@ -311,6 +394,4 @@ def write_assembly_step(path, pieces, colours: dict, solids: dict | None = None)
         solid = solids[piece.name] if piece.name in solids else piece_solid(piece)
         colour = cq.Color(*colours[piece.material])  # sRGB
         assembly.add(solid, name=piece.name, loc=_location(piece.to_stack()), color=colour)
-    with atomic_path(path) as temporary, _step_settings(STEP_WRITE_SETTINGS):
-        if not exportAssembly(assembly, str(temporary), write_pcurves=False):
-            raise OSError(f"{path}: the STEP writer failed")
+    _write_document(path, toCAF(assembly, coloredSTEP=True)[1], "the assembly")

@@ -39,6 +39,15 @@ surface's height, rows at most the roughing stepover apart from edge to edge,
 which cuts the plane exactly (a flat end mill leaves no scallop). Cuts are
 separated by retracts to the safe height; the lines of one raster are joined
 by feed moves along the footprint's edge that follow the same surfaces.
+
+Entries. No tool goes straight down into material. A cut that starts on the
+footprint's edge where material may stand (every roughing level, the
+finishing rasters, the facing, a rest run from the edge) is led in
+(:func:`_lead_in`): the tool goes down beside the stock, more than its
+radius away, and feeds in sideways at the cut's first height. A rest run
+inside the footprint starts where the planner's bound of the material under
+the tool is no higher than the tip, so that its plunge meets none (the
+simulation of :func:`sssfab.fab.machining.verify` checks both).
 """
 
 from __future__ import annotations
@@ -231,7 +240,8 @@ ROUGH_SPACING_MM = 0.1
 MIN_ROUGH_SPACING_MM = 0.01
 #: Material thinner than this (mm) is not worth a rest pass.
 MIN_CUT_MM = 0.01
-#: Rapid approach ends this far (mm) above the material known under the tool, then the plunge feed takes over.
+#: Rapid approach ends this far (mm) above the material known under the tool, then the plunge feed takes over;
+#: a lead-in starts this far (mm) beyond the tool's radius outside the footprint.
 CLEARANCE_MM = 1.0
 #: Most finishing samples a program may need (a flat end mill follows slopes only at a tiny spacing).
 MAX_FINISHING_SAMPLES = 1e7
@@ -244,9 +254,10 @@ COLLINEAR_MM = 1e-6
 class Cut:
     """One continuous cut at feed through tip points [n, 3] (mm).
 
-    ``material_top_mm``: an upper bound of the material under the tool at the
-    first point, where the rapid approach from the safe height ends
-    (``CLEARANCE_MM`` above it) and the plunge begins.
+    ``material_top_mm``: an upper bound of the material near the first point,
+    where the rapid approach from the safe height ends (``CLEARANCE_MM``
+    above it) and the plunge feed takes the tool down to the first point,
+    beside the stock or where no material is left (module docstring).
     """
 
     points: np.ndarray
@@ -431,7 +442,7 @@ def _roughing(surface, tool, grid, stock, allowance, stepdown, stepover,
     vertices = _floor_vertices(xy, floor, 0.5 * allowance - gap, 0.5 * allowance)
     floor_path = np.column_stack([xy[vertices], floor[vertices]])
     tips = _interpolated(xy, vertices, floor)
-    cuts = [Cut(_drop_collinear(_over_level(floor_path, level)), stock.top_mm)
+    cuts = [Cut(_drop_collinear(_lead_in(_over_level(floor_path, level), (1.0, 0.0), tool.radius_mm)), stock.top_mm)
             for level in _levels(stock.top_mm, float(floor[vertices].min()), stepdown)]
     on_lines = np.full((len(rows), len(grid.x)), np.inf)
     line_index = np.searchsorted(rows, path_rows)
@@ -458,8 +469,10 @@ def _rest(surface, tool, grid, remaining, allowance, stepdown, stepover,
     the tool's own tip at the previous level there; a level visits the nodes
     where that bound exceeds its tip by more than ``MIN_CUT_MM``, each run
     extended by the tool radius and runs closer than two diameters joined.
-    Levels are spaced ``stepdown - MIN_CUT_MM`` apart, so no pass cuts deeper
-    than the step down.
+    A run starts where the bound is no higher than the tip (:func:`_clear_entries`),
+    else on the footprint's edge, led in from beside the stock. Levels are
+    spaced ``stepdown - MIN_CUT_MM`` apart, so no pass cuts deeper than the
+    step down.
     """
     gx = grid.spacing[0]
     rows = _raster_rows(len(grid.y), stepover * tool.diameter_mm, grid.spacing[1])
@@ -481,22 +494,41 @@ def _rest(surface, tool, grid, remaining, allowance, stepdown, stepover,
     levels = _levels(float(material[needed].max()), float(floor[needed].min()), stepdown - MIN_CUT_MM)
     for level in levels:
         z = np.maximum(level, floor)
-        cutting = np.minimum(material, previous) - z > MIN_CUT_MM
+        bound = np.minimum(material, previous)
+        cutting = bound - z > MIN_CUT_MM
         visit = scipy.ndimage.binary_dilation(cutting, structure=np.ones((1, 2 * extend + 1), bool))
         visit = scipy.ndimage.binary_closing(visit, structure=np.ones((1, bridge + 1), bool)) | visit
+        clear = bound <= z
         for k in range(len(rows)):
+            travel = slice(None) if k % 2 == 0 else slice(None, None, -1)  # the row's nodes in the order of travel
+            visit[k, travel] = _clear_entries(visit[k, travel], clear[k, travel])
             runs = _runs(visit[k])
             for a, b in (reversed(runs) if k % 2 else runs):
                 inner = vertices[k][(vertices[k] > a) & (vertices[k] < b - 1)]
                 cols = np.concatenate([[a], inner, [b - 1]]) if b - 1 > a else np.array([a])
                 points = _over_level(np.column_stack([grid.x[cols], np.full(len(cols), grid.y[rows[k]]),
-                                                      floor[k, cols]]), level)
+                                                      floor[k, cols]]), level)[travel]
                 entry = b - 1 if k % 2 else a
-                cuts.append(Cut(_drop_collinear(points[::-1] if k % 2 else points), float(material[k, entry])))
+                if not clear[k, entry]:  # on the footprint's edge
+                    points = _lead_in(points, (-1.0 if k % 2 else 1.0, 0.0), tool.radius_mm)
+                cuts.append(Cut(_drop_collinear(points), float(material[k, entry])))
         previous = np.where(visit, z, previous)
         visited_low = np.where(visit, np.minimum(visited_low, z), visited_low)
     log.info("rest machining with tool %d: %d levels, %d cuts", tool.number, len(levels), len(cuts))
     return Operation("rest", tool, cuts), rows, visited_low
+
+
+def _clear_entries(visit: np.ndarray, clear: np.ndarray) -> np.ndarray:
+    """``visit``, one raster line's nodes in the order of travel, with each run started where ``clear`` (no
+    material under the tool at its tip) at or before its start, or at the line's first node; a run that
+    meets the one before it joins it."""
+    visit = visit.copy()
+    for start, _ in _runs(visit):
+        entry = start
+        while entry > 0 and not clear[entry] and not visit[entry - 1]:
+            entry -= 1
+        visit[entry:start] = True
+    return visit
 
 
 def _finishing_spacing(features: _SurfaceFeatures, tool: Tool, tolerance: float) -> np.ndarray:
@@ -594,7 +626,8 @@ def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation
     for along in (0, 1):
         xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, stepover, along)
         z = drop_cutter(surface, tool, xy[:, 0], xy[:, 1])
-        cuts.append(Cut(_drop_collinear(np.column_stack([xy, z])), material_at_start))
+        points = _lead_in(np.column_stack([xy, z]), (1.0 - along, float(along)), tool.radius_mm)
+        cuts.append(Cut(_drop_collinear(points), material_at_start))
         log.info("finishing with tool %d along %s: %d samples, %d moves", tool.number, "xy"[along], len(xy),
                  len(cuts[-1].points) - 1)
     return Operation("finishing", tool, cuts)
@@ -610,7 +643,21 @@ def _facing(height_mm: float, tool: Tool, size_mm, stepover: float, material_top
         xs = (0.0, width) if row % 2 == 0 else (width, 0.0)
         points += [(xs[0], y, height_mm), (xs[1], y, height_mm)]
     log.info("facing with tool %d at %.4f mm: %d rows", tool.number, height_mm, n_rows)
-    return Operation("facing", tool, [Cut(np.array(points), material_top_mm)])
+    return Operation("facing", tool, [Cut(_lead_in(np.array(points), (1.0, 0.0), tool.radius_mm), material_top_mm)])
+
+
+def _lead_in(points: np.ndarray, direction, radius_mm: float) -> np.ndarray:
+    """The cut ``points`` [n, 3] (mm) preceded by a start ``radius_mm`` + CLEARANCE_MM outside the footprint.
+
+    The first point must lie on the footprint's edge and ``direction`` (a unit
+    vector along x or y) point into the footprint across that edge. The start
+    lies back along ``direction`` at the first point's height: the tool goes
+    down clear of the stock, then feeds in sideways. Moving out along the
+    edge's normal, a tool sees a part of what it sees on the edge, so the
+    drop-cutter there is no higher and the lead-in does not enter the piece.
+    """
+    start = points[0] - (radius_mm + CLEARANCE_MM) * np.array([direction[0], direction[1], 0.0])
+    return np.vstack([start, points])
 
 
 def _drop_collinear(points: np.ndarray) -> np.ndarray:

@@ -1,0 +1,340 @@
+"""How close the volume as it will be made comes to its target (paper Sec. 6, Figures 5 to 8).
+
+The target and the volume as made are compared as local BSSRDFs (windows
+[Ny, Nx, 2W+1, 2W+1, 3], mm^-2, :class:`sssfab.bssrdf.LocalBSSRDF`):
+
+* heterogeneous target: the factorised target's windows, and the made volume's
+  from one diffusion evaluation at its depths (:func:`made_responses`), seen
+  through the film, T(x_i) T(x_o) R'_d(x_i, x_o) (:func:`sssfab.texture.apply`),
+  where the texture stage made one;
+* homogeneous target: its R(r) and the made layout's (:func:`sssfab.optics.layered_profile`)
+  averaged over pairs of pixels (:func:`sssfab.bssrdf.pixel_windows`) on a square
+  patch of ``image_px`` pixels of ``image_pitch_mm``, windows reaching across it
+  (:func:`patch_windows`); light entering off the patch is not rendered.
+
+Lights (:func:`lights`) are irradiance maps L(x_i) (power per mm^2, uniform over
+each pixel). The image under L is the light leaving each pixel,
+
+    I(x_o) = sum_i L(x_i) R_d(x_i, x_o) A,    A = pitch^2 (mm^2),
+
+:func:`sssfab.render.diffuse_image`'s convention (its uniform light is L = 1), every light at once
+through the sparse matrix R_d(x_i, x_o) (:func:`images`):
+uniform light L = 1; a spot of unit power into one pixel, L = 1/A there (its
+image is that pixel's window); a line of unit power into each pixel of one
+column; a disc, L = 1 on the pixels whose centres lie within ``disc_radius_mm``
+of the surface's centre (Figure 7). The line scanned across the sample, a
+column every ``line_step_px`` pixels, gives the paper's E_r (Sec. 6),
+
+    E_r = sum_i (I_i - I'_i)^2 / sum_i I_i^2,
+
+I the target's images, I' the volume's, i over every pixel and channel of every
+image of the scan (per channel: over that channel's).
+
+The target's pixels are placed on the gamut map (:class:`sssfab.gamut.GamutMap`)
+by their homogeneous fit (:func:`sssfab.mapping.fit_homogeneous`, the
+initialisation's): per channel the map's cell of the grid material nearest to
+(sigma_s', sigma_a) in each axis (the plotted cells); a pixel is out of gamut
+where a channel's cell is outside the gamut or the point is off the map.
+"""
+
+from __future__ import annotations
+
+import csv
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse
+
+from . import config, optics
+from .bssrdf import LocalBSSRDF, PixelProfiles, RadialProfile, WindowClasses, channel_errors, pixel_windows, window_gather
+from .bssrdf import relative_error as profile_relative_error
+from .diffusion.reference import Boundaries
+from .gamut import GamutMap
+from .mapping import HomogeneousFit, fit_homogeneous, materials_of
+from .texture import apply
+from .volume import LayeredVolume
+
+
+@dataclass(frozen=True)
+class EvaluationSettings:
+    """The config's ``evaluate`` section (module docstring; schema for each key)."""
+
+    points: tuple[tuple[int, int], ...] | None
+    line_step_px: int
+    disc_radius_mm: float
+    image_px: int
+    image_pitch_mm: float
+
+    @classmethod
+    def from_config(cls, section: dict) -> "EvaluationSettings":
+        values = config.with_defaults("evaluate", section)
+        points = None if values["points"] is None else tuple(tuple(point) for point in values["points"])
+        return cls(**dict(values, points=points))
+
+    def shape_problems(self, shape: tuple[int, int]) -> list[str]:
+        """The given points that lie off a surface of ``shape`` (pixels y, x)."""
+        ny, nx = shape
+        return [f"evaluate.points[{index}] = [{y}, {x}] lies off the target's {ny} x {nx} pixels ([y, x], from 0)"
+                for index, (y, x) in enumerate(self.points or ()) if not (y < ny and x < nx)]
+
+    def target_problems(self, target) -> list[str]:
+        """:meth:`shape_problems` of a target (:class:`sssfab.targets.TargetSpec`) whose surface is known before
+        it is read: a sample's size, a homogeneous target's patch; an atlas's is checked by the stage."""
+        if target.source == "sample":
+            return self.shape_problems(target.size)
+        return [] if target.heterogeneous else self.shape_problems((self.image_px, self.image_px))
+
+    def points_of(self, shape: tuple[int, int]) -> tuple[tuple[int, int], ...]:
+        """The pixels (y, x) of the spots, the drawn lines and the profiles on a surface of ``shape``."""
+        problems = self.shape_problems(shape)
+        if problems:
+            raise config.ConfigError(problems)
+        ny, nx = shape
+        return self.points or tuple(dict.fromkeys([(ny // 2, nx // 2), (ny // 4, nx // 4), (3 * ny // 4, 3 * nx // 4)]))
+
+
+# --------------------------------------------------------------------------- lights and images
+
+
+@dataclass(frozen=True)
+class Light:
+    """A light's name and its irradiance [Ny, Nx] (power per mm^2) (module docstring)."""
+
+    name: str
+    irradiance: np.ndarray
+
+
+def spot(shape: tuple[int, int], point: tuple[int, int], pitch_mm: float) -> Light:
+    """Unit power into pixel ``point`` (y, x)."""
+    irradiance = np.zeros(shape)
+    irradiance[point] = 1.0 / pitch_mm**2
+    return Light(f"spot at (y={point[0]}, x={point[1]})", irradiance)
+
+
+def line(shape: tuple[int, int], x: int, pitch_mm: float) -> Light:
+    """Unit power into each pixel of column ``x``."""
+    irradiance = np.zeros(shape)
+    irradiance[:, x] = 1.0 / pitch_mm**2
+    return Light(f"line at x={x}", irradiance)
+
+
+def disc(shape: tuple[int, int], radius_mm: float, pitch_mm: float) -> Light:
+    """Unit irradiance on the pixels whose centres lie within ``radius_mm`` of the surface's centre."""
+    ny, nx = shape
+    y, x = np.mgrid[0:ny, 0:nx]
+    distance = pitch_mm * np.hypot(y + 0.5 - 0.5 * ny, x + 0.5 - 0.5 * nx)
+    return Light(f"disc of {radius_mm:g} mm radius", (distance <= radius_mm).astype(float))
+
+
+def lights(shape: tuple[int, int], pitch_mm: float, points, settings: EvaluationSettings) -> list[Light]:
+    """The rendered lights: uniform, a spot at each point, a line through each point's column, the disc."""
+    columns = dict.fromkeys(x for _, x in points)
+    return ([Light("uniform", np.ones(shape))] + [spot(shape, point, pitch_mm) for point in points]
+            + [line(shape, x, pitch_mm) for x in columns] + [disc(shape, settings.disc_radius_mm, pitch_mm)])
+
+
+def images(windows: np.ndarray, irradiance: np.ndarray, pitch_mm: float) -> np.ndarray:
+    """I_k(x_o) = sum_i L_k(x_i) R_d(x_i, x_o) A [k, Ny, Nx, 3] of windows (mm^-2) under irradiances L_k
+    [k, Ny, Nx] (mm^-2): all lights at once through the sparse matrix R_d(x_i, x_o) of each channel."""
+    ny, nx, side = windows.shape[:3]
+    n = ny * nx
+    pixels, inside = window_gather((ny, nx), (side - 1) // 2)
+    lit = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)[inside]
+    values = windows.reshape(n, side, side, 3)[inside]
+    flat = irradiance.reshape(-1, n).T * pitch_mm**2  # [n, k]
+    channels = [scipy.sparse.csr_matrix((values[:, c], (pixels[inside], lit)), shape=(n, n)) @ flat for c in range(3)]
+    return np.stack(channels, axis=-1).transpose(1, 0, 2).reshape(-1, ny, nx, 3)
+
+
+def line_scan(windows: np.ndarray, pitch_mm: float, step_px: int) -> tuple[np.ndarray, np.ndarray]:
+    """The columns x of the scan and its images [n, Ny, Nx, 3] (module docstring)."""
+    shape = windows.shape[:2]
+    columns = np.arange(0, shape[1], step_px)
+    return columns, images(windows, np.stack([line(shape, int(x), pitch_mm).irradiance for x in columns]), pitch_mm)
+
+
+def scan_error(target: np.ndarray, predicted: np.ndarray) -> tuple[float, np.ndarray]:
+    """E_r (module docstring) of images [..., 3] against the target's, over all channels and per channel [3]."""
+    squared = (target - predicted) ** 2
+    axes = tuple(range(target.ndim - 1))
+    return float(squared.sum() / np.sum(target**2)), squared.sum(axis=axes) / np.sum(target**2, axis=axes)
+
+
+# --------------------------------------------------------------------------- errors, profiles, gamut
+
+
+def pixel_errors(target: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Eq. 5 of each pixel's window [Ny, Nx] (over its offsets and channels)."""
+    return np.sum((predicted - target) ** 2, axis=(2, 3, 4)) / np.sum(target**2, axis=(2, 3, 4))
+
+
+def window_channel_errors(target: np.ndarray, predicted: np.ndarray) -> np.ndarray:
+    """Eq. 5 of each channel [3] of windows."""
+    return np.sum((predicted - target) ** 2, axis=(0, 1, 2, 3)) / np.sum(target**2, axis=(0, 1, 2, 3))
+
+
+def point_profile(windows: np.ndarray, point: tuple[int, int], pitch_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The window of pixel ``point`` (y, x) as a profile: the mean over each class of offsets
+    (:class:`sssfab.bssrdf.WindowClasses`) that lie on the surface [n, 3] (mm^-2), and the classes' distances
+    [n] (mm, ascending; classes at one distance are kept apart)."""
+    ny, nx, side = windows.shape[:3]
+    classes = WindowClasses.of((side - 1) // 2)
+    _, inside = window_gather((ny, nx), classes.window, [point[0] * nx + point[1]])
+    index = classes.index[inside[0]]
+    counts = np.bincount(index, minlength=len(classes.classes))
+    sums = np.stack([np.bincount(index, windows[point][inside[0]][:, c], len(classes.classes)) for c in range(3)], 1)
+    order = np.argsort(classes.radius_px)
+    order = order[counts[order] > 0]
+    return classes.radius_px[order] * pitch_mm, sums[order] / counts[order, None]
+
+
+def gamut_cells(gamut_map: GamutMap, sigma_s_prime: np.ndarray, sigma_a: np.ndarray):
+    """Per pixel and channel ([..., 3], mm^-1) whether the point lies on the map and whether its cell is in the
+    gamut (module docstring): (on_map, inside), boolean [..., 3]."""
+    channel = np.arange(3)
+    cells, on_map = [], np.ones(np.shape(sigma_a), dtype=bool)
+    for axis, values in ((gamut_map.sigma_s_prime, sigma_s_prime), (gamut_map.sigma_a, sigma_a)):
+        cells.append(np.searchsorted(0.5 * (axis[1:] + axis[:-1]), values))
+        on_map &= (values >= axis[0]) & (values <= axis[-1])
+    return on_map, on_map & gamut_map.inside[channel, cells[0], cells[1]]
+
+
+# --------------------------------------------------------------------------- the two kinds of target
+
+
+def made_responses(engine, volume: LayeredVolume, materials, target: LocalBSSRDF) -> tuple[np.ndarray, dict]:
+    """The windows (mm^-2) of a volume at its own depths, one diffusion evaluation of the engine
+    (:class:`sssfab.diffusion.engine.DepthObjective`), and the evaluations it counted."""
+    materials = materials_of(volume, materials)
+    problem = engine.depth_objective(volume, materials, target.windows, Boundaries(eta=materials[0].eta))
+    return problem.responses(volume.boundaries), dict(problem.evaluations)
+
+
+def layout_profile(volume: LayeredVolume, materials, r: np.ndarray) -> RadialProfile:
+    """R(r) on ``r`` (mm) of a volume with one layout under every column (:func:`sssfab.optics.layered_profile`)."""
+    if np.ptp(volume.boundaries, axis=(0, 1)).max() > 1e-9 or np.ptp(volume.materials, axis=(0, 1)).max() > 0:
+        raise ValueError("the volume's columns differ: a homogeneous target's volume has one layout")
+    materials = materials_of(volume, materials)
+    present = volume.materials[0, 0] >= 0
+    layers = [materials[m] for m in volume.materials[0, 0][present]]
+    values = optics.layered_profile(np.array([m.sigma_a for m in layers]), np.array([m.sigma_s_prime for m in layers]),
+                                    volume.thickness_mm[0, 0][present], r, layers[0].eta)
+    return RadialProfile(r, values)
+
+
+def patch_windows(profile: RadialProfile, settings: EvaluationSettings) -> LocalBSSRDF:
+    """A homogeneous R(r)'s windows on the settings' square patch (module docstring), 0 off the patch."""
+    n = settings.image_px
+    classes = WindowClasses.of(n - 1)
+    values = pixel_windows(lambda r: profile.resampled(r).values, classes, settings.image_pitch_mm)
+    _, inside = window_gather((n, n), n - 1)
+    windows = np.where(inside[..., None], classes.window_of(values)[None], 0.0)
+    return LocalBSSRDF(windows.reshape(n, n, 2 * n - 1, 2 * n - 1, 3), settings.image_pitch_mm)
+
+
+# --------------------------------------------------------------------------- the evaluation
+
+
+@dataclass(frozen=True)
+class Evaluation:
+    """The target's and the made volume's windows (mm^-2; the volume's as seen), the points, the lights and
+    their images [n_lights, Ny, Nx, 3] (target, volume), the target's homogeneous fit, its cells on the gamut map
+    (:func:`gamut_cells`) and the metrics."""
+
+    target: LocalBSSRDF
+    predicted: np.ndarray
+    points: tuple
+    lights: list
+    target_images: np.ndarray
+    predicted_images: np.ndarray
+    fit: HomogeneousFit
+    on_map: np.ndarray
+    inside: np.ndarray
+    metrics: dict
+
+
+def evaluate(target: LocalBSSRDF, predicted: np.ndarray, fit: HomogeneousFit, gamut_map: GamutMap,
+             settings: EvaluationSettings, errors: dict) -> Evaluation:
+    """Renders, scan, gamut placement and metrics of ``predicted`` windows against ``target``; ``errors``: the
+    Eq. 5 values of the mapping's steps, put first in the metrics."""
+    pitch = target.pitch_mm
+    points = settings.points_of(target.shape)
+    shown = lights(target.shape, pitch, points, settings)
+    irradiance = np.stack([light.irradiance for light in shown])
+    rendered = [images(windows, irradiance, pitch) for windows in (target.windows, predicted)]
+    columns, scans = zip(*(line_scan(windows, pitch, settings.line_step_px) for windows in (target.windows, predicted)))
+    e_r, e_r_channels = scan_error(*scans)
+    uniform, uniform_channels = scan_error(rendered[0][0], rendered[1][0])
+    on_map, inside = gamut_cells(gamut_map, fit.sigma_s_prime, fit.sigma_a)
+    metrics = {
+        "relative_error": errors,
+        "relative_error_channels": window_channel_errors(target.windows, predicted),
+        "line_scan": {"E_r": e_r, "E_r_channels": e_r_channels, "columns": columns[0]},
+        "uniform_light": {"E_r": uniform, "E_r_channels": uniform_channels},
+        "out_of_gamut": {"share": float(np.mean(~inside.all(axis=-1))),
+                         "share_channels": np.mean(~inside, axis=(0, 1)),
+                         "off_map_share": float(np.mean(~on_map.all(axis=-1)))},
+        "points": [list(point) for point in points],
+        "lights": [light.name for light in shown],
+    }
+    return Evaluation(target, predicted, points, shown, rendered[0], rendered[1], fit, on_map, inside, metrics)
+
+
+def evaluate_heterogeneous(engine, volume: LayeredVolume, materials, target: LocalBSSRDF, profiles: PixelProfiles,
+                           gamut_map: GamutMap, settings: EvaluationSettings, optimized: dict,
+                           texture: np.ndarray | None = None, textured: dict | None = None) -> Evaluation:
+    """The evaluation of a heterogeneous target's volume as made (module docstring); ``optimized`` and
+    ``textured``: the optimize and texture stages' metrics; ``texture`` [Ny, Nx, 3]: the film's, if any."""
+    bare, evaluations = made_responses(engine, volume, materials, target)
+    seen = bare if texture is None else apply(bare, texture)
+    fit = fit_homogeneous(profiles, materials[0].eta)
+    errors = {"initialised": optimized["relative_error_initial"], "optimised": optimized["relative_error_quantised"],
+              "textured": None if textured is None else textured["relative_error_with_film"],
+              "as_made": target.relative_error(seen), "as_made_without_film": target.relative_error(bare)}
+    result = evaluate(target, seen, fit, gamut_map, settings, errors)
+    counts = {"optimize": optimized["evaluations"], "evaluate": evaluations}
+    if textured is not None:
+        counts["texture"] = textured["evaluations"]
+    counts["total"] = sum(sum(count.values()) for count in counts.values())
+    result.metrics["diffusion_evaluations"] = counts
+    return result
+
+
+def evaluate_homogeneous(target, volume: LayeredVolume, materials, gamut_map: GamutMap, settings: EvaluationSettings,
+                         mapped: dict) -> Evaluation:
+    """The evaluation of a homogeneous target (:class:`sssfab.targets.HomogeneousTarget`) and its volume as made
+    (module docstring); ``mapped``: the homogeneous mapping's metrics. Eq. 5 as made is that of the profiles on
+    the target's r grid, the mapping's measure."""
+    predicted = layout_profile(volume, materials, target.profile.r)
+    windows, made = patch_windows(target.profile, settings), patch_windows(predicted, settings)
+    classes, pitch = WindowClasses.of(windows.window), windows.pitch_mm
+    values = pixel_windows(lambda r: target.profile.resampled(r).values, classes, pitch)
+    fit = fit_homogeneous(PixelProfiles(values[None, None], pitch, classes.window), materials[0].eta)
+    fit = HomogeneousFit(*(np.broadcast_to(part, (*windows.shape, 3)) for part in
+                           (fit.sigma_a, fit.sigma_s_prime, fit.misfit)))
+    errors = {"mapped": mapped["relative_error"], "as_made": profile_relative_error(target.profile, predicted),
+              "as_made_pixels": windows.relative_error(made)}
+    result = evaluate(windows, made.windows, fit, gamut_map, settings, errors)
+    result.metrics["relative_error_channels"] = channel_errors(target.profile, predicted)
+    result.metrics["diffusion_evaluations"] = {"total": 0}
+    return result
+
+
+def stage_times(benchmarks: dict) -> dict:
+    """Stage -> its run time (s: the mean of column ``s`` of its Snakemake benchmark TSV), None where the file
+    is absent (a result made before benchmarks were kept)."""
+    times = {}
+    for stage, path in sorted(benchmarks.items()):
+        try:
+            with open(path, newline="") as handle:
+                seconds = [float(row["s"]) for row in csv.DictReader(handle, delimiter="\t")]
+        except FileNotFoundError:
+            seconds = []
+        times[stage] = float(np.mean(seconds)) if seconds else None
+    return times
+
+
+def stacked_renders(evaluation: Evaluation) -> np.ndarray:
+    """The linear images as one [n_lights Ny, 2 Nx, 3]: a row per light, the target left, the volume right."""
+    return np.concatenate([np.concatenate(pair, axis=1)
+                           for pair in zip(evaluation.target_images, evaluation.predicted_images)], axis=0)
