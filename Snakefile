@@ -44,6 +44,9 @@ for rule_file in stage_rule_files():
     include: rule_file
 
 
+include: "workflow/rules/compare.smk"
+
+
 include: "workflow/rules/runs.smk"
 
 

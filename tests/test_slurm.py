@@ -258,7 +258,7 @@ def time_limit(minutes: int) -> str:
     return f"{hours}:{minutes:02d}:00" if hours else f"{minutes}:00"
 
 
-TIMING_KEYS = ("timings_s", "peak_memory_mb", "seconds")
+TIMING_KEYS = ("timings_s", "peak_memory_mb", "seconds", "run_time_s")
 
 
 def without_timings(value):

@@ -106,7 +106,7 @@ def keys_of(workdir: Path, run: str) -> dict[str, str]:
 
 @pytest.fixture(scope="module")
 def made(tmp_path_factory) -> Path:
-    """A copy of the workflow in which the tiny config has run (do not change it)."""
+    """A copy of the workflow in which the tiny config has run (tests that add runs to it come last)."""
     workdir = copy_workflow(tmp_path_factory.mktemp("made"))
     snakemake(workdir, TINY, dry_run=False)
     return workdir
@@ -210,8 +210,45 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     # two-marble is the tiny config already made: only the other variants' new stages run,
     # and the two three-layer variants share one gamut
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
-        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3}
+        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3, "compare": 0}  # compare has no key
     assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
+
+
+def test_the_same_config_run_twice_gives_the_same_numbers_and_the_same_archive(made, tmp_path):
+    again = copy_workflow(tmp_path)
+    snakemake(again, TINY, dry_run=False)
+    keys = keys_of(made, "tiny")
+    assert keys_of(again, "tiny") == keys
+    for stage, output in (("calibrate", "materials"), ("gamut", "gamut"), ("homogeneous", "metrics"),
+                          ("homogeneous", "volume"), ("package", "archive")):
+        path = stage_table().output_paths(stage, keys[stage])[output]
+        assert (made / path).read_bytes() == (again / path).read_bytes(), path
+    evaluated = [json.loads((root / stage_table().output_paths("evaluate", keys["evaluate"])["metrics"]).read_text())
+                 for root in (made, again)]
+    for metrics in evaluated:
+        metrics.pop("run_time_s")  # the stages' run times, from their benchmarks
+    assert evaluated[0] == evaluated[1]
+
+
+def test_a_sweep_is_compared_and_a_change_to_one_variant_reruns_that_variant_only(made):
+    # the marble variant is the tiny config already made: only the skin variant and the comparison run
+    variants = {"marble": {}, "skin": {"target": {"preset": "skin2"}}}
+    sweep = overrides(made, "compared", {"run": {"name": "tiny-compared"}, "sweep": variants})
+    snakemake(made, TINY, sweep, dry_run=False)
+    table = (made / "results" / "runs" / "tiny-compared" / "compare" / "comparison.csv").read_text().splitlines()
+    rows = [dict(zip(table[0].split(","), line.split(","))) for line in table[1:]]
+    assert [row["variant"] for row in rows] == ["tiny-compared/marble", "tiny-compared/skin"]
+    assert [row["target"] for row in rows] == ["marble", "skin2"] and all(float(r["relative_error_as_made"]) > 0 for r in rows)
+    assert (made / "results" / "runs" / "tiny-compared" / "compare" / "comparison.png").is_file()
+    skin = keys_of(made, "tiny-compared/skin")
+
+    changed = overrides(made, "compared-changed", {"run": {"name": "tiny-compared"}, "sweep": dict(
+        variants, skin={"target": {"preset": "skin2"}, "homogeneous": {"n_probe": 8}})})
+    jobs = planned(snakemake(made, TINY, changed))
+    assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
+        "homogeneous": 1, "cad": 1, "package": 1, "evaluate": 1, "compare": 0}
+    assert jobs["homogeneous"].isdisjoint({skin["homogeneous"]})
+    assert NOTHING_TO_DO in snakemake(made, TINY, sweep)  # changed back: nothing reruns
 
 
 @pytest.mark.parametrize(
@@ -221,7 +258,11 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
         (["config/mill.yaml"], dict.fromkeys(MILL_STAGES, 1)),
         (["config/printer.yaml"], dict.fromkeys(stages_of("config/printer.yaml"), 1)),
         (["config/mill.yaml", "config/sweeps/mill-layers-targets.yaml"],
-         {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4, "evaluate": 4}),
+         {"calibrate": 1, "gamut": 2, "homogeneous": 4, "split": 4, "cad": 4, "package": 4, "evaluate": 4,
+          "compare": 0}),
+        (["config/mill.yaml", "config/sweeps/machines-materials-targets.yaml"],  # variants of one machine and
+         {"calibrate": 3, "gamut": 6, "homogeneous": 12, "split": 6, "cad": 12, "package": 12,  # material set
+          "evaluate": 12, "compare": 0}),  # share a gamut, of one material set a calibration
     ],
 )
 def test_the_shipped_configs_plan_their_stages(tmp_path, configfiles, counts):

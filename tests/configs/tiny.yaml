@@ -21,3 +21,7 @@ gamut:
 
 target:
   preset: marble
+
+fabrication:
+  printer:
+    cap_mm: 0.5  # whole z steps of 0.5 mm

@@ -24,7 +24,9 @@ only wildcard and look up params and inputs in ``RECORDS``.
 """
 
 import copy
+import hashlib
 import importlib.util
+import json
 import os
 import sys
 
@@ -187,9 +189,27 @@ def stage_outputs(stage, key):
 
 
 def run_outputs(wildcards):
-    """Every output of every stage of every run."""
-    return sorted({path for run in RUNS.values() for stage, key in run["keys"].items()
-                   for path in stage_outputs(stage, key).values()})
+    """Every output of every stage of every run, and the sweep's comparison."""
+    paths = {path for run in RUNS.values() for stage, key in run["keys"].items()
+             for path in stage_outputs(stage, key).values()}
+    return sorted(paths | set(COMPARISON["outputs"].values() if COMPARISON else ()))
+
+
+COMPARED = {"evaluate": "metrics", "cad": "report", "package": "manifest"}  # stage -> output a comparison reads
+
+
+def sweep_comparison(runs):
+    """A sweep's comparison of its variants: {"inputs": variant -> {stage: path} (:data:`COMPARED`), "outputs",
+    "key"} (the key hashes the inputs, so it changes with any variant's); None without a sweep."""
+    if not config["sweep"]:
+        return None
+    inputs = {name: {stage: stage_outputs(stage, run["keys"][stage])[output] for stage, output in COMPARED.items()}
+              for name, run in runs.items()}
+    key = hashlib.sha256(json.dumps(inputs, sort_keys=True).encode()).hexdigest()[: stages.KEY_LENGTH]
+    folder = f"results/compare/{key}"
+    outputs = {"table": f"{folder}/comparison.csv", "markdown": f"{folder}/comparison.md",
+               "plot": f"{folder}/comparison.png"}
+    return {"inputs": inputs, "outputs": outputs, "key": key}
 
 
 def stage_rule_files():
@@ -200,3 +220,4 @@ def stage_rule_files():
 RECORDS = {stage.name: {} for stage in stages.TABLE}
 INPUTS = {stage.name: {} for stage in stages.TABLE}
 RUNS = register_runs(resolve_variants(config))
+COMPARISON = sweep_comparison(RUNS)

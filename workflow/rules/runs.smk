@@ -1,5 +1,5 @@
-"""The readable index of each run (results/runs/<run>/index.json and one symlink per stage), and what the
-terminal says when a run ends.
+"""The readable index of each run (results/runs/<run>/index.json and one symlink per stage; for a sweep,
+results/runs/<run.name>/compare links its comparison), and what the terminal says when a run ends.
 
 The index names a run, not a stage key, so it is written by hooks, never by a
 job (a job would rerun whenever the config switched between runs that share
@@ -36,6 +36,10 @@ def write_complete_run_indexes():
         if all(os.path.exists(path) for files in outputs.values() for path in files.values()):
             write_run_index(name, run, outputs)
             complete[name] = outputs
+    if COMPARISON and all(os.path.exists(path) for path in COMPARISON["outputs"].values()):
+        folder = os.path.join(RUNS_DIR, config["run"]["name"])
+        os.makedirs(folder, exist_ok=True)
+        link_atomically(os.path.join(folder, "compare"), os.path.dirname(COMPARISON["outputs"]["table"]))
     return complete
 
 

@@ -392,3 +392,26 @@ def plot_texture(texture: np.ndarray, target, predicted: np.ndarray, seen: np.nd
         _image_panel(ax, tone_map(diffuse_image(windows, pitch), white), pitch,
                      title if windows is target.windows else f"{title}, Eq. 5 {error:.3g}")
     _save_png(figure, path)
+
+
+def plot_comparison(rows: list[dict], path) -> Figure:
+    """A sweep's variants (rows of :func:`sssfab.comparison.comparison_rows`) as bars: Eq. 5 as made, E_r of the
+    line scan, the share out of gamut, the run time and, where known, the machining time."""
+    panels = [("relative_error_as_made", "Eq. 5 as made"), ("line_scan_E_r", "E_r of the line scan"),
+              ("out_of_gamut_share", "share of the target out of gamut"), ("run_time_s", "run time to evaluation (s)"),
+              ("machining_min", "machining time (min, mill)")]
+    figure, axes = _figure(len(panels), columns=len(panels))
+    names = [row["variant"] for row in rows]
+    for ax, (key, title) in zip(axes, panels):
+        values = np.array([np.nan if row[key] is None else row[key] for row in rows], dtype=float)
+        ax.barh(np.arange(len(rows)), np.nan_to_num(values), color="tab:blue")
+        ax.set_yticks(np.arange(len(rows)), names if ax is axes[0] else [""] * len(rows))
+        ax.invert_yaxis()
+        ax.set_title(title, fontsize=9)
+        for y, value in enumerate(values):
+            ax.text(0, y, " n/a" if np.isnan(value) else f" {value:.3g}", va="center", fontsize=7)
+        if np.isnan(values).all():
+            ax.set_xticks([])
+    figure.set_size_inches(3.2 * len(panels), 0.9 + 0.35 * len(rows))
+    _save_png(figure, path)
+    return figure

@@ -76,8 +76,8 @@ class RunSettings:
                     problems.extend(built["machine"].material_problems(names))
             if "target" in built:
                 problems.extend(built["target"].hardware_problems(hardware))
-                if hardware.one_material_per_layer and built["machine"] is not None:
-                    problems.extend(built["machine"].block_problems(built["target"].block_mm(hardware)))
+                if built["machine"] is not None:
+                    problems.extend(built["machine"].block_problems(built["target"].block_mm(hardware), hardware))
                 if built["target"].heterogeneous:
                     if "mapping" in built:
                         problems.extend(built["mapping"].hardware_problems(hardware))

@@ -93,7 +93,7 @@ class MillSettings:
         """What keeps ``names``, the basis materials, from this machine: nothing (each layer is milled from a block)."""
         return []
 
-    def block_problems(self, block_mm: tuple[float, float]) -> list[str]:
+    def block_problems(self, block_mm: tuple[float, float], hardware) -> list[str]:
         """What keeps the chosen tools from a block of ``block_mm`` (x, y) in mm: no tool may be wider than the
         block's smaller side (it would cut only air beside the piece, its height maps outgrow memory)."""
         side = min(block_mm)

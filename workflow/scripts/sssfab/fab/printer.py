@@ -53,6 +53,7 @@ log = logging.getLogger(__name__)
 
 #: Relative tolerance for lengths that must be whole multiples of a grid step.
 GRID_TOLERANCE = 1e-6
+SECTION = "fabrication.printer"
 #: Rows of columns handled at once when the walls are found (bounds the memory).
 WALL_ROWS_PER_CHUNK = 64
 #: Relative tolerance of the job's volume checks.
@@ -76,6 +77,18 @@ class PrinterParams:
     def from_config(cls, section: dict) -> "PrinterParams":
         return cls(**config.with_defaults("fabrication.printer", section))
 
+    def block_problems(self, block_mm: tuple[float, float], hardware) -> list[str]:
+        """What keeps this printer from a block of ``block_mm`` (x, y) in mm on ``hardware``'s grid: the cap must
+        be whole z steps, the block whole pixels, its printed height (with the cap) whole slices."""
+        z_step, height = hardware.voxel_mm[2], hardware.volume_mm[2] + self.cap_mm
+        checks = [(self.cap_mm, z_step, f"{SECTION}.cap_mm = {self.cap_mm:g} mm", f"z steps hardware.voxel_mm[2] = "
+                   f"{z_step:g} mm"),
+                  (height, self.slice_mm, f"the printed height hardware.volume_mm[2] + {SECTION}.cap_mm = {height:g} mm",
+                   f"slices {SECTION}.slice_mm = {self.slice_mm:g} mm")]
+        checks += [(length, self.pixel_mm, f"the block's {axis} extent {length:g} mm",
+                    f"pixels {SECTION}.pixel_mm = {self.pixel_mm:g} mm") for axis, length in zip("xy", block_mm)]
+        return [f"{what} is not a whole number of {of}" for value, step, what, of in checks if not _whole(value, step)]
+
     def material_problems(self, names) -> list[str]:
         """What keeps ``names``, the basis materials, from being this printer's resin and support."""
         if len(names) != 2:
@@ -85,12 +98,17 @@ class PrinterParams:
         return []
 
 
+def _whole(length_mm: float, step_mm: float) -> bool:
+    """Whether ``length_mm`` is a whole number of ``step_mm`` (to :data:`GRID_TOLERANCE`)."""
+    steps = length_mm / step_mm
+    return abs(steps - round(steps)) <= GRID_TOLERANCE * max(1.0, abs(steps))
+
+
 def _whole_steps(length_mm: float, step_mm: float, what: str) -> int:
     """``length_mm / step_mm`` as an int; ValueError naming ``what`` if it is not whole."""
-    steps = length_mm / step_mm
-    if abs(steps - round(steps)) > GRID_TOLERANCE * max(1.0, abs(steps)):
+    if not _whole(length_mm, step_mm):
         raise ValueError(f"{what} = {length_mm:g} mm is not a whole number of {step_mm:g} mm steps")
-    return int(round(steps))
+    return int(round(length_mm / step_mm))
 
 
 @dataclass(frozen=True)
@@ -167,10 +185,10 @@ def print_stack(volume: LayeredVolume, resin: str, cap_mm: float) -> PrintStack:
     support_on_top = int(np.count_nonzero(top != resin_index))
     cap_steps = 0
     if support_on_top:
-        cap_steps = _whole_steps(cap_mm, vz, "printer.cap_mm")
+        cap_steps = _whole_steps(cap_mm, vz, f"{SECTION}.cap_mm")
         if cap_steps == 0:
             raise ValueError(f"the top layer is support in {support_on_top} columns: the printer needs a resin cap "
-                             "above it, but printer.cap_mm is 0")
+                             f"above it, but {SECTION}.cap_mm is 0")
         ny, nx = depths.shape[:2]
         depths = np.concatenate([np.full((ny, nx, 1), -cap_steps, np.int32), depths], axis=-1)
         materials = np.concatenate([np.full((ny, nx, 1), resin_index, np.int16), materials], axis=-1)
