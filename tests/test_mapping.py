@@ -300,6 +300,7 @@ def test_a_stopped_optimisation_resumes_from_its_checkpoint(tmp_path):
 # --------------------------------------------------------------------------- a recoverable target
 
 
+@pytest.mark.slow  # hundreds of diffusion evaluations
 @pytest.mark.parametrize("method, evaluations", [("paper", 1000), ("ccsaq", 500)])
 def test_a_target_made_by_a_known_volume_is_recovered_from_a_perturbed_start(method, evaluations):
     """The engine's responses of an 8 x 8 volume of three materials whose two inner boundaries vary smoothly (about

@@ -5,6 +5,7 @@ import json
 import re
 from pathlib import Path
 
+import pytest
 from sssfab import config
 from test_workflow_dag import REPO, TINY, copy_workflow, keys_of, overrides, planned, snakemake, stage_table
 
@@ -40,6 +41,7 @@ io.write_json(snakemake.output.summary, {"run": snakemake.params.run["name"], "s
 '''
 
 
+@pytest.mark.slow  # a whole-workflow run
 def test_a_new_stage_is_a_row_a_rule_file_and_a_script(tmp_path):
     workdir = copy_workflow(tmp_path)
     with open(workdir / "workflow" / "stages.py", "a") as table:
