@@ -174,10 +174,21 @@ def test_spelling_the_same_settings_differently_keeps_every_key(made):
     assert NOTHING_TO_DO in snakemake(made, str(path.relative_to(made)))
 
 
-def test_switching_back_to_an_earlier_config_reruns_nothing(tmp_path):
+def test_switching_back_to_an_earlier_config_reruns_nothing(made, tmp_path):
     workdir = copy_workflow(tmp_path)
     snakemake(workdir, TINY, dry_run=False)
     first = keys_of(workdir, "tiny")
+    # the same config run twice (here and in ``made``) gives the same bytes and the same numbers
+    assert keys_of(made, "tiny") == first
+    for stage, output in (("calibrate", "materials"), ("gamut", "gamut"), ("homogeneous", "metrics"),
+                          ("homogeneous", "volume"), ("package", "archive")):
+        path = stage_table().output_paths(stage, first[stage])[output]
+        assert (made / path).read_bytes() == (workdir / path).read_bytes(), path
+    evaluated = [json.loads((root / stage_table().output_paths("evaluate", first["evaluate"])["metrics"]).read_text())
+                 for root in (made, workdir)]
+    for metrics in evaluated:
+        metrics.pop("run_time_s")  # the stages' run times, from their benchmarks
+    assert evaluated[0] == evaluated[1]
     made_first = {path: path.stat().st_mtime_ns for stage in STAGES for path in (workdir / "results" / stage).glob("*/*")}
     more_probes = overrides(workdir, "more-probes", {"homogeneous": {"n_probe": 8}})
     snakemake(workdir, TINY, more_probes)  # a dry run changes nothing, the index included
@@ -212,22 +223,6 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
         "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3, "compare": 0}  # compare has no key
     assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
-
-
-def test_the_same_config_run_twice_gives_the_same_numbers_and_the_same_archive(made, tmp_path):
-    again = copy_workflow(tmp_path)
-    snakemake(again, TINY, dry_run=False)
-    keys = keys_of(made, "tiny")
-    assert keys_of(again, "tiny") == keys
-    for stage, output in (("calibrate", "materials"), ("gamut", "gamut"), ("homogeneous", "metrics"),
-                          ("homogeneous", "volume"), ("package", "archive")):
-        path = stage_table().output_paths(stage, keys[stage])[output]
-        assert (made / path).read_bytes() == (again / path).read_bytes(), path
-    evaluated = [json.loads((root / stage_table().output_paths("evaluate", keys["evaluate"])["metrics"]).read_text())
-                 for root in (made, again)]
-    for metrics in evaluated:
-        metrics.pop("run_time_s")  # the stages' run times, from their benchmarks
-    assert evaluated[0] == evaluated[1]
 
 
 def test_a_sweep_is_compared_and_a_change_to_one_variant_reruns_that_variant_only(made):

@@ -25,3 +25,5 @@ target:
 fabrication:
   printer:
     cap_mm: 0.5  # whole z steps of 0.5 mm
+evaluate:
+  image_px: 9  # a small patch: the renders of the homogeneous target are checked, not studied

@@ -25,3 +25,6 @@ target:
 fabrication:
   mill:
     verify_pitch_mm: 0.05
+
+evaluate:
+  image_px: 9  # a small patch: the renders of the homogeneous target are checked, not studied
