@@ -3,7 +3,7 @@ settings' checks and the metrics of a small evaluation."""
 
 import numpy as np
 import pytest
-from sssfab import config, evaluation, evaluation_plots, optics, render
+from sssfab import bssrdf, config, evaluation, evaluation_plots, optics, render
 from sssfab.bssrdf import LocalBSSRDF, WindowClasses, pixel_windows, window_gather
 from sssfab.gamut import GamutMap
 from sssfab.mapping import HomogeneousFit
@@ -26,7 +26,7 @@ def random_windows(ny=7, nx=9, window=3, seed=0):
 def test_a_spot_renders_its_pixel_window():
     windows, pitch = random_windows(), 0.5
     y, x = 2, 6
-    (image,) = evaluation.images(windows, evaluation.spot((7, 9), (y, x), pitch).irradiance[None], pitch)
+    (image,) = bssrdf.images(windows, evaluation.spot((7, 9), (y, x), pitch).irradiance[None], pitch)
     for dy in range(-3, 4):
         for dx in range(-3, 4):
             if 0 <= y + dy < 7 and 0 <= x + dx < 9:
@@ -36,10 +36,10 @@ def test_a_spot_renders_its_pixel_window():
 
 def test_uniform_light_is_the_diffuse_render_and_a_line_the_sum_of_its_spots():
     windows, pitch = random_windows(), 0.5
-    uniform, line = evaluation.images(windows, np.stack([np.ones((7, 9)), evaluation.line((7, 9), 4, pitch).irradiance]),
+    uniform, line = bssrdf.images(windows, np.stack([np.ones((7, 9)), evaluation.line((7, 9), 4, pitch).irradiance]),
                                       pitch)
     np.testing.assert_allclose(uniform, render.diffuse_image(windows, pitch), rtol=1e-12)
-    spots = evaluation.images(windows, np.stack([evaluation.spot((7, 9), (y, 4), pitch).irradiance for y in range(7)]),
+    spots = bssrdf.images(windows, np.stack([evaluation.spot((7, 9), (y, 4), pitch).irradiance for y in range(7)]),
                               pitch)
     np.testing.assert_allclose(line, spots.sum(axis=0), rtol=1e-12)
 
@@ -50,7 +50,7 @@ def test_uniform_light_on_a_homogeneous_medium_is_its_total_diffuse_reflectance_
     values = pixel_windows(lambda r: optics.dipole_profile(sigma_a, sigma_s, r, eta), classes, pitch)
     n = 2 * window + 5
     windows = np.broadcast_to(classes.window_of(values), (n, n, 2 * window + 1, 2 * window + 1, 3))
-    (image,) = evaluation.images(np.ascontiguousarray(windows), np.ones((1, n, n)), pitch)
+    (image,) = bssrdf.images(np.ascontiguousarray(windows), np.ones((1, n, n)), pitch)
     centre = image[window + 2, window + 2]  # its whole window lies on the surface
     np.testing.assert_allclose(centre, optics.dipole_total_reflectance(sigma_a, sigma_s, eta), rtol=2e-3)
 

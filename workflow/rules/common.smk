@@ -160,7 +160,7 @@ def stage_provenance(stage):
     """params: stage -> {key, params, files} of the job and of every job upstream of it (what
     :func:`sssfab.provenance.record` holds of them)."""
     def chain(wildcards):
-        return {name: {"key": key, "params": stage_record(name, key)["params"], "files": stage_record(name, key)["files"]}
+        return {name: {"key": key, **{part: RECORDS[name][key][part] for part in ("params", "files")}}
                 for name, key in upstream_chain(stage, wildcards.key).items()}
 
     return chain

@@ -19,6 +19,7 @@ import functools
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.sparse
 import scipy.special
 
 from .io import atomic_path
@@ -301,6 +302,20 @@ def window_gather(shape: tuple[int, int], window: int, lights=None) -> tuple[np.
     wy, wx = y[:, None, None] + dy, x[:, None, None] + dx
     inside = (wy >= 0) & (wy < ny) & (wx >= 0) & (wx < nx)
     return np.where(inside, wy * nx + wx, 0), inside
+
+
+def images(windows: np.ndarray, irradiance: np.ndarray, pitch_mm: float) -> np.ndarray:
+    """I_k(x_o) = sum_i L_k(x_i) R_d(x_i, x_o) A [k, Ny, Nx, 3] of windows (mm^-2) under irradiances L_k
+    [k, Ny, Nx] (mm^-2): all lights at once through the sparse matrix R_d(x_i, x_o) of each channel."""
+    ny, nx, side = windows.shape[:3]
+    n = ny * nx
+    pixels, inside = window_gather((ny, nx), (side - 1) // 2)
+    lit = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)[inside]
+    values = windows.reshape(n, side, side, 3)[inside]
+    flat = irradiance.reshape(-1, n).T * pitch_mm**2  # [n, k]
+    channels = [scipy.sparse.csr_matrix((values[:, c], (pixels[inside], lit)), shape=(n, n)) @ flat for c in range(3)]
+    return np.stack(channels, axis=-1).transpose(1, 0, 2).reshape(-1, ny, nx, 3)
+
 
 
 @dataclass(frozen=True)

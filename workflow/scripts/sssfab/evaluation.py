@@ -17,8 +17,8 @@ each pixel). The image under L is the light leaving each pixel,
 
     I(x_o) = sum_i L(x_i) R_d(x_i, x_o) A,    A = pitch^2 (mm^2),
 
-:func:`sssfab.render.diffuse_image`'s convention (its uniform light is L = 1), every light at once
-through the sparse matrix R_d(x_i, x_o) (:func:`images`):
+every light at once through the sparse matrix R_d(x_i, x_o) (:func:`sssfab.bssrdf.images`; its
+uniform light, L = 1, is :func:`sssfab.render.diffuse_image`):
 uniform light L = 1; a spot of unit power into one pixel, L = 1/A there (its
 image is that pixel's window); a line of unit power into each pixel of one
 column; a disc, L = 1 on the pixels whose centres lie within ``disc_radius_mm``
@@ -43,10 +43,9 @@ import csv
 from dataclasses import dataclass
 
 import numpy as np
-import scipy.sparse
 
 from . import config, optics
-from .bssrdf import LocalBSSRDF, PixelProfiles, RadialProfile, WindowClasses, channel_errors, pixel_windows, window_gather
+from .bssrdf import LocalBSSRDF, PixelProfiles, RadialProfile, WindowClasses, channel_errors, images, pixel_windows, window_gather
 from .bssrdf import relative_error as profile_relative_error
 from .diffusion.reference import Boundaries
 from .gamut import GamutMap
@@ -131,19 +130,6 @@ def lights(shape: tuple[int, int], pitch_mm: float, points, settings: Evaluation
     columns = dict.fromkeys(x for _, x in points)
     return ([Light("uniform", np.ones(shape))] + [spot(shape, point, pitch_mm) for point in points]
             + [line(shape, x, pitch_mm) for x in columns] + [disc(shape, settings.disc_radius_mm, pitch_mm)])
-
-
-def images(windows: np.ndarray, irradiance: np.ndarray, pitch_mm: float) -> np.ndarray:
-    """I_k(x_o) = sum_i L_k(x_i) R_d(x_i, x_o) A [k, Ny, Nx, 3] of windows (mm^-2) under irradiances L_k
-    [k, Ny, Nx] (mm^-2): all lights at once through the sparse matrix R_d(x_i, x_o) of each channel."""
-    ny, nx, side = windows.shape[:3]
-    n = ny * nx
-    pixels, inside = window_gather((ny, nx), (side - 1) // 2)
-    lit = np.broadcast_to(np.arange(n)[:, None, None], inside.shape)[inside]
-    values = windows.reshape(n, side, side, 3)[inside]
-    flat = irradiance.reshape(-1, n).T * pitch_mm**2  # [n, k]
-    channels = [scipy.sparse.csr_matrix((values[:, c], (pixels[inside], lit)), shape=(n, n)) @ flat for c in range(3)]
-    return np.stack(channels, axis=-1).transpose(1, 0, 2).reshape(-1, ny, nx, 3)
 
 
 def line_scan(windows: np.ndarray, pitch_mm: float, step_px: int) -> tuple[np.ndarray, np.ndarray]:

@@ -140,8 +140,6 @@ class Progress:
         if finished or now - self._last >= self.interval_s:
             self._last = now
             self.log.log(_PROGRESS, "%s", self.line(now, note))
-        else:
-            self.log.debug("%s", self.line(now, note))
 
     def line(self, now: float | None = None, note: str = "") -> str:
         elapsed = (time.monotonic() if now is None else now) - self.start

@@ -17,6 +17,7 @@ from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.ticker import ScalarFormatter
 
+from .bssrdf import images
 from .io import CHANNEL_NAMES, atomic_path
 
 CHANNEL_COLOURS = ("tab:red", "tab:green", "tab:blue")
@@ -279,15 +280,9 @@ def thickness_text(values) -> str:
 
 
 def diffuse_image(windows: np.ndarray, pitch_mm: float) -> np.ndarray:
-    """The light [Ny, Nx, 3] leaving each pixel of a local BSSRDF under uniform unit light entering every pixel:
-    sum over the lights i of R_d(x_i, x_o) times the pixel area (what the paper's diffuse renders show)."""
-    ny, nx, side = windows.shape[:3]
-    window = (side - 1) // 2
-    out = np.zeros((ny + 2 * window, nx + 2 * window, 3))
-    for dy in range(side):
-        for dx in range(side):
-            out[dy : dy + ny, dx : dx + nx] += windows[:, :, dy, dx]
-    return out[window : window + ny, window : window + nx] * pitch_mm**2
+    """The light [Ny, Nx, 3] leaving each pixel of a local BSSRDF under uniform unit light entering every pixel
+    (what the paper's diffuse renders show; :func:`sssfab.bssrdf.images` with L = 1)."""
+    return images(windows, np.ones((1,) + windows.shape[:2]), pitch_mm)[0]
 
 
 def tone_map(image: np.ndarray, white: float | None = None) -> np.ndarray:
