@@ -6,14 +6,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sssfab import io, render
+from sssfab import io, optics, render
 from sssfab.calibration import (
     BasisMaterials,
     CalibrationResult,
     CalibrationSettings,
     calibrate,
     calibrate_materials,
-    spot_profile,
 )
 from sssfab.material import Material
 
@@ -44,7 +43,7 @@ def synthetic_spot(sigma_a, sigma_s_prime, eta, pitch_mm, size=SIZE, offset_px=(
     sub_x = xs[..., None, None] + offsets[:, None] - centre[0]
     sub_y = ys[..., None, None] + offsets[None, :] - centre[1]
     radius = np.hypot(sub_x, sub_y).ravel() * pitch_mm
-    exitance = spot_profile(sigma_a, sigma_s_prime, radius, eta)
+    exitance = optics.semi_infinite_profile(sigma_a, sigma_s_prime, radius, eta)
     image = exitance.reshape(size, size, supersample**2, 3).mean(axis=2) * POWER
     if quantum is not None:
         quanta = quantum * POWER
@@ -91,14 +90,15 @@ def sample_truth():
 
 @pytest.mark.parametrize("name", ["white", "translucent", "red", "resin", "support"])
 def test_recovers_monte_carlo_samples(name):
-    """The shipped measurements are Monte Carlo transport plus camera noise: sigma_s' within 5 %,
-    sigma_a within 10 % of the values they were made from."""
+    """The shipped measurements are Monte Carlo transport plus camera noise: sigma_s' and sigma_a within 5 % of
+    the values they were made from (measured: within 1.6 and 3.2 %, but for the red's green and blue, at reduced
+    albedo 0.95 to 0.97: -2.3 and -4.5, -2.7 and -4.1 %)."""
     sigma_s_prime, sigma_a, _, _ = sample_truth()[name]
     result = calibrate(io.read_spot_measurement(SAMPLES / "measurements" / f"{name}.exr"))
     scattering_error, absorption_error = relative_errors(result.material, {"sigma_s_prime": sigma_s_prime,
                                                                            "sigma_a": sigma_a})
     assert np.all(scattering_error < 0.05), (name, result.material.sigma_s_prime, scattering_error)
-    assert np.all(absorption_error < 0.10), (name, result.material.sigma_a, absorption_error)
+    assert np.all(absorption_error < 0.05), (name, result.material.sigma_a, absorption_error)
 
 
 @pytest.mark.parametrize("name", sorted(JENSEN_2001))
@@ -121,7 +121,7 @@ def test_result_profiles_and_fit_range(tmp_path):
     assert np.all(result.fit_range_mm[:, 1] <= 6.0) and np.all(result.fit_range_mm[:, 1] > 5.7)
     # The measured profile is the image over the power, azimuthally averaged: near the dipole there.
     inside = (result.measured.r > 1.0) & (result.measured.r < 6.0)
-    expected = spot_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
+    expected = optics.semi_infinite_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
     np.testing.assert_allclose(result.measured.values[inside], expected, rtol=0.03)
 
 

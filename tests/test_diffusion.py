@@ -3,7 +3,7 @@ consistency with the layered optics (the source and detector of the module docst
 
 import numpy as np
 import pytest
-from sssfab import optics
+from sssfab import optics, transport
 from sssfab.diffusion import reference as diffusion
 from sssfab.diffusion.engine import Engine
 from sssfab.material import Material
@@ -216,7 +216,7 @@ def centre_window(response, window):
 
 
 @pytest.mark.parametrize("alpha", [0.999, 0.99, 0.95, 0.8])
-def test_the_normalisation_gives_a_half_space_the_dipole_total(alpha):
+def test_the_normalisation_gives_a_half_space_the_total_of_radiative_transfer(alpha):
     """The derivation of nu, checked by an independent fine 1D finite-volume solve of the laterally
     integrated half-space (sigma_t' = 1 mm^-1, 400 mm deep, 4e-4 mm cells): int int s G s = R_t (measured: to 2e-8)."""
     import scipy.linalg
@@ -224,7 +224,7 @@ def test_the_normalisation_gives_a_half_space_the_dipole_total(alpha):
     eta, h, depth = 1.5, 4e-4, 400.0
     n = int(depth / h)
     kappa, sigma_a = 1.0 / 3.0, 1.0 - alpha
-    c = optics.boundary_coefficient(eta)
+    c = optics.lambertian_boundary_coefficient(eta)
     nu = diffusion.source_normalisation(np.array(alpha), eta)[0]
     top = np.arange(n) * h
     source = nu * np.exp(-2.0 * top) * -np.expm1(-2.0 * h)  # cell integrals of nu q e^{-q z}, q = 2 sigma_t'
@@ -235,11 +235,10 @@ def test_the_normalisation_gives_a_half_space_the_dipole_total(alpha):
     bands[0, 1:] = bands[2, :-1] = -kappa / h
     bands[1] = diagonal
     total = source @ scipy.linalg.solve_banded((1, 1), bands, source)
-    expected = optics.dipole_total_reflectance(np.array([sigma_a]), np.array([alpha]), eta)[0]
-    assert total == pytest.approx(expected, rel=1e-6)
+    assert total == pytest.approx(float(transport.semi_infinite_total(alpha, eta)), rel=1e-6)
 
 
-def test_a_half_space_reflects_the_dipole_total_and_balances_power():
+def test_a_half_space_reflects_the_total_of_radiative_transfer_and_balances_power():
     """A deep homogeneous block at 1 mm x 1 mm x 0.1 mm cells: the total reflectance is the optics'
     within the discretisation error (measured: +0.3 to +1.1 percent), and the power balance is
     1 + R_t - alpha' / ((1 + x)(1 + a x)) (module docstring, "Power balance"; measured within 0.15 percent)."""
@@ -247,11 +246,11 @@ def test_a_half_space_reflects_the_dipole_total_and_balances_power():
     grid = diffusion.Grid((120, 25, 25), (0.1, 1.0, 1.0))
     kappa, absorb = laterally_uniform([(12.0, sigma_s, sigma_a)], grid)
     response, balance = diffusion.point_response(kappa, absorb, grid, (12, 12))
-    dipole = optics.dipole_total_reflectance(sigma_a, sigma_s)
+    exact = transport.semi_infinite_total(sigma_s / (sigma_a + sigma_s))
     total = response.reshape(-1, 3).sum(axis=0) * grid.pixel_area
-    np.testing.assert_array_less(np.abs(total / dipole - 1), 0.015)
+    np.testing.assert_array_less(np.abs(total / exact - 1), 0.015)
     albedo = sigma_s / (sigma_a + sigma_s)
-    x, a = np.sqrt(3 * (1 - albedo)), 2 * optics.boundary_coefficient(1.5) / 3
+    x, a = np.sqrt(3 * (1 - albedo)), 2 * optics.lambertian_boundary_coefficient(1.5) / 3
     np.testing.assert_allclose(balance, 1 + total - albedo / ((1 + x) * (1 + a * x)), atol=0.003)
 
 
@@ -259,12 +258,13 @@ def test_a_half_space_reflects_the_dipole_total_and_balances_power():
 def test_layered_responses_agree_with_the_optics_at_1mm_pixels(layers):
     """Eq. 5 of the centre light's responses against optics.layered_profile averaged over the same pixels,
     over 11 x 11 pixels (1 mm, hz 0.1 mm, black sides 8 mm out), with and without the lit pixel
-    (measured: at most 0.035 and 0.076), and the window's totals (measured: -1.3 to +4.1 percent)."""
+    (measured: at most 0.054 and 0.056; the optics' boundary of the Fresnel moments, which the engine does not
+    share, moved its near field towards Monte Carlo), and the window's totals (measured: -1.2 to +4.1 percent)."""
     window = 5
     grid = diffusion.Grid((int(round(sum(layer[0] for layer in layers) / 0.1)), 17, 17), (0.1, 1.0, 1.0))
     response, _ = diffusion.point_response(*laterally_uniform(layers, grid), grid, (8, 8))
     model, reference = centre_window(response, window), pixel_averaged_optics(layers, 1.0, window)
-    np.testing.assert_array_less(eq5(model, reference), 0.05)
+    np.testing.assert_array_less(eq5(model, reference), 0.06)
     np.testing.assert_array_less(eq5(model, reference, skip_lit=True), 0.09)
     np.testing.assert_array_less(np.abs(model.sum(axis=(0, 1)) / reference.sum(axis=(0, 1)) - 1), 0.06)
 

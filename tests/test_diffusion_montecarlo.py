@@ -1,4 +1,4 @@
-"""Lateral transport across a step: diffusion responses against Monte Carlo (tests/data/mc_step.npz).
+"""Lateral transport across a step: diffusion responses against Monte Carlo (tests/data/mc_step*.npz).
 
 The reference (made by tests/data/make_mc_step.py with pmcxcl, 1e6 photons per light) holds the
 reflectance images, on 1 mm pixels around the lit one, of six lights on a block whose top layer
@@ -8,6 +8,11 @@ Diffusion (1 mm pixels, hz 0.1 mm, black sides 16 mm from the step) must match e
 Eq. 5 (area-weighted relative L2 over the 15 x 15 pixels) under 0.02 without the lit pixel
 (measured 0.008 for every light) and under 0.07 with it (measured 0.042 to 0.049: diffusion's lit
 pixel is 23 to 25 percent high), and reproduce how much more light emerges on the thin side.
+
+``mc_step_absorbing.npz`` (``make_mc_step.py --absorbing``) is the same block with an absorbing top
+layer (sigma_s' 1.9, sigma_a 0.12 mm^-1, reduced albedo 0.94): on 0.5 mm cells every light's total
+within 3 percent of Monte Carlo, and the image's relative L2 error over the pixels more than 1 mm
+from the lit one at most 0.2.
 """
 
 from pathlib import Path
@@ -25,30 +30,43 @@ PIXELS = 32  # lateral extent of the diffusion grid (1 mm pixels), the step in t
 HZ = 0.1
 
 
-def step_volume():
-    """kappa, sigma_a [nz, PIXELS, PIXELS, 3] of the reference's block (grey: the channels are equal)."""
-    nz = int(round(float(DATA["thickness_mm"]) / HZ))
+def step_volume(data=DATA, pixels=PIXELS, pitch=1.0):
+    """kappa, sigma_a [nz, n, n, 3] of a reference's block ``pixels`` mm wide on cells ``pitch`` mm wide (n =
+    pixels / pitch; grey: the channels are equal)."""
+    nz, n = int(round(float(data["thickness_mm"]) / HZ)), int(round(pixels / pitch))
     depth = (np.arange(nz) + 0.5) * HZ
-    x = np.arange(PIXELS) + 0.5 - PIXELS / 2
-    top_depth = np.where(x < 0, float(DATA["thin_mm"]), float(DATA["thick_mm"]))
-    in_top = np.broadcast_to(depth[:, None, None] < top_depth, (nz, PIXELS, PIXELS))
-    (top_a, top_s), (base_a, base_s) = DATA["top"], DATA["base"]
+    x = (np.arange(n) + 0.5) * pitch - pixels / 2
+    top_depth = np.where(x < 0, float(data["thin_mm"]), float(data["thick_mm"]))
+    in_top = np.broadcast_to(depth[:, None, None] < top_depth, (nz, n, n))
+    (top_a, top_s), (base_a, base_s) = data["top"], data["base"]
     sigma_a = np.where(in_top, top_a, base_a)
     kappa = 1.0 / (3.0 * np.where(in_top, top_a + top_s, base_a + base_s))
     return np.repeat(kappa[..., None], 3, axis=-1), np.repeat(sigma_a[..., None], 3, axis=-1)
 
 
+def diffusion_images(data, pixels=PIXELS, pitch=1.0):
+    """Diffusion's image [n_lights, 2W+1, 2W+1] of each light on the reference's 1 mm pixels, and its whole-face
+    total [n_lights], on a block ``pixels`` mm wide of cells ``pitch`` mm wide (a light spread over the fine pixels
+    of its 1 mm pixel, detectors averaged over them; one channel, the block being grey)."""
+    kappa, sigma_a = step_volume(data, pixels, pitch)
+    m, n = int(round(1.0 / pitch)), kappa.shape[1]
+    grid = diffusion.Grid(kappa.shape[:3], (HZ, pitch, pitch))
+    operator = diffusion.Operator(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
+    sources = diffusion.column_sources(kappa[..., 0], sigma_a[..., 0], grid, operator.boundaries)
+    images, totals = [], []
+    for light_x in LIGHTS_X:
+        y, x = pixels // 2, int(np.floor(light_x + pixels / 2))
+        lit = (np.arange(y * m, (y + 1) * m)[:, None] * n + np.arange(x * m, (x + 1) * m)).ravel()
+        phi = operator.solve(diffusion.lights_rhs(sources, lit).mean(axis=1, keepdims=True))
+        image = diffusion._emergent(sources, phi)[:, 0].reshape(pixels, m, pixels, m).mean(axis=(1, 3))
+        images.append(image[y - WINDOW : y + WINDOW + 1, x - WINDOW : x + WINDOW + 1])
+        totals.append(image.sum())
+    return np.stack(images), np.array(totals)
+
+
 @pytest.fixture(scope="module")
 def images():
-    """Diffusion's image [2W+1, 2W+1] of each light, as the reference's."""
-    kappa, sigma_a = step_volume()
-    grid = diffusion.Grid(kappa.shape[:3], (HZ, float(DATA["pixel_mm"]), float(DATA["pixel_mm"])))
-    out = []
-    for light_x in LIGHTS_X:
-        y, x = PIXELS // 2, int(np.floor(light_x + PIXELS / 2))
-        response, _ = diffusion.point_response(kappa, sigma_a, grid, (y, x))
-        out.append(response[y - WINDOW : y + WINDOW + 1, x - WINDOW : x + WINDOW + 1, 0])
-    return np.stack(out)
+    return diffusion_images(DATA)[0]
 
 
 def eq5(model, reference, skip_lit):
@@ -97,3 +115,18 @@ def test_more_light_emerges_on_the_thin_side_as_in_monte_carlo(images):
     for side in (LIGHTS_X < 0, LIGHTS_X > 0):  # on either side, the nearer the step the larger
         order = np.argsort(np.abs(LIGHTS_X[side]))
         assert np.all(np.diff(reference[side][order]) < 0) and np.all(np.diff(model[side][order]) < 0)
+
+
+def test_with_an_absorbing_top_every_total_and_the_image_beyond_1mm_match_monte_carlo():
+    """On a block as wide as the reference's (black sides as far), cells 0.5 mm wide. Measured: totals -2.8 (the
+    thin side) to +0.3 percent, relative L2 over the pixels beyond 1 mm 0.038 to 0.048. On 1 mm cells the L2 is
+    0.22 to 0.23: the diagonal neighbours get 15 to 25 percent too little light where the top layer's diffusion
+    length (1.2 mm) is near the cell width."""
+    absorbing = np.load(Path(__file__).parent / "data" / "mc_step_absorbing.npz")
+    model, totals = diffusion_images(absorbing, int(round(float(absorbing["lateral_mm"]))), pitch=0.5)
+    dy, dx = np.mgrid[-WINDOW : WINDOW + 1, -WINDOW : WINDOW + 1]
+    beyond = np.hypot(dy, dx) > 1.0
+    np.testing.assert_allclose(totals, absorbing["totals"], rtol=0.03)
+    for light, (image, expected) in enumerate(zip(model, absorbing["images"])):
+        relative_l2 = np.sqrt(np.sum((image - expected)[beyond] ** 2) / np.sum(expected[beyond] ** 2))
+        assert relative_l2 <= 0.2, (light, relative_l2)

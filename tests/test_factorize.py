@@ -40,7 +40,7 @@ def test_random_smooth_profiles_are_recovered():
 
 
 def test_a_homogeneous_target_is_its_own_profile_at_every_pixel():
-    profile = samples.dipole_profiles(np.array([0.0021, 0.0041, 0.0071]), np.array([2.19, 2.62, 3.00]), 1.5, 1.0, 4)
+    profile = samples.semi_infinite_profiles(np.array([0.0021, 0.0041, 0.0071]), np.array([2.19, 2.62, 3.00]), 1.5, 1.0, 4)
     truth = PixelProfiles(np.broadcast_to(profile, (6, 7) + profile.shape).copy(), 1.0, 4)
     found = factorize(truth.windows())
     np.testing.assert_allclose(found.values, truth.values, rtol=1e-6)

@@ -36,7 +36,7 @@ def random_valid_depths(rng, shape, hw: Hardware):
 
 
 def homogeneous_profiles(material, shape, window=6):
-    profile = samples.dipole_profiles(*material, 1.5, 1.0, window)
+    profile = samples.semi_infinite_profiles(*material, 1.5, 1.0, window)
     return PixelProfiles(np.broadcast_to(profile, shape + profile.shape).copy(), 1.0, window)
 
 
@@ -48,7 +48,7 @@ def test_the_homogeneous_fit_recovers_semi_infinite_materials_over_the_bounds():
     rng = np.random.default_rng(5)
     sigma_a = np.exp(rng.uniform(np.log(1e-3), np.log(2.0), (3, 4, 3)))
     sigma_s = np.exp(rng.uniform(np.log(0.3), np.log(30.0), (3, 4, 3)))
-    values = samples.dipole_profiles(sigma_a, sigma_s, 1.5, 1.0, 6)
+    values = samples.semi_infinite_profiles(sigma_a, sigma_s, 1.5, 1.0, 6)
     fit = mapping.fit_homogeneous(PixelProfiles(values, 1.0, 6), 1.5)
     assert np.max(fit.misfit) < 1e-3
     # the albedo-dependent profile fixes both coefficients where the pixel sees the diffusion length

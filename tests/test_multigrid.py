@@ -104,7 +104,7 @@ def test_the_v_cycle_is_symmetric_and_positive_definite(boundaries):
 def test_iterations_stay_few_under_refinement(seed):
     """The same 1.2 x 12 x 12 mm block at 1, 2 and 4 times the resolution, cells 10 times thinner than wide,
     to relative residuals of 1e-4 and 1e-10 (measured: 3, 4, 4 and 8, 10, 11 iterations homogeneous,
-    3, 4, 4 and 7, 9, 11 for random cells of 10:1 contrast)."""
+    3, 4, 4 and 7, 10, 11 for random cells of 10:1 contrast)."""
     for tolerance, most in ((1e-4, 5), (1e-10, 12)):
         counts = []
         for refine in (1, 2, 4):

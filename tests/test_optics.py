@@ -13,7 +13,7 @@ import pytest
 import scipy.integrate
 import scipy.linalg
 import scipy.special
-from sssfab import bssrdf, optics
+from sssfab import bssrdf, optics, transport
 
 # Jensen et al. (2001) measured coefficients (mm^-1): sigma_s', sigma_a per channel.
 MARBLE = (np.array([2.19, 2.62, 3.00]), np.array([0.0021, 0.0041, 0.0071]))
@@ -22,13 +22,34 @@ SKIN1 = (np.array([0.74, 0.88, 1.01]), np.array([0.032, 0.17, 0.48]))
 KETCHUP = (np.array([0.18, 0.07, 0.03]), np.array([0.061, 0.97, 1.45]))
 
 
+def moment_boundary_coefficient(eta, n=400001):
+    """A = (1 + 3 C_2) / (1 - 2 C_1), the moments of the unpolarised internal Fresnel reflectance by the
+    trapezoid rule on a fine grid (written out here independently of sssfab)."""
+    mu = np.linspace(0.0, 1.0, n)
+    sin_out = eta * np.sqrt(1.0 - mu**2)
+    cos_out = np.sqrt(np.clip(1.0 - sin_out**2, 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r_s = ((eta * mu - cos_out) / (eta * mu + cos_out)) ** 2
+        r_p = ((eta * cos_out - mu) / (eta * cos_out + mu)) ** 2
+    fresnel = np.where(sin_out >= 1.0, 1.0, np.nan_to_num(0.5 * (r_s + r_p), nan=1.0))
+    c1, c2 = np.trapezoid(fresnel * mu, mu), np.trapezoid(fresnel * mu**2, mu)
+    return (1 + 3 * c2) / (1 - 2 * c1)
+
+
+def test_the_boundary_coefficient_is_that_of_the_fresnel_moments():
+    assert optics.boundary_coefficient(1.0) == pytest.approx(1.0, abs=1e-12)  # no reflection: z_b = 2 D
+    for eta in (1.3, 1.5, 1.7):
+        assert optics.boundary_coefficient(eta) == pytest.approx(moment_boundary_coefficient(eta), rel=1e-6)
+    # 2 C_1 is the mean reflectance of Lambertian light: the Egan-Hilgeman fit's F_dr at eta = 1.5 is 0.5967
+    assert (optics.boundary_coefficient(1.5) - 1) / (optics.boundary_coefficient(1.5) + 1) < 0.5967
+
+
 def jensen_dipole(sigma_s_prime, sigma_a, r, eta):
-    """Jensen et al. (2001) Eq. 4, written out here independently of sssfab.optics."""
+    """Jensen et al. (2001) Eq. 4 with the boundary of the Fresnel moments, written out here independently."""
     sigma_t = sigma_a + sigma_s_prime
     alpha = sigma_s_prime / sigma_t
     sigma_tr = np.sqrt(3 * sigma_a * sigma_t)
-    f_dr = -1.440 / eta**2 + 0.710 / eta + 0.668 + 0.0636 * eta
-    a = (1 + f_dr) / (1 - f_dr)
+    a = moment_boundary_coefficient(eta)
     z_r = 1 / sigma_t
     z_v = z_r * (1 + 4 * a / 3)
     r = r[:, None]
@@ -41,15 +62,24 @@ def jensen_dipole(sigma_s_prime, sigma_a, r, eta):
 
 @pytest.mark.parametrize("material", [MARBLE, SKIM_MILK, SKIN1, KETCHUP], ids=["marble", "skimmilk", "skin1", "ketchup"])
 @pytest.mark.parametrize("thickness", [np.inf, 2000.0])
-def test_a_thick_slab_is_the_dipole(material, thickness):
+def test_a_thick_slab_is_the_dipole_with_the_total_of_radiative_transfer(material, thickness):
+    """Diffusion alone (the classical rule) is the dipole; the model keeps its shape and takes the
+    total from adding-doubling."""
     sigma_s, sigma_a = material
     r = np.linspace(0.005, 30.0, 400)
     expected = jensen_dipole(sigma_s, sigma_a, r, 1.5)
-    profile = optics.layered_profile(sigma_a[None], sigma_s[None], [thickness], r, eta=1.5)
     significant = expected > 1e-6 * expected.max(axis=0)  # the transform is exact to ~1e-13 of the peak
-    np.testing.assert_allclose(profile[significant], expected[significant], rtol=1e-5)
+    diffusion = optics.layered_profile(sigma_a[None], sigma_s[None], [thickness], r, eta=1.5, rule="classical")
+    np.testing.assert_allclose(diffusion[significant], expected[significant], rtol=1e-5)
+    dipole_total = optics.dipole_total_reflectance(sigma_a, sigma_s, 1.5)
+    np.testing.assert_allclose(optics.layered_total_reflectance(sigma_a[None], sigma_s[None], [thickness], rule="classical"),
+                               dipole_total, rtol=1e-9)
+    exact = transport.total_reflectance(sigma_a[None], sigma_s[None], np.array([thickness]))
     total = optics.layered_total_reflectance(sigma_a[None], sigma_s[None], [thickness], eta=1.5)
-    np.testing.assert_allclose(total, optics.dipole_total_reflectance(sigma_a, sigma_s, 1.5), rtol=1e-9)
+    np.testing.assert_allclose(total, exact, rtol=2e-6)
+    profile = optics.layered_profile(sigma_a[None], sigma_s[None], [thickness], r, eta=1.5)
+    scaled = expected * exact / dipole_total
+    np.testing.assert_allclose(profile[significant], scaled[significant], rtol=1e-5)
 
 
 def first_interactions(sigma_t, thickness, density):
@@ -99,12 +129,12 @@ def test_the_closed_form_slab_solves_its_diffusion_problem(k, thickness):
 
     The sources lie at the mean depth of the first interactions: e^{-sigma_t z} for the
     beam, 2 E_2(sigma_t z) for Lambertian light. From below, the diffuse light crossing
-    unscattered to the air face is reflected back with F_dr and then responds as diffuse
+    unscattered to the air face is reflected back with F = (A - 1)/(A + 1) and then responds as diffuse
     light entering the top; the expected values are assembled from the finite-difference
     solutions in the same way."""
     sigma_s, sigma_a = np.array([1.5, 0.8, 3.0]), np.array([0.01, 0.2, 0.05])
     a_air = optics.boundary_coefficient(1.5)
-    f_air = optics.diffuse_fresnel_reflectance(1.5)
+    f_air = (a_air - 1) / (a_air + 1)
     spectra = optics.slab_spectra(sigma_a, sigma_s, thickness, np.array([k]), a_air)
     for c in range(3):
         sigma_t = sigma_a[c] + sigma_s[c]
@@ -138,9 +168,12 @@ def test_the_closed_form_slab_solves_its_diffusion_problem(k, thickness):
 def test_totals_with_absorption_are_below_one_and_fall_with_absorption():
     sigma_s = np.full((1, 3), 2.0)
     totals = [optics.layered_total_reflectance(np.full((1, 3), a), sigma_s, [np.inf])[0] for a in (0.0, 0.01, 0.1, 1.0)]
-    assert totals[0] == pytest.approx(1.0, abs=1e-9)  # no absorption, semi-infinite: all light comes back
+    # no absorption, semi-infinite: all light comes back (but for what 1e4 optical depths, which stand for the
+    # half-space in adding-doubling, let through: 5e-4)
+    assert totals[0] == pytest.approx(1.0, abs=1e-3)
     assert all(b < a for a, b in zip(totals, totals[1:]))
-    reflect, transmit = optics.slab_totals(np.array([0.05, 0.1, 0.2]), np.array([1.0, 1.0, 1.0]), 3.0)
+    slab = transport.slab_totals(np.array([0.05, 0.1, 0.2]), np.array([1.0, 1.0, 1.0]), 3.0, air_facing=True)
+    reflect, transmit = slab.r_beam, slab.t_beam + slab.unscattered
     assert np.all(reflect + transmit < 1.0) and np.all(reflect > 0) and np.all(transmit > 0)
 
 
@@ -165,12 +198,49 @@ def test_splitting_a_slab_into_two_layers_of_one_material():
         assert errors["directional"][1] < errors["classical"][1]
 
 
+def random_stacks(count, seed):
+    """Stacks over the sample materials' ranges: 2 to 6 layers, sigma_s' 0.9 to 3.7 mm^-1 (channels within
+    15 percent), reduced albedo 0.9 to 0.999, the top 0.3 to 4 mm, inner layers 0.1 to 4 mm (log-uniform: many
+    thin ones), half of them on a semi-infinite base."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        n = int(rng.integers(2, 7))
+        sigma_s = rng.uniform(0.9, 3.7, (n, 1)) * rng.uniform(0.85, 1.15, (n, 3))
+        albedo = 1.0 - 10.0 ** rng.uniform(-3.0, -1.0, (n, 1)) * rng.uniform(0.8, 1.0, (n, 3))
+        thickness = np.concatenate([rng.uniform(0.3, 4.0, 1), np.exp(rng.uniform(np.log(0.1), np.log(4.0), n - 1))])
+        if rng.random() < 0.5:
+            thickness[-1] = np.inf
+        yield sigma_s * (1.0 - albedo) / albedo, sigma_s, thickness
+
+
+def test_the_adding_of_radiative_transfer_slab_totals_is_near_the_stack_total_on_random_stacks():
+    """200 seeded random stacks: the adding that the gamut does (Eq. 6 of the slabs' totals of radiative
+    transfer) within 1.6 percent of adding-doubling (measured: at most 1.43 percent, the Lambertian closure,
+    module docstring), where diffusion's own slab totals (the classical rule) are off by up to 50 percent."""
+    errors, classical = [], []
+    for sigma_a, sigma_s, thickness in random_stacks(200, seed=2026):
+        exact = transport.total_reflectance(sigma_a, sigma_s, thickness)
+        errors.append(optics.layered_total_reflectance(sigma_a, sigma_s, thickness, exact_total=False) / exact - 1)
+        classical.append(optics.layered_total_reflectance(sigma_a, sigma_s, thickness, rule="classical") / exact - 1)
+    assert np.abs(errors).max() < 0.016, np.abs(errors).max()
+    assert np.abs(classical).max() > 0.2
+
+
+def test_a_stacks_profile_integrates_to_the_total_of_radiative_transfer():
+    """30 seeded random stacks: the integral of R(r) over the plane is adding-doubling's total (measured: to 1e-5)."""
+    r = np.geomspace(1e-3, 1e3, 4000)
+    for sigma_a, sigma_s, thickness in random_stacks(30, seed=7):
+        weighted = 2 * np.pi * r[:, None] * optics.layered_profile(sigma_a, sigma_s, thickness, r)
+        integral = np.sum(0.5 * np.diff(r)[:, None] * (weighted[1:] + weighted[:-1]), axis=0)
+        np.testing.assert_allclose(integral, transport.total_reflectance(sigma_a, sigma_s, thickness), rtol=1e-4)
+
+
 def test_a_sampled_profile_transforms_to_the_exact_spectrum():
     sigma_s, sigma_a = MARBLE
     r = np.linspace(0.0, 300.0, 60001)
     k = np.geomspace(1e-3, 50.0, 40)
     sampled = bssrdf.RadialProfile(r, optics.dipole_profile(sigma_a, sigma_s, r)).spectrum(k)
-    exact = optics.layered_spectrum(sigma_a[None], sigma_s[None], [np.inf], k)
+    exact = optics.layered_spectrum(sigma_a[None], sigma_s[None], [np.inf], k, rule="classical")  # the dipole
     np.testing.assert_allclose(sampled, exact, rtol=2e-3, atol=1e-5)
 
 

@@ -91,6 +91,51 @@ def test_semi_infinite_table_matches_direct_solution():
         transport.semi_infinite_total(1.2)
 
 
+def test_semi_infinite_slope_is_the_tables_derivative():
+    albedo = np.array([0.3, 0.9, 0.99, 0.999, 0.99999])
+    step = 1e-6 * (1.0 - albedo)
+    difference = (transport.semi_infinite_total(albedo + step) - transport.semi_infinite_total(albedo - step)) / (2 * step)
+    np.testing.assert_allclose(transport.semi_infinite_slope(albedo), difference, rtol=1e-5)
+
+
+@pytest.mark.parametrize("air_facing", [False, True])
+def test_slab_totals_conserve_energy_and_the_stack_total(air_facing):
+    """A conservative slab returns or passes all light, from either side; an absorbing one less. Over a black
+    backing an air-facing slab's beam reflectance is the stack total of the one layer."""
+    kept = transport.slab_totals(np.zeros(3), np.array([0.5, 2.0, 4.0]), 1.3, air_facing=air_facing)
+    np.testing.assert_allclose(kept.r_beam + kept.t_beam + kept.unscattered, 1.0, atol=1e-6)
+    np.testing.assert_allclose(kept.r_up + kept.t_up, 1.0, atol=1e-6)
+    np.testing.assert_allclose(kept.r_down + kept.t_down, 1.0, atol=1e-6)
+    lossy = transport.slab_totals(np.full(3, 0.1), np.array([0.5, 2.0, 4.0]), 1.3, air_facing=air_facing)
+    assert np.all(lossy.r_beam + lossy.t_beam + lossy.unscattered < 1.0) and np.all(lossy.r_up + lossy.t_up < 1.0)
+    np.testing.assert_allclose(lossy.unscattered, np.exp(-np.array([0.6, 2.1, 4.1]) * 1.3), rtol=1e-6)
+    if air_facing:
+        stack = transport.total_reflectance(np.full((1, 3), 0.1), np.array([[0.5, 2.0, 4.0]]), np.array([1.3]))
+        np.testing.assert_allclose(lossy.r_beam, stack, rtol=1e-9)
+    else:  # an inner slab is the same seen from either side
+        np.testing.assert_allclose(lossy.r_up, lossy.r_down)
+        np.testing.assert_allclose(lossy.t_up, lossy.t_down)
+
+
+def test_a_thin_inner_slab_scatters_once():
+    """Optical depth 1e-3, index-matched: single scattering gives R_beam = T_beam = albedo tau / 2 and, for
+    Lambertian light, R_down = albedo tau (the mean path through the slab is 2 d)."""
+    slab = transport.slab_totals(np.full(3, 0.1), np.full(3, 0.9), 1e-3)
+    np.testing.assert_allclose(slab.r_beam, 0.9e-3 / 2, rtol=2e-3)
+    np.testing.assert_allclose(slab.t_beam, 0.9e-3 / 2, rtol=2e-3)
+    np.testing.assert_allclose(slab.r_down, 0.9e-3, rtol=1e-2)
+
+
+def test_a_series_of_slabs_matches_each_slab_alone():
+    sigma_a, sigma_s_prime = np.array([[0.01, 0.05, 0.2], [0.004, 0.006, 0.008]]), np.array([[3.0, 1.5, 1.8], [0.9, 1.0, 1.1]])
+    air, inner = transport.slab_totals_series(sigma_a, sigma_s_prime, 0.1, 60)
+    for steps in (1, 7, 60):
+        for series, air_facing in ((air, True), (inner, False)):
+            alone = transport.slab_totals(sigma_a, sigma_s_prime, steps * 0.1, air_facing=air_facing)
+            for name in transport.SlabTotals.__dataclass_fields__:
+                np.testing.assert_allclose(getattr(series, name)[:, steps - 1], getattr(alone, name), atol=1e-6)
+
+
 @pytest.mark.parametrize(
     "sigma_a, sigma_s_prime, thickness, words",
     [

@@ -71,8 +71,7 @@ def main():
               f"{len(g.final_layouts)} realised layouts")
         print(f"{name}: profile computations {computed:,} ({g.counts}) against {brute:,} layouts by brute force")
         sigma_a, sigma_s = target_field(materials)
-        a_air = optics.boundary_coefficient(g.eta)
-        spectra = g.space.embed(optics.slab_spectra(sigma_a, sigma_s, np.inf, g.space.k, a_air).r_beam)
+        spectra = g.space.embed(optics.slab_responses(sigma_a, sigma_s, np.inf, g.space.k, g.eta, air_facing=True).r_beam)
         start = time.perf_counter()
         _, errors = g.query(spectra, n_probe=4, n_starts=3)
         mapping = time.perf_counter() - start

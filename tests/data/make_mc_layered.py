@@ -108,16 +108,23 @@ def dipole_total(sigma_a, sigma_s_prime, eta):
     return 0.5 * albedo * (1.0 + np.exp(-4.0 / 3.0 * a * root)) * np.exp(-root)
 
 
-def simulate_stack(layers, n_photons: int, n_batches: int, seed: int) -> dict:
+def simulate_stack(layers, n_photons: int, n_batches: int, seed: int, r_edges=R_EDGES, lateral_mm=None) -> dict:
+    """Run one stack [(thickness mm, sigma_s' [3], sigma_a [3]), ...] in batches; the npz fields of it.
+
+    ``lateral_mm``: period of the cyclic lateral boundaries (mm); None: the simulation's default.
+    Fields starting with ``_`` are for printing only.
+    """
+    r_edges = np.asarray(r_edges, dtype=float)
     thickness = np.array([layer[0] for layer in layers], dtype=float)
     sigma_s = np.array([layer[1] for layer in layers], dtype=float)
     sigma_a = np.array([layer[2] for layer in layers], dtype=float)
     per_batch = n_photons // n_batches
     runs = []
     for k in range(n_batches):
-        runs.append(montecarlo.simulate_layered_reflectance(sigma_a, sigma_s, thickness, R_EDGES, eta=ETA,
+        runs.append(montecarlo.simulate_layered_reflectance(sigma_a, sigma_s, thickness, r_edges, eta=ETA,
                                                           n_photons=per_batch, seed=seed * 1000 + k,
-                                                          energy_check=True, return_details=True))
+                                                          lateral_mm=lateral_mm, energy_check=True,
+                                                          return_details=True))
     profiles = np.stack([run[0] for run in runs])
     totals = np.stack([run[1] for run in runs])
     transmitted = np.stack([run[2]["T_total"] for run in runs])
@@ -129,7 +136,7 @@ def simulate_stack(layers, n_photons: int, n_batches: int, seed: int) -> dict:
     first = runs[0][2]
     return {
         "sigma_a": sigma_a, "sigma_s_prime": sigma_s, "thickness": thickness, "eta": np.float64(ETA),
-        "r_edges": R_EDGES, "r": 0.5 * (R_EDGES[1:] + R_EDGES[:-1]),
+        "r_edges": r_edges, "r": 0.5 * (r_edges[1:] + r_edges[:-1]),
         "R": profiles.mean(axis=0),
         "R_stderr": np.sqrt(np.mean([run[2]["R_stderr"] ** 2 for run in runs], axis=0) / n_batches),
         "R_stderr_batch": stderr(profiles),
@@ -197,17 +204,27 @@ def main(argv=None) -> None:
         sys.stdout.flush()
         data[f"{name}.description"] = np.array(description)
         data.update({f"{name}.{key}": value for key, value in result.items() if not key.startswith("_")})
+    data["software"] = software()
+    print(f"total {time.perf_counter() - start:.0f} s")
+    if output is not None:
+        save(data, output)
+
+
+def software() -> np.ndarray:
+    """The ``software`` entry: pmcxcl version and OpenCL device."""
     pmcxcl = opencl_runtime.load_pmcxcl()
     with opencl_runtime.captured_output():  # both print MCX's banner
         version, devices = pmcxcl.version(), pmcxcl.gpuinfo()
-    data["software"] = np.array(f"pmcxcl {version} on {devices[0]['name']}; sssfab.montecarlo, "
-                                f"MAX_PHOTONS_PER_RUN={montecarlo.MAX_PHOTONS_PER_RUN}")
-    print(f"total {time.perf_counter() - start:.0f} s")
-    if output is not None:
-        temporary = output.with_name(output.name + ".tmp.npz")
-        np.savez_compressed(temporary, **data)
-        temporary.replace(output)
-        print(f"wrote {output} ({output.stat().st_size / 1024:.0f} KiB)")
+    return np.array(f"pmcxcl {version} on {devices[0]['name']}; sssfab.montecarlo, "
+                    f"MAX_PHOTONS_PER_RUN={montecarlo.MAX_PHOTONS_PER_RUN}")
+
+
+def save(data: dict, output: Path) -> None:
+    """Write the npz through a temporary file (no half-written reference on interruption)."""
+    temporary = output.with_name(output.name + ".tmp.npz")
+    np.savez_compressed(temporary, **data)
+    temporary.replace(output)
+    print(f"wrote {output} ({output.stat().st_size / 1024:.0f} KiB)")
 
 
 if __name__ == "__main__":

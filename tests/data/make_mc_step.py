@@ -5,11 +5,16 @@ Run from the repository root (134 s on 2 shared CPU cores with PoCL OpenCL, nice
     PYTHONPATH=workflow/scripts nice -n 10 .venv/bin/python tests/data/make_mc_step.py
 
 Options: ``--photons N`` (per light, default 1000000), ``--seed S`` (default 20261213),
-``--output PATH``, ``--quick`` (20000 photons, to try it out; writes nothing unless --output is given).
+``--output PATH``, ``--quick`` (20000 photons, to try it out; writes nothing unless --output is given),
+``--absorbing``: the top layer absorbing (ABSORBING_TOP, reduced albedo 0.94), written to
+``mc_step_absorbing.npz``::
+
+    PYTHONPATH=workflow/scripts nice -n 10 .venv/bin/python tests/data/make_mc_step.py --absorbing
 
 The volume. A block LATERAL_MM x LATERAL_MM wide and THICKNESS_MM deep of two grey materials
 (isotropic scattering, eta = 1.5, the same in every channel): a top layer TOP (sigma_s' 2,
-sigma_a 0.02 mm^-1) that is THIN_MM deep where x < 0 and THICK_MM deep where x >= 0, over a
+sigma_a 0.02 mm^-1; with ``--absorbing`` ABSORBING_TOP, sigma_s' 1.9, sigma_a 0.12 mm^-1) that is
+THIN_MM deep where x < 0 and THICK_MM deep where x >= 0, over a
 BASE (sigma_s' 1, sigma_a 0.005 mm^-1) down to the bottom. Air above (Fresnel reflection),
 a black index-matched backing below, and black index-matched sides (MCX absorbing faces)
 LATERAL_MM / 2 from the step. Coordinates: x across the step (the step at x = 0), y along it,
@@ -46,6 +51,7 @@ from sssfab.io import atomic_path
 
 ETA = 1.5
 TOP = (0.02, 2.0)  # sigma_a, sigma_s' (mm^-1)
+ABSORBING_TOP = (0.12, 1.9)
 BASE = (0.005, 1.0)
 THIN_MM, THICK_MM, THICKNESS_MM = 1.0, 3.0, 10.0
 LATERAL_MM = 60.0
@@ -65,7 +71,7 @@ def step_volume() -> np.ndarray:
     return np.ascontiguousarray(np.broadcast_to(labels[:, None, :], (n_lateral, n_lateral, n_z)))
 
 
-def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dict:
+def simulate_light(light_x: float, n_photons: int, seed: int, light: int, top=TOP) -> dict:
     """Image, total and their standard errors of one light (module docstring)."""
     pmcxcl = opencl_runtime.load_pmcxcl()
     side = 2 * WINDOW + 1
@@ -76,7 +82,7 @@ def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dic
     done, run, runtime = 0, 0, 0.0
     while done < n_photons:
         batch = min(montecarlo.MAX_PHOTONS_PER_RUN, n_photons - done)
-        cfg = montecarlo._mcx_config(np.array([TOP[0], BASE[0]]), np.array([TOP[1], BASE[1]]),
+        cfg = montecarlo._mcx_config(np.array([top[0], BASE[0]]), np.array([top[1], BASE[1]]),
                                    np.array([THIN_MM, THICKNESS_MM - THIN_MM]), ETA, VOXEL_MM, LATERAL_MM, batch,
                                    montecarlo._mcx_seed(seed, light, run), False)
         corner = LATERAL_MM / 2 + light_x - 0.5
@@ -97,7 +103,7 @@ def simulate_light(light_x: float, n_photons: int, seed: int, light: int) -> dic
         runtime += time.perf_counter() - start
         detp = np.asarray(result["detp"], dtype=np.float32)
         detp = detp[:, np.lexsort(detp)]  # canonical order: the same sums whatever the thread timing
-        weight = np.exp(-(np.array([TOP[0], BASE[0]])[:, None] * detp[:2].astype(float) * VOXEL_MM).sum(axis=0))
+        weight = np.exp(-(np.array([top[0], BASE[0]])[:, None] * detp[:2].astype(float) * VOXEL_MM).sum(axis=0))
         x = detp[2].astype(float) * VOXEL_MM - LATERAL_MM / 2
         y = detp[3].astype(float) * VOXEL_MM - LATERAL_MM / 2
         top = detp[4] < 0.5
@@ -121,14 +127,16 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=20261213)
     parser.add_argument("--output", type=Path, default=None)
     parser.add_argument("--quick", action="store_true")
+    parser.add_argument("--absorbing", action="store_true")
     args = parser.parse_args(argv)
     if args.quick:
         args.photons = 20_000
-    output = args.output or (None if args.quick else Path(__file__).with_name("mc_step.npz"))
+    top, name = (ABSORBING_TOP, "mc_step_absorbing.npz") if args.absorbing else (TOP, "mc_step.npz")
+    output = args.output or (None if args.quick else Path(__file__).with_name(name))
     start = time.perf_counter()
     results = []
     for light, light_x in enumerate(LIGHTS_X):
-        result = simulate_light(float(light_x), args.photons, args.seed, light)
+        result = simulate_light(float(light_x), args.photons, args.seed, light, top)
         image, err = result["image"], result["image_stderr"]
         heavy = image**2 >= 0.01 * np.sort((image**2).ravel())[-2]  # pixels near the lit one that carry the weight
         heavy[WINDOW, WINDOW] = False
@@ -148,7 +156,7 @@ def main(argv=None) -> None:
         "lights_x_mm": LIGHTS_X, "window": np.int64(WINDOW), "pixel_mm": np.float64(PIXEL_MM),
         "voxel_mm": np.float64(VOXEL_MM), "lateral_mm": np.float64(LATERAL_MM),
         "thickness_mm": np.float64(THICKNESS_MM), "thin_mm": np.float64(THIN_MM), "thick_mm": np.float64(THICK_MM),
-        "top": np.array(TOP), "base": np.array(BASE), "eta": np.float64(ETA),
+        "top": np.array(top), "base": np.array(BASE), "eta": np.float64(ETA),
         "n_photons": np.int64(args.photons), "seed": np.int64(args.seed),
         "runtime_s": np.array([r["runtime_s"] for r in results]),
         "software": np.array(f"pmcxcl {version} on {devices[0]['name']}; tests/data/make_mc_step.py"),

@@ -5,7 +5,7 @@ sigma_a per channel (mm^-1) and a refractive index eta. The paper measures
 them as Jensen et al. (2001) do: a laser spot at normal incidence on a thick
 block, the radial profile of the light leaving the surface around it, and a
 fit of the dipole (:func:`sssfab.optics.dipole_profile`) to that profile,
-with the dipole's total made exact (:func:`spot_profile`).
+with the dipole's total made exact (:func:`sssfab.optics.semi_infinite_profile`).
 
 Calibration (:func:`calibrate`), per channel:
 
@@ -13,7 +13,7 @@ Calibration (:func:`calibrate`), per channel:
    (:func:`sssfab.io.spot_centre`); the image divided by the power entering
    is R(r) in mm^-2, averaged over one-pixel-wide annuli out to the largest
    circle inside the image (:func:`sssfab.bssrdf.radial_average`).
-2. The model of each annulus is :func:`spot_profile` averaged over the same
+2. The model of each annulus is :func:`sssfab.optics.semi_infinite_profile` averaged over the same
    pixels, each pixel integrated over its area (``SUPERSAMPLE`` x
    ``SUPERSAMPLE`` points): a pixel's value is the exitance averaged over the
    pixel, and near the spot the profile curves too much across a pixel for
@@ -28,7 +28,7 @@ Calibration (:func:`calibrate`), per channel:
    where the dipole is off by tens of percent. The dipole's own total is
    about one percent below radiative transfer at the albedos of scattering
    substrates (0.99 and above), which biased sigma_s' by +4 to +7 percent;
-   :func:`spot_profile` therefore scales the dipole to the exact total of
+   :func:`sssfab.optics.semi_infinite_profile` therefore scales the dipole to the exact total of
    :func:`sssfab.transport.semi_infinite_total`. A coarse grid over the
    bounds gives the start, nlopt's BOBYQA the optimum.
 4. The fit range starts at ``r_min_mfp`` transport mean free paths
@@ -58,7 +58,7 @@ import nlopt
 import numpy as np
 import scipy.sparse
 
-from . import config, optics, transport
+from . import config, optics
 from .bssrdf import RadialProfile, radial_average
 from .io import CHANNEL_NAMES, InputError, SpotMeasurement, full_circle_radius_px, read_spot_measurement
 from .material import Material
@@ -155,24 +155,10 @@ def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSA
     )
 
 
-def spot_profile(sigma_a, sigma_s_prime, r, eta: float = 1.5) -> np.ndarray:
-    """R(r) [n_r, 3] (mm^-2 per unit power entering) of a thick block under a normal spot: the fit's model.
-
-    The dipole (Jensen et al. 2001) times R_transport / R_dipole, the ratio of
-    the semi-infinite total of radiative transfer
-    (:func:`sssfab.transport.semi_infinite_total`, isotropic scattering) to the
-    dipole's own total (:func:`sssfab.optics.dipole_total_reflectance`): the
-    dipole's shape with the exact total. sigma_a, sigma_s_prime: [3] mm^-1; r: [n_r] mm.
-    """
-    sigma_a, sigma_s_prime = np.asarray(sigma_a, float), np.asarray(sigma_s_prime, float)
-    albedo = sigma_s_prime / (sigma_a + sigma_s_prime)
-    level = transport.semi_infinite_total(albedo, eta) / optics.dipole_total_reflectance(sigma_a, sigma_s_prime, eta)
-    return optics.dipole_profile(sigma_a, sigma_s_prime, r, eta) * level
-
-
 def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: float) -> np.ndarray:
-    """Annulus means [n_bins] of :func:`spot_profile` of one channel with the given coefficients (mm^-1)."""
-    nodes = spot_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime), footprint.r_nodes, eta)[:, 0]
+    """Annulus means [n_bins] of the model (:func:`sssfab.optics.semi_infinite_profile`) of one channel (mm^-1)."""
+    nodes = optics.semi_infinite_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime),
+                                         footprint.r_nodes, eta)[:, 0]
     return footprint.weights @ nodes
 
 
@@ -302,7 +288,7 @@ def measured_profile(measurement: SpotMeasurement) -> RadialProfile:
 def calibrate(measurement: SpotMeasurement, r_min_mfp: float = _DEFAULTS["r_min_mfp"],
               r_max_mm: float | None = _DEFAULTS["r_max_mm"], noise_floor: float = _DEFAULTS["noise_floor"]
               ) -> CalibrationResult:
-    """Fit sigma_a and sigma_s' per channel of :func:`spot_profile` to a spot measurement (module docstring).
+    """Fit sigma_a and sigma_s' per channel of the block's profile to a spot measurement (module docstring).
 
     r_min_mfp: the fit starts this many transport mean free paths from the
     spot; r_max_mm: optional outer limit of the fit (mm); noise_floor: an

@@ -42,7 +42,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 from sklearn.cluster import KMeans
 
-from . import config, io, optics
+from . import config, io, optics, transport
 from .bssrdf import RadialProfile, channel_errors, relative_error
 from .logs import Progress
 from .material import Material
@@ -195,16 +195,22 @@ class _Slabs:
 
     @classmethod
     def compute(cls, materials, hardware: Hardware, space: SpectralSpace, eta: float) -> "_Slabs":
-        sigma_a = np.array([m.sigma_a for m in materials])[:, None, :]
-        sigma_s = np.array([m.sigma_s_prime for m in materials])[:, None, :]
-        thickness = np.arange(hardware.total_steps + 1) * hardware.z_step_mm
-        thickness[0] = hardware.z_step_mm  # placeholder: zero-thickness slabs are never used
-        shape = (len(materials), len(thickness), 3)
-        sa, ss = np.broadcast_to(sigma_a, shape), np.broadcast_to(sigma_s, shape)
-        th = np.broadcast_to(thickness, shape[:2])
-        air = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta)))
-        buried = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, 1.0))
-        return cls(air=np.ascontiguousarray(air[:, :, :4]), buried=buried)
+        """Every material from 1 to N steps (index 0, a zero-thickness slab, is never used and left zero).
+
+        The k = 0 totals come from radiative transfer, one series per material
+        (:func:`sssfab.transport.slab_totals_series`), the shapes from diffusion.
+        """
+        sigma_a = np.array([m.sigma_a for m in materials])
+        sigma_s = np.array([m.sigma_s_prime for m in materials])
+        n, dz = hardware.total_steps, hardware.z_step_mm
+        air_totals, buried_totals = transport.slab_totals_series(sigma_a, sigma_s, dz, n, eta)
+        shape = (len(materials), n, 3)
+        sa, ss = np.broadcast_to(sigma_a[:, None], shape), np.broadcast_to(sigma_s[:, None], shape)
+        th = np.broadcast_to(np.arange(1, n + 1) * dz, shape[:2])
+        air = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, optics.boundary_coefficient(eta), air_totals))
+        buried = optics.adding_terms(optics.slab_spectra(sa, ss, th, space.k, 1.0, buried_totals))
+        pad = ((0, 0), (1, 0)) + ((0, 0),) * 3
+        return cls(air=np.pad(air[:, :, :4], pad), buried=np.pad(buried, pad))
 
 
 def _dilate(sets: np.ndarray, lo: int, hi: int) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 Initialisation. Each pixel's profile P_x (:mod:`sssfab.factorize`) is fitted
 by a homogeneous BSSRDF, R_x = argmin_R int (P_x(r) - R(r))^2 r dr over
-semi-infinite materials (the dipole, :func:`fit_homogeneous`: on the pixels,
+semi-infinite materials (:func:`sssfab.optics.semi_infinite_profile`, :func:`fit_homogeneous`: on the pixels,
 the classes of offsets weighted by their number, the discrete form of that
 integral), and R_x is mapped by the gamut as a homogeneous target is: its
 nearest cluster, and inside it the layout most similar to those already
@@ -123,7 +123,7 @@ class MappingSettings:
 
 @dataclass(frozen=True)
 class HomogeneousFit:
-    """Per pixel the semi-infinite material whose pixel-averaged dipole best fits its profile (mm^-1, [Ny, Nx, 3]),
+    """Per pixel the semi-infinite material whose pixel-averaged profile best fits its profile (mm^-1, [Ny, Nx, 3]),
     and the fit's relative misfit [Ny, Nx, 3] (weighted L2 over the classes, relative to the profile)."""
 
     sigma_a: np.ndarray
@@ -131,11 +131,11 @@ class HomogeneousFit:
     misfit: np.ndarray
 
 
-def _dipole_classes(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float, classes: WindowClasses,
+def _block_classes(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float, classes: WindowClasses,
                     pitch_mm: float) -> np.ndarray:
-    """The pixel-averaged dipole [..., n_classes] of one channel's coefficients (any shape)."""
+    """The pixel-averaged semi-infinite profile [..., n_classes] of one channel's coefficients (any shape)."""
     a, s = np.asarray(sigma_a)[..., None], np.asarray(sigma_s_prime)[..., None]
-    return pixel_windows(lambda r: optics.dipole_profile(a, s, r, eta), classes, pitch_mm)[..., 0]
+    return pixel_windows(lambda r: optics.semi_infinite_profile(a, s, r, eta), classes, pitch_mm)[..., 0]
 
 
 def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
@@ -154,7 +154,7 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
     upper = np.log([SIGMA_A_BOUNDS[1], SIGMA_S_PRIME_BOUNDS[1]])
     axes = [np.linspace(lo, hi, FIT_GRID) for lo, hi in zip(lower, upper)]
     grid_a, grid_s = (values.ravel() for values in np.meshgrid(*axes, indexing="ij"))
-    table = _dipole_classes(np.exp(grid_a), np.exp(grid_s), eta, classes, pitch)  # [table, classes]
+    table = _block_classes(np.exp(grid_a), np.exp(grid_s), eta, classes, pitch)  # [table, classes]
 
     def misfit(models):
         return np.sum(weight * (models - unique) ** 2, axis=-1)
@@ -164,20 +164,22 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
                 + np.sum(weight * table**2, axis=1)[None, :])
     x = np.stack([grid_a, grid_s], axis=1)[np.argmin(distance, axis=1)]
     damping = np.full(len(unique), 1e-3)
-    current = misfit(_dipole_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch))
+    current = misfit(_block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch))
     step = 1e-6
     for _ in range(FIT_ITERATIONS):
-        model = _dipole_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch)
-        jacobian = np.stack([(_dipole_classes(np.exp(x[:, 0] + step * (k == 0)), np.exp(x[:, 1] + step * (k == 1)),
+        model = _block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch)
+        jacobian = np.stack([(_block_classes(np.exp(x[:, 0] + step * (k == 0)), np.exp(x[:, 1] + step * (k == 1)),
                                               eta, classes, pitch) - model) / step for k in range(2)], axis=-1)
         j = jacobian * scaled[None, :, None]
         residual = (unique - model) * scaled
         normal = np.einsum("fck,fcl->fkl", j, j)
         gradient = np.einsum("fck,fc->fk", j, residual)
-        trial = x + np.linalg.solve(normal + damping[:, None, None] * np.eye(2) * (
-            np.trace(normal, axis1=1, axis2=2)[:, None, None] / 2.0 + 1e-300), gradient[..., None])[..., 0]
+        # Marquardt's scaling (the damping times the normal matrix's diagonal): the albedo's direction is far
+        # flatter than sigma_tr's, and a damping of the trace would freeze it.
+        diagonal = np.einsum("fkk->fk", normal)[..., None] * np.eye(2) + 1e-300
+        trial = x + np.linalg.solve(normal + damping[:, None, None] * diagonal, gradient[..., None])[..., 0]
         trial = np.clip(trial, lower, upper)
-        value = misfit(_dipole_classes(np.exp(trial[:, 0]), np.exp(trial[:, 1]), eta, classes, pitch))
+        value = misfit(_block_classes(np.exp(trial[:, 0]), np.exp(trial[:, 1]), eta, classes, pitch))
         better = value < current
         x = np.where(better[:, None], trial, x)
         current = np.where(better, value, current)
@@ -220,8 +222,8 @@ class Initialization:
 
 def _spectra(gamut: Gamut, fit: HomogeneousFit) -> np.ndarray:
     """The embedded spectra [n_pixels, D] of the pixels' fitted semi-infinite materials."""
-    slab = optics.slab_spectra(fit.sigma_a.reshape(-1, CHANNELS), fit.sigma_s_prime.reshape(-1, CHANNELS), np.inf,
-                               gamut.space.k, optics.boundary_coefficient(gamut.eta))
+    slab = optics.slab_responses(fit.sigma_a.reshape(-1, CHANNELS), fit.sigma_s_prime.reshape(-1, CHANNELS), np.inf,
+                                 gamut.space.k, gamut.eta, air_facing=True)
     return gamut.space.embed(slab.r_beam)
 
 

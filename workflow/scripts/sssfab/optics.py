@@ -16,8 +16,8 @@ Conventions (used by the whole package):
 Model. Each layer is a slab with a single isotropic point source in the
 diffusion approximation, the boundaries treated by extrapolated boundary
 conditions (phi = 0 at a distance z_b = 2 A D outside each face, with
-A = (1 + F_dr)/(1 - F_dr) for the air side and A = 1 for an index-matched
-side). The image series of this problem is the multipole of Donner and Jensen
+A = (1 + 3 C_2)/(1 - 2 C_1) for the air side and A = 1 for an index-matched
+side; :func:`boundary_coefficient`). The image series of this problem is the multipole of Donner and Jensen
 (2005); in the 2D Fourier (Hankel) domain of the lateral offset its sum is the
 closed-form Green's function of a 1D two-point problem, which is what this
 module evaluates (no truncation of the image series):
@@ -54,7 +54,7 @@ as such (a delta at r = 0, constant in k). Two kinds of light enter a slab:
   z_s = 2 / (3 sigma_t').
 
 Diffuse light that crosses the top layer unscattered from below meets the air
-face and is reflected back with F_dr. That this is the right value follows
+face and is reflected back with F = (A - 1)/(A + 1). That this is the right value follows
 from a vanishing top film over a semi-infinite base, which must give the base's
 own reflectance with an air face. With the film's unscattered light reflected
 with F and the rest leaving, adding gives R = (1 - F) R_c / (1 - F R_d), where
@@ -63,7 +63,8 @@ index-matched face. With x = sqrt(3 (1 - alpha')) and, to first order in x,
 1 - R = x sigma_t' (z_s + z_b) for a source at z_s under an extrapolation
 distance z_b: 1 - R_c = 5x/3, 1 - R_d = 4x/3, and the base with an air face has
 1 - R = x (3 + 2A)/3. Then 1 - R = x (5/3 + (4/3) F / (1 - F)) requires
-F / (1 - F) = (A - 1)/2, i.e. F = (A - 1)/(A + 1) = F_dr.
+F / (1 - F) = (A - 1)/2, i.e. F = (A - 1)/(A + 1) (the classical
+A = (1 + F_dr)/(1 - F_dr) makes this F_dr, the mean Fresnel reflectance of Lambertian light).
 
 Adding layers (paper Eq. 6, Donner and Jensen 2005, Kubelka-Munk in the
 frequency domain). A base (the layers below an inner face) is described by
@@ -80,19 +81,50 @@ T_j^down those of diffuse light from above and R_j^up, T_j^up of diffuse
 light from below, each computed with the layer's own boundary conditions (for
 the top layer lit from below the source lies near the index-matched face and
 the air face is on the far side). The stack's reflectance is the top layer's
-R_c. The classical rule (``rule="classical"``) uses the beam's R and T for all
+R_c.
+
+Totals from radiative transfer. Diffusion's slab responses are poor where a
+layer is thin or absorbing (at reduced albedo 0.9 to 0.999 and 0.3 to 4 mm its
+totals are 10 to 25 percent off adding-doubling, which agrees with Monte
+Carlo). Eq. 6 at k = 0 only combines the slabs' k = 0 responses, so each
+response is taken from radiative transfer there (:func:`sssfab.transport.slab_totals`):
+a response X(k) = X_u + X_s(k) is split into its never-scattered part X_u
+(e^-tau of the beam, a delta at r = 0 and so constant in k) and the scattered
+part X_s, and X_s keeps diffusion's shape, scaled by (X^RT - X_u^RT) / X_s(0),
+with X_u from radiative transfer too. Then every slab term of Eq. 6 is exact
+at k = 0 and the k > 0 shapes are diffusion's. What remains at k = 0 is the
+closure of the adding: Eq. 6 treats the light crossing an inner face as
+Lambertian, where radiative transfer carries its angular distribution. On
+random stacks (2 to 6 layers of 0.3 to 4 mm, reduced albedo 0.9 to 0.999,
+sigma_s' 0.9 to 3.7 mm^-1) the stack's total is then within about 1 percent
+of adding-doubling (:func:`sssfab.transport.total_reflectance`), most of it
+at the air face, whose total internal reflection depends on that angular
+distribution (with an index-matched top it is within 0.5 percent); stacks of
+several layers of 0.1 to 0.2 mm reach 1.2 percent. That is what the gamut
+adds (its search needs no more). A stack's own spectrum
+(:func:`layered_spectrum`, ``exact_total``) is then scaled by the ratio of the
+stack's total of radiative transfer to the adding's k = 0 value, a factor
+within those percent of 1, so that its total is exact and its shape is the
+adding's.
+
+The classical rule (``rule="classical"``) uses the beam's R and T for all
 light, from above and from below; it is kept for comparison, since Monte Carlo
 shows that it over-predicts stacks whose top layer faces air.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 import scipy.fft
+import scipy.integrate
 import scipy.interpolate
 import scipy.special
+
+from . import transport
 
 CHANNELS = 3
 
@@ -105,10 +137,40 @@ def diffuse_fresnel_reflectance(eta: float) -> float:
     return -1.440 / eta**2 + 0.710 / eta + 0.668 + 0.0636 * eta
 
 
-def boundary_coefficient(eta: float) -> float:
-    """A = (1 + F_dr) / (1 - F_dr) of the material/air boundary (paper's c, Eq. 8)."""
+def lambertian_boundary_coefficient(eta: float) -> float:
+    """A = (1 + F_dr) / (1 - F_dr): the boundary of Jensen et al. (2001), whose returning current is F_dr times
+    the outgoing one (the reflection weighted by a Lambertian radiance; :func:`boundary_coefficient`)."""
     f_dr = diffuse_fresnel_reflectance(eta)
     return (1.0 + f_dr) / (1.0 - f_dr)
+
+
+@lru_cache(maxsize=8)
+def boundary_coefficient(eta: float) -> float:
+    """A of the material/air boundary (paper's c, Eq. 8): z_b = 2 A D, A = (1 + 3 C_2) / (1 - 2 C_1).
+
+    C_n = int_0^1 F(mu) mu^n dmu are the angular moments of the internal
+    Fresnel reflectance F (:func:`sssfab.transport.fresnel_internal`). With
+    the diffusion (P1) radiance L = (phi + 3 E . w) / (4 pi) at the face (E
+    the flux, E_n its outward component) the currents towards and away from
+    the face are J+ = phi/4 + E_n/2 and J- = phi/4 - E_n/2, and the light
+    coming back is the reflection of the outgoing radiance,
+    J- = 2 pi int F(mu) L(mu) mu dmu = phi C_1 / 2 + 3 E_n C_2 / 2; so
+    phi (1 - 2 C_1) = 2 E_n (1 + 3 C_2) = -2 D (1 + 3 C_2) dphi/dn, which
+    is phi = -2 A D dphi/dn (Aronson 1995; d'Eon and Irving 2011). Weighting
+    the reflection by a Lambertian outgoing radiance instead (J- = F_dr J+)
+    gives the A of Jensen et al. (2001), :func:`lambertian_boundary_coefficient`:
+    3.96 at eta = 1.5 against 3.63 here. With this A the layered profiles over
+    [0.5 mm, 3 / sigma_tr] are nearer Monte Carlo on every reference stack
+    (tests/test_optics_montecarlo.py); with that one the rule of this module
+    was behind the classical rule on 4 of 20.
+    """
+    mu_c = math.sqrt(1.0 - 1.0 / eta**2) if eta > 1.0 else 0.0
+
+    def moment(n):
+        return scipy.integrate.quad(lambda mu: float(transport.fresnel_internal(mu, eta)) * mu**n, 0.0, 1.0,
+                                    points=[mu_c] if eta > 1.0 else None, limit=200, epsabs=1e-13)[0]
+
+    return (1.0 + 3.0 * moment(2)) / (1.0 - 2.0 * moment(1))
 
 
 def _coefficients(sigma_a, sigma_s_prime):
@@ -126,7 +188,7 @@ def _coefficients(sigma_a, sigma_s_prime):
 
 
 def dipole_profile(sigma_a, sigma_s_prime, r, eta: float = 1.5) -> np.ndarray:
-    """Classical dipole R_d(r) of a semi-infinite medium, Jensen et al. (2001), Eq. 4.
+    """Dipole R_d(r) of a semi-infinite medium, Jensen et al. (2001), Eq. 4, with the A of :func:`boundary_coefficient`.
 
     sigma_a, sigma_s_prime: [..., 3] mm^-1 (any shape: elementwise); r: [n_r] mm. Returns
     [n_r, ..., 3] in mm^-2 per unit power entering the medium.
@@ -149,6 +211,21 @@ def dipole_total_reflectance(sigma_a, sigma_s_prime, eta: float = 1.5) -> np.nda
     sigma_t, albedo, _, _ = _coefficients(sigma_a, sigma_s_prime)
     root = np.sqrt(3.0 * (1.0 - albedo))
     return 0.5 * albedo * (1.0 + np.exp(-4.0 / 3.0 * boundary_coefficient(eta) * root)) * np.exp(-root)
+
+
+def semi_infinite_profile(sigma_a, sigma_s_prime, r, eta: float = 1.5) -> np.ndarray:
+    """R(r) [n_r, ..., 3] (mm^-2 per unit power entering) of a semi-infinite block, in closed form.
+
+    The dipole (:func:`dipole_profile`) times the ratio of the semi-infinite
+    total of radiative transfer (:func:`sssfab.transport.semi_infinite_total`)
+    to the dipole's own total: the dipole's shape with the exact total, which
+    is :func:`layered_profile` of one semi-infinite layer (module docstring).
+    sigma_a, sigma_s_prime: [..., 3] mm^-1 (elementwise); r: [n_r] mm.
+    """
+    sigma_a, sigma_s_prime = np.asarray(sigma_a, float), np.asarray(sigma_s_prime, float)
+    albedo = sigma_s_prime / (sigma_a + sigma_s_prime)
+    level = transport.semi_infinite_total(albedo, eta) / dipole_total_reflectance(sigma_a, sigma_s_prime, eta)
+    return dipole_profile(sigma_a, sigma_s_prime, r, eta) * level
 
 
 @dataclass(frozen=True)
@@ -217,21 +294,34 @@ def _one_sided(beta, depth, strength, thickness, zb_near, zb_far):
     return reflect, transmit
 
 
-def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float) -> SlabSpectra:
+def _scaled(scattered, direct, total):
+    """direct + scattered(k) rescaled so that its k = 0 value (index 0 of axis -2) makes ``total`` [..., 3]."""
+    at_zero = scattered[..., :1, :]
+    target = np.maximum(total - direct, 0.0)[..., None, :]
+    ratio = np.where(at_zero > 1e-12, target / np.maximum(at_zero, 1e-300), 1.0)
+    return direct[..., None, :] + scattered[..., 1:, :] * ratio
+
+
+def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float, totals=None) -> SlabSpectra:
     """Frequency-domain responses of slabs whose bottom face is index-matched (module docstring).
 
     Diffuse light from below that crosses unscattered to an air face (a_top > 1)
-    is reflected back with F_dr and then responds as diffuse light entering
+    is reflected back with F = (A - 1)/(A + 1) and then responds as diffuse light entering
     the top face; that light is accounted for once.
 
     sigma_a, sigma_s_prime: [..., 3] mm^-1; thickness: [...] mm (may be inf);
     k: [n_k] spatial frequency in rad/mm; a_top: boundary coefficient A of the
-    top face (1 where it is index-matched). Returns arrays [..., n_k, 3].
+    top face (1 where it is index-matched). ``totals``: the slabs' k = 0
+    responses from radiative transfer (:class:`sssfab.transport.SlabTotals`,
+    for the same top face); each response is then its never-scattered part
+    from there plus diffusion's scattered part, scaled to make that total.
+    None keeps diffusion's own totals. Returns arrays [..., n_k, 3].
     """
     sigma_t, albedo, diffusion, sigma_tr = _coefficients(sigma_a, sigma_s_prime)
     thickness = np.asarray(thickness, dtype=float)[..., None]
     expand = (Ellipsis, None, slice(None))
-    beta = np.sqrt(sigma_tr[expand] ** 2 + np.asarray(k, dtype=float)[:, None] ** 2)
+    k = np.concatenate([[0.0], np.asarray(k, dtype=float)])  # k = 0 first: what ``totals`` rescales
+    beta = np.sqrt(sigma_tr[expand] ** 2 + k[:, None] ** 2)
     th = thickness[expand]
     zb_top, zb_bottom = 2.0 * a_top * diffusion[expand], 2.0 * diffusion[expand]
     depth, strength, unscattered = (x[expand] for x in _beam_source(sigma_t, albedo, thickness))
@@ -239,12 +329,29 @@ def slab_spectra(sigma_a, sigma_s_prime, thickness, k, a_top: float) -> SlabSpec
     depth, strength, through = (x[expand] for x in _diffuse_source(sigma_t, albedo, thickness))
     r_down, t_down = _one_sided(beta, depth, strength, th, zb_top, zb_bottom)
     r_up, t_up = _one_sided(beta, depth, strength, th, zb_bottom, zb_top)
-    bounced = (a_top - 1.0) / (a_top + 1.0) * through  # F_dr of the face, from A = (1 + F_dr) / (1 - F_dr)
-    return SlabSpectra(
-        r_beam=r_beam, t_beam=t_beam, unscattered=np.broadcast_to(unscattered, beta.shape),
-        r_down=r_down, t_down=t_down + through,
-        r_up=r_up + bounced * (t_down + through), t_up=t_up + through - bounced + bounced * r_down,
-    )
+    face = (a_top - 1.0) / (a_top + 1.0)  # the face's F (module docstring)
+    scattered = dict(r_beam=r_beam, t_beam=t_beam, r_down=r_down, t_down=t_down,
+                     r_up=r_up + face * through * t_down, t_up=t_up + face * through * r_down)
+    direct = dict(r_beam=0.0, t_beam=0.0, r_down=0.0, t_down=through,
+                  r_up=face * through**2, t_up=(1.0 - face) * through)
+    shape = beta.shape[:-2] + (len(k) - 1, CHANNELS)
+    if totals is None:
+        spectra = {name: np.broadcast_to(scattered[name][..., 1:, :] + direct[name], shape) for name in scattered}
+        unscattered = np.broadcast_to(unscattered, shape)
+    else:
+        own_direct = dict(r_beam=0.0, t_beam=0.0, r_down=0.0, t_down=totals.t_down_direct,
+                          r_up=totals.r_up_direct, t_up=totals.t_up_direct)
+        spectra = {name: _scaled(scattered[name], np.broadcast_to(own_direct[name], totals.r_beam.shape),
+                                 getattr(totals, name)) for name in scattered}
+        unscattered = np.broadcast_to(totals.unscattered[..., None, :], shape)
+    return SlabSpectra(unscattered=unscattered, **spectra)
+
+
+def slab_responses(sigma_a, sigma_s_prime, thickness, k, eta: float = 1.5, air_facing: bool = False) -> SlabSpectra:
+    """:func:`slab_spectra` with the k = 0 totals of radiative transfer (:func:`sssfab.transport.slab_totals`)."""
+    totals = transport.slab_totals(sigma_a, sigma_s_prime, thickness, eta, air_facing)
+    return slab_spectra(sigma_a, sigma_s_prime, thickness, k, boundary_coefficient(eta) if air_facing else 1.0,
+                        totals)
 
 
 ADDING_TERMS = ("r_beam", "beam_through", "unscattered_through", "r_up", "r_down", "diffuse_through")
@@ -313,23 +420,33 @@ def _validate_stack(sigma_a, sigma_s_prime, thickness):
     return sigma_a, sigma_s_prime, thickness
 
 
-def layered_spectrum(sigma_a, sigma_s_prime, thickness, k, eta: float = 1.5, rule: str = "directional"):
+def layered_spectrum(sigma_a, sigma_s_prime, thickness, k, eta: float = 1.5, rule: str = "directional",
+                     exact_total: bool = True):
     """Frequency-domain reflectance R^(k) of a layer stack: [n_k, 3].
 
-    Arguments as :func:`layered_profile`; k in rad/mm.
+    Arguments as :func:`layered_profile`; k in rad/mm. With the directional rule
+    and ``exact_total``, the adding's spectrum is scaled to the stack's total of
+    radiative transfer (module docstring); without, it is what the gamut adds.
     """
     sigma_a, sigma_s_prime, thickness = _validate_stack(sigma_a, sigma_s_prime, thickness)
     if rule not in ("directional", "classical"):
         raise ValueError(f"unknown adding rule {rule!r}; expected 'directional' or 'classical'")
-    a_air = boundary_coefficient(eta)
-    below = None if rule == "directional" else np.zeros((len(k), CHANNELS))
-    for j in range(len(thickness) - 1, -1, -1):
-        layer = slab_spectra(sigma_a[j], sigma_s_prime[j], thickness[j], k, a_air if j == 0 else 1.0)
-        if rule == "directional":
-            below = add_layer(adding_terms(layer), below, air_facing=j == 0)
-        else:
+    k = np.asarray(k, dtype=float)
+    if rule == "classical":
+        a_air = boundary_coefficient(eta)
+        below = np.zeros((len(k), CHANNELS))
+        for j in range(len(thickness) - 1, -1, -1):
+            layer = slab_spectra(sigma_a[j], sigma_s_prime[j], thickness[j], k, a_air if j == 0 else 1.0)
             below = _classical_over(layer, below)
-    return below
+        return below
+    totals, stack_total = transport.stack_totals(sigma_a, sigma_s_prime, thickness, eta)
+    k_all = np.concatenate([[0.0], k])  # k = 0 first, for the scaling to the stack's total
+    below = None
+    for j in range(len(thickness) - 1, -1, -1):
+        a_top = boundary_coefficient(eta) if j == 0 else 1.0
+        layer = slab_spectra(sigma_a[j], sigma_s_prime[j], thickness[j], k_all, a_top, totals[j])
+        below = add_layer(adding_terms(layer), below, air_facing=j == 0)
+    return below[1:] * (stack_total / below[0] if exact_total else 1.0)
 
 
 @dataclass(frozen=True)
@@ -379,27 +496,24 @@ def spectrum_to_profile(spectrum_fn, r, grid: HankelGrid = _HANKEL) -> np.ndarra
     return spline(np.log(np.clip(r, 1e-3, 1e3)))
 
 
-def layered_profile(sigma_a, sigma_s_prime, thickness, r, eta: float = 1.5, rule: str = "directional"):
+def layered_profile(sigma_a, sigma_s_prime, thickness, r, eta: float = 1.5, rule: str = "directional",
+                    exact_total: bool = True):
     """Diffuse reflectance profile R(r) of a stack of layers.
 
     sigma_a, sigma_s_prime: [n_layers, 3] in mm^-1, top layer first; thickness:
     [n_layers] in mm, the last may be ``inf`` (semi-infinite); r: [n_r] in mm.
     Returns R(r) as [n_r, 3] in mm^-2 per unit power entering the medium
     (Fresnel transmission at entry not included), with air above and a black,
-    index-matched backing below the last finite layer.
+    index-matched backing below the last finite layer. ``rule`` and
+    ``exact_total``: as :func:`layered_spectrum`.
     """
     sigma_a, sigma_s_prime, thickness = _validate_stack(sigma_a, sigma_s_prime, thickness)
     return spectrum_to_profile(
-        lambda k: layered_spectrum(sigma_a, sigma_s_prime, thickness, k, eta, rule), r
+        lambda k: layered_spectrum(sigma_a, sigma_s_prime, thickness, k, eta, rule, exact_total), r
     )
 
 
-def layered_total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5, rule: str = "directional"):
-    """Total diffuse reflectance [3] of a stack (the k = 0 value of its spectrum)."""
-    return layered_spectrum(sigma_a, sigma_s_prime, thickness, np.zeros(1), eta, rule)[0]
-
-
-def slab_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5):
-    """Total reflectance and transmittance [3] each of one slab with air above, black backing below."""
-    spectra = slab_spectra(sigma_a, sigma_s_prime, thickness, np.zeros(1), boundary_coefficient(eta))
-    return spectra.r_beam[0], spectra.t_beam[0] + spectra.unscattered[0]
+def layered_total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5, rule: str = "directional",
+                              exact_total: bool = True):
+    """Total diffuse reflectance [3] of a stack (the k = 0 value of its spectrum, :func:`layered_spectrum`)."""
+    return layered_spectrum(sigma_a, sigma_s_prime, thickness, np.zeros(1), eta, rule, exact_total)[0]

@@ -6,7 +6,7 @@ gives each pixel the weights w_m of the materials (summing to 1), its
 coefficients are their weighted geometric mean per channel,
 sigma_x = prod_m sigma_m^(w_m) (interpolation in log sigma, which keeps the
 albedo and the diffusion length between the materials'), and its profile
-P_x is the pixel-averaged dipole of those coefficients
+P_x is the pixel-averaged profile of a semi-infinite block of those coefficients
 (:func:`sssfab.bssrdf.pixel_windows`). The target is the factored form
 sqrt(P_i P_o) (:class:`sssfab.bssrdf.PixelProfiles`), written as a window
 atlas as a measured target would be.
@@ -85,16 +85,17 @@ class SampleTarget:
     eta: float
 
 
-def dipole_profiles(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float, pitch_mm: float,
+def semi_infinite_profiles(sigma_a: np.ndarray, sigma_s_prime: np.ndarray, eta: float, pitch_mm: float,
                     window: int) -> np.ndarray:
-    """The pixel-averaged dipole of each pixel's coefficients [..., 3]: profiles [..., n_classes, 3] (mm^-2)."""
+    """The pixel-averaged profile of a semi-infinite block (:func:`sssfab.optics.semi_infinite_profile`) of each
+    pixel's coefficients [..., 3]: profiles [..., n_classes, 3] (mm^-2)."""
     classes = WindowClasses.of(window)
     lead = sigma_a.shape[:-1]
     flat_a, flat_s = sigma_a.reshape(-1, CHANNELS), sigma_s_prime.reshape(-1, CHANNELS)
     out = np.empty((len(flat_a), len(classes.classes), CHANNELS))
     for start in range(0, len(flat_a), PIXELS_PER_CHUNK):
         part = slice(start, start + PIXELS_PER_CHUNK)
-        out[part] = pixel_windows(lambda r: optics.dipole_profile(flat_a[part], flat_s[part], r, eta), classes,
+        out[part] = pixel_windows(lambda r: optics.semi_infinite_profile(flat_a[part], flat_s[part], r, eta), classes,
                                   pitch_mm)
     return out.reshape(*lead, len(classes.classes), CHANNELS)
 
@@ -108,5 +109,5 @@ def sample_target(name: str, shape: tuple[int, int], pitch_mm: float, window: in
     weights = sample_weights(name, shape, seed)
     sigma_a = np.exp(np.einsum("yxm,mc->yxc", weights, np.log([table[m][0] for m in SAMPLES[name]])))
     sigma_s = np.exp(np.einsum("yxm,mc->yxc", weights, np.log([table[m][1] for m in SAMPLES[name]])))
-    profiles = PixelProfiles(dipole_profiles(sigma_a, sigma_s, eta, pitch_mm, window), pitch_mm, window)
+    profiles = PixelProfiles(semi_infinite_profiles(sigma_a, sigma_s, eta, pitch_mm, window), pitch_mm, window)
     return SampleTarget(name, profiles, sigma_a, sigma_s, eta)

@@ -37,12 +37,13 @@ class HomogeneousTarget:
 
     @classmethod
     def from_coefficients(cls, name, sigma_a, sigma_s_prime, eta: float) -> "HomogeneousTarget":
+        """The profile of a semi-infinite block of the material (:func:`sssfab.optics.layered_profile`)."""
         sigma_a, sigma_s_prime = np.asarray(sigma_a, float), np.asarray(sigma_s_prime, float)
         sigma_tr = np.sqrt(3.0 * sigma_a * (sigma_a + sigma_s_prime))
         # Out to 6 diffusion lengths of the slowest channel (at most 200 mm), 0.05 mm or finer near 0.
         r_max = float(min(200.0, 6.0 / max(sigma_tr.min(), 1e-9)))
         r = np.linspace(0.0, r_max, PROFILE_SAMPLES)
-        profile = RadialProfile(r, optics.dipole_profile(sigma_a, sigma_s_prime, r, eta))
+        profile = RadialProfile(r, optics.layered_profile(sigma_a[None], sigma_s_prime[None], [np.inf], r, eta))
         return cls(name, profile, sigma_a, sigma_s_prime, eta)
 
     def spectrum(self, k: np.ndarray) -> np.ndarray:

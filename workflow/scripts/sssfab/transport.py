@@ -32,11 +32,28 @@ The air face reflects upward light of bin i back down with the internal
 Fresnel reflectance F(mu_i) (unpolarised, total beyond the critical angle);
 with M the medium's reflection matrix, the light leaving through the face per
 unit power entering in the collimated bin is (1 - F)^T (I - M F)^-1 M e_0.
+
+Slab totals (:func:`slab_totals`, :func:`slab_totals_series`). The layered
+diffusion model (:mod:`sssfab.optics`) adds slabs by their responses to a
+collimated beam and to diffuse (Lambertian) light; this module gives those
+responses at k = 0, per unit power entering: a Lambertian flux has the share
+lambda_i = 2 mu_i w_i in bin i (sum 1), the beam is e_0. For an inner slab
+(index-matched both sides) the responses are column sums of R e_0, T e_0,
+R lambda, T lambda. For the top slab under the air face F, the light bouncing
+between the slab and the face is summed: for the beam, the down-going light
+under the face is x = (I - F R)^-1 e_0, giving R_beam = (1 - F)^T R x and
+T x below; for diffuse light from below, the up-going light under the face is
+u = (I - R F)^-1 T lambda, giving T_up = (1 - F)^T u and R_up = 1^T (R lambda
++ T F u). The never-scattered part of each (e^-tau of the beam; for diffuse
+light sum_i lambda_i e^(-tau/mu_i), times (1 - F_i) out of the air face or
+F_i e^(-tau/mu_i) back down) is returned apart, since the diffusion model
+carries it as a delta at r = 0.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
@@ -89,13 +106,29 @@ def _layer(albedo: np.ndarray, tau: np.ndarray, mu: np.ndarray, w: np.ndarray) -
     return reflect, transmit
 
 
-def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np.ndarray:
-    """Total reflectance [..., 3] of a stack per unit power entering (Fresnel at entry not included).
+def _check_coefficients(sigma_a, sigma_s_prime, thickness):
+    if np.any(sigma_a < 0) or np.any(sigma_s_prime < 0) or np.any(sigma_a + sigma_s_prime <= 0):
+        raise ValueError("sigma_a and sigma_s_prime must be non-negative with a positive sum (mm^-1)")
+    if np.any(~(thickness > 0)):
+        raise ValueError("layer thicknesses must be positive (mm)")
 
-    ``sigma_a``, ``sigma_s_prime``: [..., n_layers, 3] in mm^-1, top layer first;
-    ``thickness``: [..., n_layers] in mm (``inf`` for a semi-infinite last layer).
-    Leading axes are independent stacks.
+
+def _optical_depth(sigma_t, albedo, thickness):
+    """sigma_t d of layers [..., 3] of thickness [...] (mm); ``inf`` stands for a semi-infinite layer.
+
+    A semi-infinite layer: 20 diffusion lengths 1 / sqrt(3 (1 - albedo)) deep (what comes back
+    from below is then below e^-40), at least 50 and at most MAX_DEPTH optical depths (a
+    conservative layer that deep still lets 1e-4 to 5e-4 through; above albedo 1 - 1e-6 the
+    cap is reached). The doubling's round-off grows with the depth, to about 1e-5 at 1e4.
     """
+    diffusion_length = 1.0 / np.sqrt(3.0 * np.maximum(1.0 - albedo, 1e-300))
+    deep = np.clip(20.0 * diffusion_length, 50.0, MAX_DEPTH)
+    finite = np.where(np.isinf(thickness), 1.0, thickness)[..., None]
+    return np.where(np.isinf(thickness)[..., None], deep, sigma_t * finite)
+
+
+def _layer_matrices(sigma_a, sigma_s_prime, thickness, eta: float):
+    """Checked stacks and the reflection and transmission matrices [..., n_layers, 3, n, n] of their layers."""
     sigma_a = np.asarray(sigma_a, dtype=float)
     sigma_s_prime = np.asarray(sigma_s_prime, dtype=float)
     thickness = np.asarray(thickness, dtype=float)
@@ -104,22 +137,18 @@ def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np
             f"sigma_a {sigma_a.shape} and sigma_s_prime {sigma_s_prime.shape} must be [..., n_layers, 3] "
             f"and thickness {thickness.shape} [..., n_layers]"
         )
-    if np.any(sigma_a < 0) or np.any(sigma_s_prime < 0) or np.any(sigma_a + sigma_s_prime <= 0):
-        raise ValueError("sigma_a and sigma_s_prime must be non-negative with a positive sum (mm^-1)")
-    if np.any(~(thickness > 0)):
-        raise ValueError("layer thicknesses must be positive (mm)")
+    _check_coefficients(sigma_a, sigma_s_prime, thickness)
     mu, w = quadrature(float(eta))
     sigma_t = sigma_a + sigma_s_prime
     albedo = sigma_s_prime / sigma_t
-    # A semi-infinite layer: 20 diffusion lengths 1 / sqrt(3 (1 - albedo)) deep (what comes back
-    # from below is then below e^-40), at least 50 and at most MAX_DEPTH optical depths (a
-    # conservative layer that deep still lets 1e-4 to 5e-4 through; above albedo 1 - 1e-6 the
-    # cap is reached). The doubling's round-off grows with the depth, to about 1e-5 at 1e4.
-    diffusion_length = 1.0 / np.sqrt(3.0 * np.maximum(1.0 - albedo, 1e-300))
-    deep = np.clip(20.0 * diffusion_length, 50.0, MAX_DEPTH)
-    tau = np.where(np.isinf(thickness)[..., None], deep, sigma_t * np.where(np.isinf(thickness), 1.0, thickness)[..., None])
-    reflect, transmit = _layer(albedo, tau, mu, w)  # [..., n_layers, 3, n, n]
-    n_layers = sigma_a.shape[-2]
+    tau = _optical_depth(sigma_t, albedo, thickness)
+    return tau, _layer(albedo, tau, mu, w)
+
+
+def _stack_total(reflect, transmit, eta: float) -> np.ndarray:
+    """The adding of the module docstring over layer matrices [..., n_layers, 3, n, n], then the air face."""
+    mu, _ = quadrature(float(eta))
+    n_layers = reflect.shape[-4]
     eye = np.eye(len(mu))
     stack = reflect[..., n_layers - 1, :, :, :]  # reflection of the stack below, seen from above
     for layer in range(n_layers - 2, -1, -1):
@@ -132,39 +161,180 @@ def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np
     return inside @ (1.0 - face)
 
 
+def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np.ndarray:
+    """Total reflectance [..., 3] of a stack per unit power entering (Fresnel at entry not included).
+
+    ``sigma_a``, ``sigma_s_prime``: [..., n_layers, 3] in mm^-1, top layer first;
+    ``thickness``: [..., n_layers] in mm (``inf`` for a semi-infinite last layer).
+    Leading axes are independent stacks.
+    """
+    _, (reflect, transmit) = _layer_matrices(sigma_a, sigma_s_prime, thickness, eta)
+    return _stack_total(reflect, transmit, eta)
+
+
+def stack_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> tuple[list, np.ndarray]:
+    """Each layer's k = 0 responses (the top one air-facing, :class:`SlabTotals` [3] each) and the stack's total
+    reflectance [3], from one doubling per layer. Arguments as :func:`total_reflectance`, one stack."""
+    tau, (reflect, transmit) = _layer_matrices(sigma_a, sigma_s_prime, thickness, eta)
+    if tau.ndim != 2:
+        raise ValueError(f"one stack [n_layers, 3] expected, got sigma_a of shape {np.shape(sigma_a)}")
+    layers = [_responses(reflect[j], transmit[j], tau[j], eta, air_facing=j == 0) for j in range(len(tau))]
+    return layers, _stack_total(reflect, transmit, eta)
+
+
+@dataclass(frozen=True)
+class SlabTotals:
+    """Responses at k = 0 of slabs, each [..., 3], per unit power entering (module docstring).
+
+    Fields as :class:`sssfab.optics.SlabSpectra`: ``r_beam``, ``t_beam`` the
+    scattered light of a normally incident beam, ``unscattered`` its part
+    crossing unscattered; ``r_down``, ``t_down`` of diffuse light entering the
+    top face, ``r_up``, ``t_up`` entering the bottom face (unscattered light
+    included). ``t_down_direct``, ``r_up_direct``, ``t_up_direct``: the
+    never-scattered parts of those.
+    """
+
+    r_beam: np.ndarray
+    t_beam: np.ndarray
+    unscattered: np.ndarray
+    r_down: np.ndarray
+    t_down: np.ndarray
+    r_up: np.ndarray
+    t_up: np.ndarray
+    t_down_direct: np.ndarray
+    r_up_direct: np.ndarray
+    t_up_direct: np.ndarray
+
+
+def _responses(reflect, transmit, tau, eta: float, air_facing: bool) -> SlabTotals:
+    """Slab totals from reflection and transmission matrices [..., n, n] of optical depth tau [...]."""
+    mu, w = quadrature(float(eta))
+    lambertian = 2.0 * mu * w
+    passing = np.exp(-tau[..., None] / mu)  # never-scattered transmission per bin
+    beam = transmit[..., -1, -1]  # the beam bin receives no scattered light (weight 0): e^-tau
+    diffuse_r, diffuse_t = reflect @ lambertian, transmit @ lambertian
+    t_down_direct = passing @ lambertian
+    fields = dict(unscattered=beam, r_down=diffuse_r.sum(-1), t_down=diffuse_t.sum(-1), t_down_direct=t_down_direct)
+    if not air_facing:
+        return SlabTotals(r_beam=reflect[..., :, -1].sum(-1), t_beam=transmit[..., :, -1].sum(-1) - beam,
+                          r_up=fields["r_down"], t_up=fields["t_down"], r_up_direct=np.zeros_like(beam),
+                          t_up_direct=t_down_direct, **fields)
+    face = fresnel_internal(mu, eta)
+    eye = np.eye(len(mu))
+    down = np.linalg.solve(eye - face[:, None] * reflect, np.broadcast_to(eye[:, -1:], reflect.shape[:-1] + (1,)))
+    up = np.linalg.solve(eye - reflect * face[None, :], diffuse_t[..., None])  # under the face
+    return SlabTotals(
+        r_beam=((1.0 - face) * (reflect @ down)[..., 0]).sum(-1), t_beam=(transmit @ down)[..., 0].sum(-1) - beam,
+        r_up=(diffuse_r + (transmit @ (face[:, None] * up))[..., 0]).sum(-1), t_up=((1.0 - face) * up[..., 0]).sum(-1),
+        r_up_direct=(passing**2 * face) @ lambertian, t_up_direct=(passing * (1.0 - face)) @ lambertian, **fields)
+
+
+def slab_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5, air_facing: bool = False,
+                tabulated: bool = True) -> SlabTotals:
+    """k = 0 responses of slabs: sigma_a, sigma_s_prime [..., 3] mm^-1, thickness [...] mm (``inf``: semi-infinite).
+
+    The bottom face is index-matched; the top faces the air (``air_facing``) or is index-matched.
+    Where every slab is semi-infinite (and ``tabulated``), the reflectances are interpolated from
+    a table over the albedo (:func:`semi_infinite_total`), which is what mapping many pixels needs.
+    """
+    sigma_a, sigma_s_prime = np.asarray(sigma_a, dtype=float), np.asarray(sigma_s_prime, dtype=float)
+    thickness = np.asarray(thickness, dtype=float)
+    _check_coefficients(sigma_a, sigma_s_prime, thickness)
+    mu, w = quadrature(float(eta))
+    sigma_t = sigma_a + sigma_s_prime
+    albedo = sigma_s_prime / sigma_t
+    if tabulated and np.all(np.isinf(thickness)):
+        table = _semi_infinite(albedo, eta)
+        zero, diffuse = np.zeros_like(albedo), table[..., 2]
+        return SlabTotals(r_beam=table[..., 0 if air_facing else 1], t_beam=zero, unscattered=zero, r_down=diffuse,
+                          t_down=zero, r_up=diffuse, t_up=zero, t_down_direct=zero, r_up_direct=zero, t_up_direct=zero)
+    tau = _optical_depth(sigma_t, albedo, np.broadcast_to(thickness, sigma_t.shape[:-1]))
+    return _responses(*_layer(albedo, tau, mu, w), tau, eta, air_facing)
+
+
+def slab_totals_series(sigma_a, sigma_s_prime, step_mm: float, n_steps: int, eta: float = 1.5):
+    """k = 0 responses of slabs 1 .. n_steps steps of ``step_mm`` thick: (air-facing, inner), each [..., n_steps, 3].
+
+    One step is made by doubling and each further step added to it (the adding
+    of the module docstring), so the whole series costs about what one slab's
+    doubling does. sigma_a, sigma_s_prime: [..., 3] mm^-1.
+    """
+    sigma_a, sigma_s_prime = np.asarray(sigma_a, dtype=float), np.asarray(sigma_s_prime, dtype=float)
+    _check_coefficients(sigma_a, sigma_s_prime, np.asarray(step_mm, dtype=float))
+    mu, w = quadrature(float(eta))
+    sigma_t = sigma_a + sigma_s_prime
+    albedo = sigma_s_prime / sigma_t
+    step_r, step_t = _layer(albedo, sigma_t * step_mm, mu, w)
+    eye = np.eye(len(mu))
+    reflect, transmit = step_r, step_t
+    series = []
+    for steps in range(1, n_steps + 1):
+        if steps > 1:  # the slab so far over one more step (both symmetric)
+            reflect, transmit = (reflect + transmit @ np.linalg.solve(eye - step_r @ reflect, step_r @ transmit),
+                                 step_t @ np.linalg.solve(eye - reflect @ step_r, transmit))
+        tau = sigma_t * steps * step_mm
+        series.append((_responses(reflect, transmit, tau, eta, True), _responses(reflect, transmit, tau, eta, False)))
+    stacked = [SlabTotals(**{name: np.stack([getattr(entry[side], name) for entry in series], axis=-2)
+                             for name in SlabTotals.__dataclass_fields__}) for side in (0, 1)]
+    return stacked[0], stacked[1]
+
+
 _TABLE_ONE_MINUS_ALBEDO = np.logspace(-7.0, 0.0, 281)
+
+
+SEMI_INFINITE_KINDS = ("air_beam", "matched_beam", "matched_diffuse")
+"""Tabulated semi-infinite reflectances: of the beam under the air face, of the beam and of diffuse
+light under an index-matched face."""
 
 
 @lru_cache(maxsize=8)
 def _semi_infinite_table(eta: float):
-    """Cubic spline of the semi-infinite total over u = log(1 - albedo), on ``_TABLE_ONE_MINUS_ALBEDO``."""
+    """Cubic splines of the semi-infinite reflectances (:data:`SEMI_INFINITE_KINDS`) over log(1 - albedo)."""
     from scipy.interpolate import CubicSpline
 
     albedo = 1.0 - _TABLE_ONE_MINUS_ALBEDO
-    values = total_reflectance(
-        np.repeat((1.0 - albedo)[:, None, None], 3, axis=2),
-        np.repeat(albedo[:, None, None], 3, axis=2),
-        np.full((len(albedo), 1), np.inf),
-        eta,
-    )[:, 0]
+    thickness = np.full(len(albedo), np.inf)
+    air = slab_totals(1.0 - albedo[:, None], albedo[:, None], thickness, eta, air_facing=True, tabulated=False)
+    matched = slab_totals(1.0 - albedo[:, None], albedo[:, None], thickness, eta, tabulated=False)
+    values = np.stack([air.r_beam[:, 0], matched.r_beam[:, 0], matched.r_down[:, 0]], axis=-1)
     return CubicSpline(np.log(_TABLE_ONE_MINUS_ALBEDO), values)
 
 
-def semi_infinite_total(albedo, eta: float = 1.5) -> np.ndarray:
-    """Total reflectance of a semi-infinite medium of reduced albedo ``albedo`` (any shape).
+def _semi_infinite(albedo, eta: float) -> np.ndarray:
+    """The semi-infinite reflectances [..., 3 kinds] of reduced albedos (any shape), interpolated."""
+    albedo = np.asarray(albedo, dtype=float)
+    if np.any((albedo < 0) | (albedo > 1)):
+        raise ValueError("albedo must lie in [0, 1]")
+    spline = _semi_infinite_table(float(eta))
+    smallest = _TABLE_ONE_MINUS_ALBEDO[0]
+    one_minus = (1.0 - albedo)[..., None]
+    inside = spline(np.log(np.clip(one_minus[..., 0], smallest, 1.0)))
+    end = spline(math.log(smallest))
+    return np.where(one_minus >= smallest, inside, 1.0 - (1.0 - end) * np.sqrt(np.clip(one_minus, 0.0, None) / smallest))
 
-    Interpolated (cubic, in log(1 - albedo)) from :func:`total_reflectance` on
+
+def semi_infinite_total(albedo, eta: float = 1.5) -> np.ndarray:
+    """Total reflectance of a semi-infinite medium of reduced albedo ``albedo`` (any shape) under the air face.
+
+    Interpolated (cubic, in log(1 - albedo)) from :func:`slab_totals` on
     281 albedos from 0 to 1 - 1e-7; between them it agrees with the direct
     solution to about 1e-6 up to albedo 0.999 and 3e-5 above (where the
     direct solution's own round-off is of that order). Above 1 - 1e-7 it
     follows the asymptote 1 - R ~ sqrt(1 - albedo) to R = 1 at albedo 1.
     """
+    return _semi_infinite(albedo, eta)[..., 0]
+
+
+def semi_infinite_slope(albedo, eta: float = 1.5) -> np.ndarray:
+    """d/d albedo of :func:`semi_infinite_total` (any shape; infinite at albedo 1, like the asymptote's)."""
     albedo = np.asarray(albedo, dtype=float)
     if np.any((albedo < 0) | (albedo > 1)):
         raise ValueError("albedo must lie in [0, 1]")
     spline = _semi_infinite_table(float(eta))
     smallest = _TABLE_ONE_MINUS_ALBEDO[0]
     one_minus = 1.0 - albedo
-    inside = spline(np.log(np.clip(one_minus, smallest, 1.0)))
-    end = float(spline(math.log(smallest)))
-    return np.where(one_minus >= smallest, inside, 1.0 - (1.0 - end) * np.sqrt(np.clip(one_minus, 0.0, None) / smallest))
+    with np.errstate(divide="ignore"):
+        inside = -spline(np.log(np.clip(one_minus, smallest, 1.0)), 1)[..., 0] / np.maximum(one_minus, smallest)
+        end = float(spline(math.log(smallest))[0])
+        asymptote = (1.0 - end) / (2.0 * np.sqrt(np.clip(one_minus, 0.0, None) * smallest))
+    return np.where(one_minus >= smallest, inside, asymptote)

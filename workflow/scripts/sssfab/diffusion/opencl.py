@@ -86,7 +86,7 @@ import numpy as np
 import pyopencl as cl
 import pyopencl.array as cla
 
-from ..optics import boundary_coefficient
+from ..optics import lambertian_boundary_coefficient
 from .multigrid import Stencil, column_factors
 from .probing import channel_groups, patterns
 from .reference import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
@@ -246,7 +246,7 @@ class DiffusionSolver:
         _, hy, hx = grid.spacing
         real = self.compute.real
         self._shape_args = (np.int32(nz), np.int32(ny), np.int32(nx))
-        self._boundary_args = (real(boundary_coefficient(boundaries.eta)),
+        self._boundary_args = (real(lambertian_boundary_coefficient(boundaries.eta)),
                                real(boundaries.coefficient(boundaries.bottom)),
                                real(boundaries.coefficient(boundaries.sides)))
         self.hz = self.compute.to_device(grid.hz)

@@ -21,7 +21,9 @@ the partial currents J+- = phi/4 -+ (kappa/2) dphi/dn, the light coming back
 in is what the face reflects, J- = F_dr J+. With phi_c at the cell centre, h/2
 inside the face, the net outward flux density is g phi_c with
 g = 2 kappa / (h + 4 c kappa). The top face has c = (1 + F_dr) / (1 - F_dr)
-of eta (the A of :mod:`sssfab.optics`), the bottom and the sides c = 1
+of eta (:func:`sssfab.optics.lambertian_boundary_coefficient`; the optics' A of
+the Fresnel moments puts this engine's lit pixel further from Monte Carlo, Eq. 5
+0.059 to 0.067 against 0.044 to 0.051 on tests/data/mc_step.npz), the bottom and the sides c = 1
 ("black": an index-matched absorbing surround) or the same c ("air"). The
 light enters through a volume source instead of Eq. 8's surface term.
 
@@ -70,8 +72,8 @@ density s(z) = nu q exp(-q z), q = 2 sigma_t', the total reflectance is
     int int s G s dz dz' = 3 nu^2 (1 + 4 a + a x) / ((2 + x)^2 (1 + a x)),
     x = sigma_tr / sigma_t' = sqrt(3 (1 - alpha')),  a = sigma_t' z_b = 2 c / 3,
 
-and equating it to the optics' half-space total R_t(alpha') (Jensen et al.
-2001, :func:`sssfab.optics.dipole_total_reflectance`) gives
+and equating it to the half-space total R_t(alpha') of radiative transfer
+(:func:`sssfab.transport.semi_infinite_total`, which the optics' half-space has too) gives
 nu^2 = R_t (2 + x)^2 (1 + a x) / (3 (1 + 4 a + a x)); each cell takes the nu
 of its own albedo (:func:`source_normalisation`).
 
@@ -126,8 +128,9 @@ import numpy as np
 import scipy.sparse
 import scipy.sparse.linalg
 
+from .. import transport
 from ..bssrdf import window_gather
-from ..optics import boundary_coefficient, dipole_total_reflectance
+from ..optics import lambertian_boundary_coefficient
 
 CHANNELS = 3
 DIRECT_SOLVE_CELLS = 20_000  # above this, conjugate gradients (a sparse LU fills in badly in 3D)
@@ -190,7 +193,7 @@ class Boundaries:
         if kind == "black":
             return 1.0
         if kind == "air":
-            return boundary_coefficient(self.eta)
+            return lambertian_boundary_coefficient(self.eta)
         raise ValueError(f"boundary kind must be 'black' or 'air', got {kind!r}")
 
 
@@ -230,7 +233,7 @@ class Operator:
             lower, upper = _face_slices(axis)
             self.faces.append((lower, upper) + geometry)
         # Boundary faces: (cells, area, length to the face times 2, c); the first entry is the top.
-        c_top = boundary_coefficient(boundaries.eta)
+        c_top = lambertian_boundary_coefficient(boundaries.eta)
         c_bottom, c_sides = boundaries.coefficient(boundaries.bottom), boundaries.coefficient(boundaries.sides)
         side_y, side_x = np.broadcast_to(hz * hx, (nz, 1, nx)), np.broadcast_to(hz * hy, (nz, ny, 1))
         self.boundary_faces = [
@@ -315,18 +318,16 @@ def source_normalisation(albedo: np.ndarray, eta: float):
     """nu and dnu/dalpha' of the source and detector weights for reduced albedos ``albedo`` (0 < alpha' <= 1).
 
     nu^2 = R_t (2 + x)^2 (1 + a x) / (3 (1 + 4 a + a x)), x = sqrt(3 (1 - alpha')), a = 2 c / 3,
-    R_t the half-space total of :func:`sssfab.optics.dipole_total_reflectance` (module docstring,
-    "Normalisation"). The slope is infinite at alpha' = 1 (x = 0), like that of R_t.
+    R_t the half-space total of radiative transfer (:func:`sssfab.transport.semi_infinite_total`,
+    module docstring, "Normalisation"). The slope is infinite at alpha' = 1 (x = 0), like that of R_t.
     """
-    a = 2.0 * boundary_coefficient(eta) / 3.0
+    a = 2.0 * lambertian_boundary_coefficient(eta) / 3.0
     x = np.sqrt(3.0 * (1.0 - albedo))
-    total = dipole_total_reflectance(1.0 - albedo, albedo, eta)
+    total = transport.semi_infinite_total(albedo, eta)
     nu = (2.0 + x) * np.sqrt(total * (1.0 + a * x) / (3.0 * (1.0 + 4.0 * a + a * x)))
-    # R_t = (alpha'/2)(e^-x + e^-(1+2a)x) and dx/dalpha' = -3 / (2 x).
     with np.errstate(divide="ignore", invalid="ignore"):
-        dx = -1.5 / x
-        d_total = total / albedo - 0.5 * albedo * (np.exp(-x) + (1.0 + 2.0 * a) * np.exp(-(1.0 + 2.0 * a) * x)) * dx
-        d_log_nu = (0.5 * d_total / total
+        dx = -1.5 / x  # dx/dalpha'
+        d_log_nu = (0.5 * transport.semi_infinite_slope(albedo, eta) / total
                     + (1.0 / (2.0 + x) + 0.5 * a / (1.0 + a * x) - 0.5 * a / (1.0 + 4.0 * a + a * x)) * dx)
         return nu, nu * d_log_nu
 
