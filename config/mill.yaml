@@ -24,3 +24,9 @@ hardware:
 target:
   preset: null
   sample: marble
+
+fabrication:
+  mill:
+    # A layer shaped on both sides is made of two pieces glued flat to flat (sssfab.fab.split):
+    # 0.5 mm pieces keep such a layer makeable down to the machine's 1 mm layers.
+    min_piece_mm: 0.5
