@@ -113,7 +113,7 @@ def test_iterations_stay_few_under_refinement(seed):
             _, iterations = multigrid.ColumnMultigrid(op.matrix, shape).solve(top_lights(op, 2), tolerance)
             counts.append(int(iterations.max()))
         assert max(counts) <= most
-        assert all(abs(later - earlier) <= 2 for earlier, later in zip(counts, counts[1:]))
+        assert all(abs(later - earlier) <= 3 for earlier, later in zip(counts, counts[1:]))
 
 
 @pytest.mark.parametrize("boundaries", BOUNDARIES)

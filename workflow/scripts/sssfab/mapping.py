@@ -89,8 +89,8 @@ from .volume import Hardware, LayeredVolume, free_boundaries
 LOG = logging.getLogger(__name__)
 
 METHODS = ("paper", "ccsaq", "mma")
-FIT_GRID = 24  # table points per decade-spanning axis of the homogeneous fit's start
-FIT_ITERATIONS = 12  # Levenberg-Marquardt steps of the homogeneous fit
+FIT_GRID = 96  # table points per decade-spanning axis of the homogeneous fit's start
+FIT_ITERATIONS = 20  # Levenberg-Marquardt steps of the homogeneous fit
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 PROBE_MM = 1e-3  # the move (mm) that probes the constraints' tangent cone for the descent direction
 

@@ -174,7 +174,12 @@ def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np
 
 def stack_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> tuple[list, np.ndarray]:
     """Each layer's k = 0 responses (the top one air-facing, :class:`SlabTotals` [3] each) and the stack's total
-    reflectance [3], from one doubling per layer. Arguments as :func:`total_reflectance`, one stack."""
+    reflectance [3], from one doubling per layer. Arguments as :func:`total_reflectance`, one stack. A lone
+    semi-infinite layer is :func:`slab_totals`' table, as for the many pixels that are fitted by one."""
+    if np.shape(thickness) == (1,) and np.isinf(thickness[0]):
+        top = slab_totals(np.asarray(sigma_a, dtype=float)[0], np.asarray(sigma_s_prime, dtype=float)[0], np.inf,
+                          eta, air_facing=True)
+        return [top], top.r_beam
     tau, (reflect, transmit) = _layer_matrices(sigma_a, sigma_s_prime, thickness, eta)
     if tau.ndim != 2:
         raise ValueError(f"one stack [n_layers, 3] expected, got sigma_a of shape {np.shape(sigma_a)}")
