@@ -38,7 +38,7 @@ gamut:
     sigma_a: [0.001, 1.0]
     n: 24
     log_spacing: true
-    max_relative_error: 1.0e-4
+    max_relative_error: 0.25
 
 target:
   preset: marble

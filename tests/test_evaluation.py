@@ -108,11 +108,13 @@ def test_stage_times_read_the_benchmarks_and_tolerate_a_missing_one(tmp_path):
 def test_a_volume_that_is_its_target_evaluates_to_no_error():
     windows = LocalBSSRDF(random_windows(), 0.5)
     fit = HomogeneousFit(np.full((7, 9, 3), 0.1), np.full((7, 9, 3), 2.0), np.zeros((7, 9, 3)))
-    result = evaluation.evaluate(windows, windows.windows, fit, grid_map((1, 1)), SETTINGS, {"as_made": 0.0})
+    result = evaluation.evaluate(windows, windows.windows, fit, grid_map((1, 1)), SETTINGS, {"as_made": 0.0},
+                                 {"share": 0.0, "threshold": 0.25})
     metrics = result.metrics
     assert metrics["relative_error"] == {"as_made": 0.0}
     assert metrics["line_scan"]["E_r"] == 0.0 and list(metrics["line_scan"]["columns"]) == list(range(9))
-    assert metrics["out_of_gamut"] == {"share": 0.0, "share_channels": pytest.approx([0, 0, 0]), "off_map_share": 0.0}
+    assert metrics["out_of_gamut"] == {"share": 0.0, "threshold": 0.25, "map_share_channels": pytest.approx([0, 0, 0]),
+                                       "off_map_share": 0.0}
     assert metrics["lights"][0] == "uniform" and metrics["lights"][-1] == "disc of 4 mm radius"
     assert result.target_images.shape == (len(metrics["lights"]), 7, 9, 3)
     stacked = evaluation.stacked_renders(result)
@@ -127,7 +129,8 @@ def test_a_homogeneous_target_made_of_its_own_material_evaluates_to_the_mapping_
                            np.broadcast_to([0.0, 100.0], (2, 2, 2)).copy(), (1.0, 1.0, 0.1))
     settings = evaluation.EvaluationSettings.from_config({"image_px": 9})
     result = evaluation.evaluate_homogeneous(target, volume, [material], grid_map((1, 1)), settings,
-                                             {"relative_error": 1e-3})
+                                             {"relative_error": 1e-3,
+                                              "out_of_gamut": {"share": 0.0, "threshold": 0.25}})
     errors = result.metrics["relative_error"]
     assert errors["mapped"] == 1e-3 and errors["as_made"] < 1e-3 and errors["as_made_pixels"] < 1e-3
     # the fit finds the material on the map: sigma_s' 2 to 2.8, sigma_a 0.08 to 0.12 fall in the cell (2, 0.1)
@@ -137,3 +140,27 @@ def test_a_homogeneous_target_made_of_its_own_material_evaluates_to_the_mapping_
         plot(result, tmp_path / f"{plot.__name__}.png")
     evaluation_plots.plot_gamut(result, grid_map((1, 1)), [material], tmp_path / "gamut.png")
     assert all((tmp_path / name).stat().st_size > 0 for name in ("plot_renders.png", "gamut.png"))
+
+
+def test_a_homogeneous_target_is_seen_through_the_users_film_over_the_patch_it_covers():
+    material = Material("marble", np.array([0.08, 0.1, 0.12]), np.array([2.0, 2.5, 2.8]), 1.5)
+    target = HomogeneousTarget.from_coefficients("marble", material.sigma_a, material.sigma_s_prime, 1.5)
+    volume = LayeredVolume(("marble",), np.zeros((20, 20, 1), dtype=np.int16),
+                           np.broadcast_to([0.0, 100.0], (20, 20, 2)).copy(), (1.0, 1.0, 0.1))
+    texture = np.broadcast_to((0.5 + 0.02 * np.arange(20))[None, :, None], (20, 20, 3)).copy()
+    settings = evaluation.EvaluationSettings.from_config({"image_px": 9})
+    mapped = {"relative_error": 1e-3, "out_of_gamut": {"share": 0.0, "threshold": 0.25}}
+    bare = evaluation.evaluate_homogeneous(target, volume, [material], grid_map((1, 1)), settings, mapped)
+    seen = evaluation.evaluate_homogeneous(target, volume, [material], grid_map((1, 1)), settings, mapped, texture,
+                                           (1.0, 1.0))
+    assert seen.origin_mm == (5.5, 5.5)  # the 9 mm patch centred on the 20 mm top: pixel i over column 6 + i
+    window = 8
+    for dx in (-2, 0, 3):  # the light at patch pixel x = 4 (column 10), leaving at 4 + dx (column 10 + dx)
+        factor = (0.5 + 0.02 * 10) * (0.5 + 0.02 * (10 + dx))
+        np.testing.assert_allclose(seen.predicted[4, 4, window, window + dx],
+                                   factor * bare.predicted[4, 4, window, window + dx], rtol=1e-12)
+    errors = seen.metrics["relative_error"]
+    assert errors["as_made_pixels_without_film"] == bare.metrics["relative_error"]["as_made_pixels"]
+    assert errors["as_made_pixels"] > 0.1  # a film of 0.6 to 0.8 darkens the volume by a third or more
+    points = evaluation.point_windows(seen)
+    np.testing.assert_allclose(points["film"][0][window, window], (0.5 + 0.02 * (6 + seen.points[0][1])) ** 2)

@@ -6,9 +6,10 @@ import zipfile
 
 import numpy as np
 import pytest
+from headless_browser import browser, images_in_browser
 from sssfab import io
 from sssfab.volume import LayeredVolume
-from test_workflow_dag import copy_workflow, keys_of, overrides, planned, snakemake
+from test_workflow_dag import copy_workflow, keys_of, overrides, planned, snakemake, stage_table
 
 pytestmark = pytest.mark.slow  # a whole heterogeneous run
 
@@ -29,7 +30,7 @@ def result(workdir, stage, name):
 
 def test_the_marble_goes_from_the_sample_to_a_job_archive_through_the_mapping(made):
     keys = keys_of(made, "tiny-heterogeneous")
-    assert set(MAPPING) | {"calibrate", "gamut", "split", "cad", "film", "package", "evaluate"} == set(keys)
+    assert set(MAPPING) | {"calibrate", "gamut", "split", "cad", "film", "package", "evaluate", "verify"} == set(keys)
     assert "homogeneous" not in keys
     optimized = json.loads(result(made, "optimize", "metrics.json").read_text())
     assert optimized["relative_error_optimised"] <= optimized["relative_error_initial"]
@@ -49,13 +50,13 @@ def test_the_marble_goes_from_the_sample_to_a_job_archive_through_the_mapping(ma
 def test_a_mapping_setting_reruns_the_optimisation_and_what_follows_only(made):
     change = overrides(made, "mapping", {"mapping": {"max_iterations": 2}})
     assert set(planned(snakemake(made, TINY_HETEROGENEOUS, change))) == {
-        "optimize", "texture", "split", "cad", "film", "package", "evaluate", "all"}
+        "optimize", "texture", "split", "cad", "film", "package", "evaluate", "verify", "all"}
 
 
 def test_a_texture_setting_reruns_the_texture_and_what_follows_only(made):
     change = overrides(made, "texture", {"texture": {"t_min": 0.3}})
     assert set(planned(snakemake(made, TINY_HETEROGENEOUS, change))) == {
-        "texture", "split", "cad", "film", "package", "evaluate", "all"}
+        "texture", "split", "cad", "film", "package", "evaluate", "verify", "all"}
 
 
 def test_the_evaluation_judges_the_volume_as_made_through_the_film(made):
@@ -73,3 +74,34 @@ def test_the_evaluation_judges_the_volume_as_made_through_the_film(made):
     assert renders.shape == (6 * len(metrics["lights"]), 12, 3) and header["pitch_mm"] == 1.0
     for picture in ("renders.png", "errors.png", "profiles.png", "gamut.png"):
         assert result(made, "evaluate", picture).stat().st_size > 0
+
+
+def test_monte_carlo_checks_the_volume_as_made_at_the_evaluation_points(made):
+    report = json.loads(result(made, "verify", "verify.json").read_text())
+    metrics = json.loads(result(made, "evaluate", "metrics.json").read_text())
+    assert [point["point"] for point in report["points"]] == metrics["points"] and report["skipped_points"] == []
+    for point in report["points"]:
+        # Measured on 1000 photons a channel: 0.03 to 0.05 from the prediction (noise 0.03), the film applied
+        # to both; the prediction's own distance from the target is that of the evaluation.
+        assert point["to_prediction"] < 0.15 and point["noise"] < 0.06
+        assert point["voxel_mm"] == 0.1 and point["cut_faces"] == []
+    assert report["photons"] == 1000 and report["device"].startswith("pmcxcl")
+    assert result(made, "verify", "verify.png").stat().st_size > 0
+
+
+@pytest.mark.skipif(browser() is None, reason="no chromium (Debian's package, which .ci/run installs)")
+def test_the_report_and_the_setup_sheet_show_every_picture_in_a_browser(made):
+    snakemake(made, TINY_HETEROGENEOUS, "--report", "report.html", dry_run=False)
+    table = stage_table()
+    pictures = sorted(output.file for stage in keys_of(made, "tiny-heterogeneous")
+                      for output in table.STAGES[stage].outputs.values()
+                      if output.caption is not None and output.file.endswith(".png"))
+    report = (made / "report.html").read_text()
+    assert "filename=setup.html;base64," in report  # the setup sheet, a page of the report
+    images, console = images_in_browser(made / "report.html")
+    shown = sorted(name for name, width, height in images if width > 0 and height > 0 and name.endswith(".png"))
+    assert shown == pictures, "pictures missing from the report or not loading in the browser"
+    assert not [line for line in console if "Uncaught" in line or "rror" in line]
+    sheet, console = images_in_browser(result(made, "package", "setup.html"))
+    assert sheet and all(width > 0 and height > 0 for _, width, height in sheet)
+    assert not [line for line in console if "Uncaught" in line or "rror" in line]

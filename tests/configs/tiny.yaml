@@ -27,3 +27,6 @@ fabrication:
     cap_mm: 0.5  # whole z steps of 0.5 mm
 evaluate:
   image_px: 9  # a small patch: the renders of the homogeneous target are checked, not studied
+
+verify:
+  photons: 1000  # the check runs and is compared; its noise is not studied

@@ -37,3 +37,6 @@ texture:
 fabrication:
   mill:
     verify_pitch_mm: 0.05
+
+verify:
+  photons: 1000  # the check runs and is compared; its noise is not studied

@@ -28,3 +28,6 @@ fabrication:
 
 evaluate:
   image_px: 9  # a small patch: the renders of the homogeneous target are checked, not studied
+
+verify:
+  photons: 1000  # the check runs and is compared; its noise is not studied

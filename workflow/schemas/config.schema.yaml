@@ -237,10 +237,16 @@ properties:
             type: boolean
             default: true
           max_relative_error:
-            description: A material is in the gamut when its best layout's relative error (Eq. 5) is below this (the paper uses 1e-4).
+            description: >
+              A material is in the gamut (in a channel) when its best
+              layout's relative error (Eq. 5) there is below this. The
+              default is homogeneous.warn_relative_error's: on this Eq. 5,
+              relative to the target's energy, the paper's 1e-4 of Figure 4
+              holds for a few grid materials only (2 of 576 on the mill
+              sample).
             type: number
             exclusiveMinimum: 0
-            default: 1.0e-4
+            default: 0.25
 
   target:
     description: >
@@ -485,6 +491,53 @@ properties:
         type: number
         exclusiveMinimum: 0
         default: 1.0
+
+  verify:
+    description: >
+      The independent Monte Carlo check of the volume as made
+      (sssfab.verification): MCX photon transport in its voxels for a light
+      at each of evaluate.points, compared with the diffusion prediction
+      and the target. Its photons are seeded by the top-level seed; MCX runs
+      on the first OpenCL device pmcxcl finds (a GPU where there is one,
+      else PoCL on the CPU).
+    type: object
+    additionalProperties: false
+    default: {}
+    properties:
+      enabled:
+        description: Run the check; false leaves it out of the workflow.
+        type: boolean
+        default: true
+      photons:
+        description: >
+          Photons per point and channel. The standard error of a window
+          pixel falls as 1/sqrt(photons); the report states the noise it
+          leaves (verify.json, "noise").
+        type: integer
+        minimum: 100
+        default: 30000
+      extent_mm:
+        description: >
+          Half-width (mm) of the simulated block around each lit pixel; where
+          it ends inside the volume its cut faces are black, and the power
+          leaving there is reported ("cut_share").
+        type: number
+        exclusiveMinimum: 0
+        default: 12.0
+      depth_mm:
+        description: >
+          Depth (mm) of the simulated block below the top, at most the
+          volume's; a cut bottom is black, as the volume's own.
+        type: number
+        exclusiveMinimum: 0
+        default: 20.0
+      voxel_mm:
+        description: >
+          Edge (mm) of the cubic Monte Carlo voxels; null is the volume's z
+          step, so that boundaries on its z grid lie on voxel faces.
+        type: [number, "null"]
+        exclusiveMinimum: 0
+        default: null
 
   diffusion:
     description: >

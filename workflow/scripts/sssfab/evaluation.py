@@ -30,11 +30,15 @@ column every ``line_step_px`` pixels, gives the paper's E_r (Sec. 6),
 I the target's images, I' the volume's, i over every pixel and channel of every
 image of the scan (per channel: over that channel's).
 
-The target's pixels are placed on the gamut map (:class:`sssfab.gamut.GamutMap`)
-by their homogeneous fit (:func:`sssfab.mapping.fit_homogeneous`, the
-initialisation's): per channel the map's cell of the grid material nearest to
-(sigma_s', sigma_a) in each axis (the plotted cells); a pixel is out of gamut
-where a channel's cell is outside the gamut or the point is off the map.
+The share of the target out of the gamut is the mapping's: of the pixels whose
+best layout's Eq. 5 exceeds ``homogeneous.warn_relative_error`` (the initialize
+stage's count; a homogeneous target is in or out as a whole), what the run's
+warning names. The target's pixels are also placed on the gamut map
+(:class:`sssfab.gamut.GamutMap`) by their homogeneous fit
+(:func:`sssfab.mapping.fit_homogeneous`, the initialisation's): per channel the
+map's cell of the grid material nearest to (sigma_s', sigma_a) in each axis
+(the plotted cells); ``map_share_channels`` is the share of pixels whose cell in
+that channel is outside the map's gamut or off the map.
 """
 
 from __future__ import annotations
@@ -159,19 +163,27 @@ def window_channel_errors(target: np.ndarray, predicted: np.ndarray) -> np.ndarr
     return np.sum((predicted - target) ** 2, axis=(0, 1, 2, 3)) / np.sum(target**2, axis=(0, 1, 2, 3))
 
 
-def point_profile(windows: np.ndarray, point: tuple[int, int], pitch_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """The window of pixel ``point`` (y, x) as a profile: the mean over each class of offsets
-    (:class:`sssfab.bssrdf.WindowClasses`) that lie on the surface [n, 3] (mm^-2), and the classes' distances
-    [n] (mm, ascending; classes at one distance are kept apart)."""
-    ny, nx, side = windows.shape[:3]
-    classes = WindowClasses.of((side - 1) // 2)
-    _, inside = window_gather((ny, nx), classes.window, [point[0] * nx + point[1]])
-    index = classes.index[inside[0]]
-    counts = np.bincount(index, minlength=len(classes.classes))
-    sums = np.stack([np.bincount(index, windows[point][inside[0]][:, c], len(classes.classes)) for c in range(3)], 1)
+def window_profile(window: np.ndarray, on: np.ndarray, pitch_mm: float,
+                   total: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """A window [2W+1, 2W+1, C] as a profile: the mean (with ``total``, the sum) over each class of offsets
+    (:class:`sssfab.bssrdf.WindowClasses`) of those where ``on`` [2W+1, 2W+1] holds [n, C] (mm^-2), and the
+    classes' distances [n] (mm, ascending; classes at one distance are kept apart)."""
+    classes = WindowClasses.of((window.shape[0] - 1) // 2)
+    n = len(classes.classes)
+    index = classes.index[on]
+    counts = np.bincount(index, minlength=n)
+    sums = np.stack([np.bincount(index, window[on][:, c], n) for c in range(window.shape[-1])], 1)
     order = np.argsort(classes.radius_px)
     order = order[counts[order] > 0]
-    return classes.radius_px[order] * pitch_mm, sums[order] / counts[order, None]
+    return classes.radius_px[order] * pitch_mm, sums[order] / (1 if total else counts[order, None])
+
+
+def point_profile(windows: np.ndarray, point: tuple[int, int], pitch_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """The window of pixel ``point`` (y, x) of windows [Ny, Nx, 2W+1, 2W+1, 3] as a profile
+    (:func:`window_profile`) over its offsets that lie on the surface."""
+    ny, nx, side = windows.shape[:3]
+    _, inside = window_gather((ny, nx), (side - 1) // 2, [point[0] * nx + point[1]])
+    return window_profile(windows[point], inside[0], pitch_mm)
 
 
 def gamut_cells(gamut_map: GamutMap, sigma_s_prime: np.ndarray, sigma_a: np.ndarray):
@@ -225,7 +237,8 @@ def patch_windows(profile: RadialProfile, settings: EvaluationSettings) -> Local
 class Evaluation:
     """The target's and the made volume's windows (mm^-2; the volume's as seen), the points, the lights and
     their images [n_lights, Ny, Nx, 3] (target, volume), the target's homogeneous fit, its cells on the gamut map
-    (:func:`gamut_cells`) and the metrics."""
+    (:func:`gamut_cells`), the metrics, the film's factor T(x_i) T(x_o) of each window (None without a film)
+    and where the surface's corner lies on the volume's top (x, y mm)."""
 
     target: LocalBSSRDF
     predicted: np.ndarray
@@ -237,12 +250,16 @@ class Evaluation:
     on_map: np.ndarray
     inside: np.ndarray
     metrics: dict
+    film: np.ndarray | None
+    origin_mm: tuple[float, float]
 
 
 def evaluate(target: LocalBSSRDF, predicted: np.ndarray, fit: HomogeneousFit, gamut_map: GamutMap,
-             settings: EvaluationSettings, errors: dict) -> Evaluation:
+             settings: EvaluationSettings, errors: dict, out_of_gamut: dict, film: np.ndarray | None = None,
+             origin_mm: tuple[float, float] = (0.0, 0.0)) -> Evaluation:
     """Renders, scan, gamut placement and metrics of ``predicted`` windows against ``target``; ``errors``: the
-    Eq. 5 values of the mapping's steps, put first in the metrics."""
+    Eq. 5 values of the mapping's steps, put first in the metrics; ``out_of_gamut``: the mapping's share out of
+    the gamut and its threshold (module docstring); ``film`` and ``origin_mm``: as in :class:`Evaluation`."""
     pitch = target.pitch_mm
     points = settings.points_of(target.shape)
     shown = lights(target.shape, pitch, points, settings)
@@ -257,27 +274,30 @@ def evaluate(target: LocalBSSRDF, predicted: np.ndarray, fit: HomogeneousFit, ga
         "relative_error_channels": window_channel_errors(target.windows, predicted),
         "line_scan": {"E_r": e_r, "E_r_channels": e_r_channels, "columns": columns[0]},
         "uniform_light": {"E_r": uniform, "E_r_channels": uniform_channels},
-        "out_of_gamut": {"share": float(np.mean(~inside.all(axis=-1))),
-                         "share_channels": np.mean(~inside, axis=(0, 1)),
+        "out_of_gamut": {"share": out_of_gamut["share"], "threshold": out_of_gamut["threshold"],
+                         "map_share_channels": np.mean(~inside, axis=(0, 1)),
                          "off_map_share": float(np.mean(~on_map.all(axis=-1)))},
         "points": [list(point) for point in points],
         "lights": [light.name for light in shown],
     }
-    return Evaluation(target, predicted, points, shown, rendered[0], rendered[1], fit, on_map, inside, metrics)
+    return Evaluation(target, predicted, points, shown, rendered[0], rendered[1], fit, on_map, inside, metrics,
+                      film, tuple(origin_mm))
 
 
 def evaluate_heterogeneous(engine, volume: LayeredVolume, materials, target: LocalBSSRDF, profiles: PixelProfiles,
-                           gamut_map: GamutMap, settings: EvaluationSettings, optimized: dict,
+                           gamut_map: GamutMap, settings: EvaluationSettings, initialized: dict, optimized: dict,
                            texture: np.ndarray | None = None, textured: dict | None = None) -> Evaluation:
-    """The evaluation of a heterogeneous target's volume as made (module docstring); ``optimized`` and
-    ``textured``: the optimize and texture stages' metrics; ``texture`` [Ny, Nx, 3]: the film's, if any."""
+    """The evaluation of a heterogeneous target's volume as made (module docstring); ``initialized``, ``optimized``
+    and ``textured``: the initialize, optimize and texture stages' metrics; ``texture`` [Ny, Nx, 3]: the film's,
+    if any."""
     bare, evaluations = made_responses(engine, volume, materials, target)
-    seen = bare if texture is None else apply(bare, texture)
+    film = None if texture is None else apply(np.ones_like(bare), texture)
+    seen = bare if film is None else bare * film
     fit = fit_homogeneous(profiles, materials[0].eta)
     errors = {"initialised": optimized["relative_error_initial"], "optimised": optimized["relative_error_quantised"],
               "textured": None if textured is None else textured["relative_error_with_film"],
               "as_made": target.relative_error(seen), "as_made_without_film": target.relative_error(bare)}
-    result = evaluate(target, seen, fit, gamut_map, settings, errors)
+    result = evaluate(target, seen, fit, gamut_map, settings, errors, initialized["out_of_gamut"], film)
     counts = {"optimize": optimized["evaluations"], "evaluate": evaluations}
     if textured is not None:
         counts["texture"] = textured["evaluations"]
@@ -287,10 +307,13 @@ def evaluate_heterogeneous(engine, volume: LayeredVolume, materials, target: Loc
 
 
 def evaluate_homogeneous(target, volume: LayeredVolume, materials, gamut_map: GamutMap, settings: EvaluationSettings,
-                         mapped: dict) -> Evaluation:
+                         mapped: dict, texture: np.ndarray | None = None,
+                         column_mm: tuple[float, float] | None = None) -> Evaluation:
     """The evaluation of a homogeneous target (:class:`sssfab.targets.HomogeneousTarget`) and its volume as made
-    (module docstring); ``mapped``: the homogeneous mapping's metrics. Eq. 5 as made is that of the profiles on
-    the target's r grid, the mapping's measure."""
+    (module docstring); ``mapped``: the homogeneous mapping's metrics; ``texture`` [Ny, Nx, 3]: the user's film
+    (``fabrication.film.texture``), if any, on pixels ``column_mm`` (x, y) wide from the volume's corner. Eq. 5
+    as made is that of the profiles on the target's r grid, the mapping's measure; ``as_made_pixels`` that of the
+    patch's windows, seen through the film where there is one."""
     predicted = layout_profile(volume, materials, target.profile.r)
     windows, made = patch_windows(target.profile, settings), patch_windows(predicted, settings)
     classes, pitch = WindowClasses.of(windows.window), windows.pitch_mm
@@ -298,12 +321,45 @@ def evaluate_homogeneous(target, volume: LayeredVolume, materials, gamut_map: Ga
     fit = fit_homogeneous(PixelProfiles(values[None, None], pitch, classes.window), materials[0].eta)
     fit = HomogeneousFit(*(np.broadcast_to(part, (*windows.shape, 3)) for part in
                            (fit.sigma_a, fit.sigma_s_prime, fit.misfit)))
+    width = np.array(volume.materials.shape[1::-1]) * np.array(volume.voxel_mm[:2])
+    origin = tuple(0.5 * (width - settings.image_px * settings.image_pitch_mm))
+    film = None if texture is None else apply(np.ones_like(made.windows),
+                                              patch_texture(texture, column_mm, origin, settings))
+    seen = made.windows if film is None else made.windows * film
     errors = {"mapped": mapped["relative_error"], "as_made": profile_relative_error(target.profile, predicted),
-              "as_made_pixels": windows.relative_error(made)}
-    result = evaluate(windows, made.windows, fit, gamut_map, settings, errors)
+              "as_made_pixels": windows.relative_error(seen)}
+    if film is not None:
+        errors["as_made_pixels_without_film"] = windows.relative_error(made)
+    result = evaluate(windows, seen, fit, gamut_map, settings, errors, mapped["out_of_gamut"], film, origin)
     result.metrics["relative_error_channels"] = channel_errors(target.profile, predicted)
     result.metrics["diffusion_evaluations"] = {"total": 0}
     return result
+
+
+def patch_texture(texture: np.ndarray, column_mm: tuple[float, float], origin_mm: tuple[float, float],
+                  settings: EvaluationSettings) -> np.ndarray:
+    """The film's transmission [n, n, 3] over a homogeneous target's patch whose corner lies at ``origin_mm`` (x, y)
+    on the volume's top: at each patch pixel's centre, the texture's pixel there (1, no film, off the texture)."""
+    centres = (np.arange(settings.image_px) + 0.5) * settings.image_pitch_mm
+    ny, nx = texture.shape[:2]
+    columns, rows = (np.floor((origin_mm[a] + centres) / column_mm[a]).astype(int) for a in range(2))
+    on = ((rows >= 0) & (rows < ny))[:, None] & ((columns >= 0) & (columns < nx))[None, :]
+    sampled = texture[np.clip(rows, 0, ny - 1)][:, np.clip(columns, 0, nx - 1)]
+    return np.where(on[..., None], sampled, 1.0)
+
+
+def point_windows(evaluation: Evaluation) -> dict:
+    """What the Monte Carlo check (:mod:`sssfab.verification`) needs of the points: their windows [n, 2W+1, 2W+1, 3]
+    (mm^-2) of the target and of the volume as seen, the film's factor (1 without a film), which offsets
+    lie on the surface [n, 2W+1, 2W+1], the points [n, 2] (y, x), the pitch (mm) and ``origin_mm``."""
+    ny, nx = evaluation.target.shape
+    flat = [y * nx + x for y, x in evaluation.points]
+    _, on_surface = window_gather((ny, nx), evaluation.target.window, flat)
+    at = tuple(np.array(evaluation.points).T)
+    film = np.ones_like(evaluation.predicted[at]) if evaluation.film is None else evaluation.film[at]
+    return {"target": evaluation.target.windows[at], "predicted": evaluation.predicted[at], "film": film,
+            "on_surface": on_surface, "points": np.array(evaluation.points), "pitch_mm": evaluation.target.pitch_mm,
+            "origin_mm": np.array(evaluation.origin_mm)}
 
 
 def stage_times(benchmarks: dict) -> dict:

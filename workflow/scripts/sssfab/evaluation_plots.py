@@ -8,7 +8,7 @@ from __future__ import annotations
 import numpy as np
 from matplotlib.lines import Line2D
 
-from .evaluation import Evaluation, pixel_errors, point_profile, scan_error
+from .evaluation import Evaluation, pixel_errors, point_profile, scan_error, window_profile
 from .io import CHANNEL_NAMES
 from .render import CHANNEL_COLOURS, _figure, _image_panel, _save_png, _style_profile_axes, plot_gamut_map, tone_map
 
@@ -94,8 +94,40 @@ def plot_gamut(evaluation: Evaluation, gamut_map, materials, path):
     figure.axes[0].legend(handles=[Line2D([], [], label="target pixel in the gamut", **IN_GAMUT_STYLE),
                                    Line2D([], [], label="out of the gamut or off the map", **OUT_OF_GAMUT_STYLE)],
                           fontsize="x-small", loc="upper left")
-    share = evaluation.metrics["out_of_gamut"]["share"]
+    gamut = evaluation.metrics["out_of_gamut"]
     figure.suptitle(f"the target's {inside.shape[0] * inside.shape[1]} pixels by their homogeneous fit: "
-                    f"{share:.0%} out of the gamut in some channel")
+                    f"{np.mean(~inside.all(axis=-1)):.0%} on cells out of the map's gamut in some channel; "
+                    f"{gamut['share']:.0%} with no layout within Eq. 5 {gamut['threshold']:g}")
+    _save_png(figure, path)
+    return figure
+
+
+def plot_verification(checks, pitch_mm: float, path):
+    """Per point of the Monte Carlo check (:mod:`sssfab.verification`): the profiles of the Monte Carlo (dots with
+    their standard error, clipped above zero on the log axis), the diffusion prediction (dashed) and the target
+    (solid), a colour per channel."""
+    figure, axes = _figure(len(checks), columns=3)
+    for ax, check in zip(axes, checks):
+        radius, mc = window_profile(check.monte_carlo, check.compared, pitch_mm)
+        _, variance = window_profile(check.stderr**2, check.compared, pitch_mm, total=True)
+        _, counts = window_profile(np.ones_like(check.stderr[..., :1]), check.compared, pitch_mm, total=True)
+        error = np.sqrt(variance) / counts  # the standard error of each class's mean
+        for c, colour in enumerate(CHANNEL_COLOURS):
+            for window, style in ((check.target, "-"), (check.predicted, "--")):
+                _, values = window_profile(window, check.compared, pitch_mm)
+                positive = values[:, c] > 0
+                ax.plot(radius[positive], values[positive, c], style, color=colour, linewidth=1.0)
+            positive = mc[:, c] > 0
+            below = np.minimum(error[positive, c], 0.9 * mc[positive, c])
+            ax.errorbar(radius[positive], mc[positive, c], yerr=(below, error[positive, c]), color=colour,
+                        marker="o", markersize=2.5, linestyle="", elinewidth=0.8)
+        metrics = check.metrics
+        _style_profile_axes(ax, f"(y={check.point[0]}, x={check.point[1]}): MC vs prediction "
+                                f"{metrics['to_prediction']:.2g}, vs target {metrics['to_target']:.2g}")
+        handles = [Line2D([], [], color="black", linestyle="-", label="target"),
+                   Line2D([], [], color="black", linestyle="--", label="diffusion prediction"),
+                   Line2D([], [], color="black", marker="o", markersize=2.5, linestyle="", label="Monte Carlo")]
+        handles += [Line2D([], [], color=colour, label=name) for name, colour in zip(CHANNEL_NAMES, CHANNEL_COLOURS)]
+        ax.legend(handles=handles, fontsize="x-small", ncols=2)
     _save_png(figure, path)
     return figure

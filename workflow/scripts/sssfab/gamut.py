@@ -623,7 +623,8 @@ def build_gamut(materials, hardware: Hardware, settings: GamutSettings, seed: in
 
 @dataclass(frozen=True)
 class HomogeneousResult:
-    """The layout chosen for a homogeneous target, as a volume, with its predicted profile and errors."""
+    """The layout chosen for a homogeneous target, as a volume, with its predicted profile and errors, and the
+    error above which the target is out of the gamut (``homogeneous.warn_relative_error``)."""
 
     target: "object"
     layout: Layout
@@ -631,6 +632,7 @@ class HomogeneousResult:
     predicted: RadialProfile
     relative_error: float
     spectral_relative_error: float
+    warn_relative_error: float
     warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
@@ -641,6 +643,8 @@ class HomogeneousResult:
                        for m, steps in self.layout],
             "relative_error": self.relative_error,
             "spectral_relative_error": self.spectral_relative_error,
+            "out_of_gamut": {"share": float(self.relative_error > self.warn_relative_error),
+                             "threshold": self.warn_relative_error},
             "warnings": list(self.warnings),
         }
 
@@ -677,7 +681,8 @@ def map_homogeneous(gamut: Gamut, target, settings: HomogeneousSettings) -> Homo
         log.warning("%s", warnings[-1])
     return HomogeneousResult(
         target=target, layout=layout, volume=LayeredVolume.homogeneous(layout, gamut.hardware, names),
-        predicted=predicted, relative_error=error, spectral_relative_error=float(errors[0]), warnings=tuple(warnings),
+        predicted=predicted, relative_error=error, spectral_relative_error=float(errors[0]),
+        warn_relative_error=settings.warn_relative_error, warnings=tuple(warnings),
     )
 
 

@@ -198,19 +198,24 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
 class Initialization:
     """The initial volume, the gamut's layouts it was made of [Ny, Nx, N_l, 2] (material, z steps; the volume's
     boundaries are theirs brought within the machine's step limit, if it has one), their errors (Eq. 5 against
-    the pixels' homogeneous fits, in the gamut's spectral space) and, for a machine of one material per layer,
-    the material sequence chosen for the volume."""
+    the pixels' homogeneous fits, in the gamut's spectral space), the error above which a pixel is out of the
+    gamut (``homogeneous.warn_relative_error``) and, for a machine of one material per layer, the material
+    sequence chosen for the volume."""
 
     volume: LayeredVolume
     fit: HomogeneousFit
     layouts: np.ndarray
     errors: np.ndarray
+    warn_relative_error: float
     sequence: tuple[str, ...] | None
     warnings: tuple[str, ...] = ()
 
     def to_dict(self) -> dict:
+        outside = self.errors > self.warn_relative_error
         return {
             "warnings": list(self.warnings),
+            "out_of_gamut": {"share": float(outside.mean()), "pixels": int(outside.sum()),
+                             "threshold": self.warn_relative_error},
             "sequence": list(self.sequence) if self.sequence is not None else None,
             "gamut_relative_error": {"median": float(np.median(self.errors)), "max": float(np.max(self.errors))},
             "fit_relative_misfit": {"median": float(np.median(self.fit.misfit)), "max": float(np.max(self.fit.misfit))},
@@ -300,6 +305,7 @@ def initialize(profiles: PixelProfiles, gamut: Gamut, settings: HomogeneousSetti
                         f"homogeneous.warn_relative_error = {settings.warn_relative_error:g} (at most {errors.max():.3g})")
         LOG.warning("%s", warnings[-1])
     return Initialization(volume, fit, layouts.reshape(ny, nx, hardware.n_layers, 2), errors.reshape(ny, nx),
+                          settings.warn_relative_error,
                           sequence, tuple(warnings))
 
 

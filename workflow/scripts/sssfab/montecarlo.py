@@ -12,6 +12,12 @@ layer is a black index-matched backing: light leaving the bottom face is
 absorbed without any reflection and never returns. Inner interfaces are index
 matched (same eta), so they neither reflect nor refract.
 
+A labelled volume (:func:`simulate_pixel_light`, what :mod:`sssfab.verification` checks a made
+volume with): any grid of cubic voxels, each labelled with its material, unit power entering one
+rectangle of the top face uniformly at normal incidence; air above as here, the other five faces
+black; the light leaving the top is tallied on a grid of pixels and the power leaving through
+each face is reported.
+
 How. Monte Carlo eXtreme (MCX, through its OpenCL build ``pmcxcl``) on a voxel
 grid of cubic voxels of edge ``voxel_mm`` (the layer thicknesses must be whole
 numbers of voxels). The lateral faces of the grid are cyclic (a photon leaving
@@ -233,6 +239,28 @@ class _Totals:
     runtime_s: float = 0.0
 
 
+def _run_mcx(cfg: dict, n_paths: int) -> tuple[np.ndarray, float, dict]:
+    """One MCX run: its detected photons [n_paths partial paths + 3 exit position + 3 exit direction, n] in a
+    canonical order (the same sums whatever the thread timing), the run's time (s) and MCX's whole result."""
+    pmcxcl = opencl_runtime.load_pmcxcl()
+    start = time.perf_counter()
+    with opencl_runtime.captured_output() as log:
+        try:
+            result = pmcxcl.run(cfg)
+        except Exception as error:  # pmcxcl raises plain exceptions with MCX's message
+            failure = error
+        else:
+            failure = None
+    runtime = time.perf_counter() - start
+    if failure is not None:
+        raise RuntimeError(f"sssfab.montecarlo: MCX failed ({failure}). Output:\n{log.text[-3000:]}") from failure
+    detp = np.asarray(result.get("detp", np.zeros((n_paths + 6, 0))), dtype=np.float32)
+    if detp.ndim != 2 or detp.shape[0] != n_paths + 6:
+        raise RuntimeError(f"sssfab.montecarlo: MCX detected-photon data of shape {detp.shape}: expected "
+                           f"[{n_paths} partial paths + 3 exit position + 3 exit direction, n]")
+    return detp[:, np.lexsort(detp)], runtime, result
+
+
 def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_photons, seed, channel,
                       energy_check, tally: Callable[[np.ndarray, np.ndarray, np.ndarray], None]) -> _Totals:
     """Run MCX for one channel; call ``tally(x_mm, y_mm, weight)`` with the photons leaving the top.
@@ -240,7 +268,6 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
     x_mm, y_mm: exit position relative to the beam (mm, within +-lateral_mm/2 by the cyclic wrap);
     weight: power each carries out (fraction of one launched photon). Returns the channel's totals.
     """
-    pmcxcl = opencl_runtime.load_pmcxcl()
     totals = _Totals()
     n_layers = len(thickness)
     mua = np.asarray(sigma_a, dtype=float)
@@ -250,22 +277,8 @@ def _simulate_channel(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_
         cfg = _mcx_config(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, batch,
                           _mcx_seed(seed, channel, run), energy_check)
         n_lateral, _, n_z = cfg["vol"].shape
-        start = time.perf_counter()
-        with opencl_runtime.captured_output() as log:
-            try:
-                result = pmcxcl.run(cfg)
-            except Exception as error:  # pmcxcl raises plain exceptions with MCX's message
-                failure = error
-            else:
-                failure = None
-        totals.runtime_s += time.perf_counter() - start
-        if failure is not None:
-            raise RuntimeError(f"sssfab.montecarlo: MCX failed ({failure}). Output:\n{log.text[-3000:]}") from failure
-        detp = np.asarray(result.get("detp", np.zeros((n_layers + 6, 0))), dtype=np.float32)
-        if detp.ndim != 2 or detp.shape[0] != n_layers + 6:
-            raise RuntimeError(f"sssfab.montecarlo: MCX detected-photon data of shape {detp.shape}: expected "
-                               f"[{n_layers} partial paths + 3 exit position + 3 exit direction, n]")
-        detp = detp[:, np.lexsort(detp)]  # canonical order: the same sums whatever the thread timing
+        detp, runtime, result = _run_mcx(cfg, n_layers)
+        totals.runtime_s += runtime
         path_mm = detp[:n_layers].astype(float) * voxel_mm
         weight = np.exp(-(mua[:, None] * path_mm).sum(axis=0))
         x, y, z = (detp[n_layers + i].astype(float) for i in range(3))
@@ -447,4 +460,106 @@ def simulate_spot_image(sigma_a, sigma_s_prime, eta, pitch_mm, size_px, n_photon
     return image / (n_photons * pitch_mm**2)
 
 
-__all__ = ["simulate_layered_reflectance", "simulate_spot_image", "MAX_PHOTONS_PER_RUN", "VOXEL_CANDIDATES_MM"]
+def device_name() -> str:
+    """pmcxcl's version and the OpenCL device MCX runs on (the first it lists, ``gpuid`` 1)."""
+    pmcxcl = opencl_runtime.load_pmcxcl()
+    with opencl_runtime.captured_output():
+        version, devices = pmcxcl.version(), pmcxcl.gpuinfo()
+    return f"pmcxcl {version} on {devices[0]['name'].strip()}"
+
+
+#: The faces of a voxel grid in MCX's order (the ``bc`` string's): -x, -y, -z (the top), +x, +y, +z (the bottom).
+FACES = ("-x", "-y", "top", "+x", "+y", "bottom")
+
+
+def _exit_faces(x, y, z, shape) -> np.ndarray:
+    """The face (index into FACES) each photon left through, from its exit position (voxel units)."""
+    nx, ny, nz = shape
+    face = np.full(x.shape, -1)
+    for index, leaving in ((0, x < 0.5), (1, y < 0.5), (3, x > nx - 0.5), (4, y > ny - 0.5), (5, z > nz - 0.5),
+                           (2, z < 0.5)):
+        face = np.where(leaving, index, face)
+    if np.any(face < 0):
+        raise RuntimeError(f"sssfab.montecarlo: {int(np.sum(face < 0))} photons recorded inside the grid")
+    return face
+
+
+def simulate_pixel_light(labels, sigma_a, sigma_s_prime, eta, voxel_mm, pixel, edges_x, edges_y, n_photons, seed):
+    """Monte Carlo image of unit power entering one rectangle of the top face of a labelled voxel volume.
+
+    Parameters
+    ----------
+    labels : uint8 array [nx, ny, nz]
+        The material of each cubic voxel of edge ``voxel_mm``: label l (1 to n) has row l - 1 of the
+        coefficients. x, y (mm) run from the grid's corner, z down from the top face.
+    sigma_a, sigma_s_prime : array [n, 3], mm^-1
+        Absorption and reduced scattering coefficients of the labels (isotropic scattering, sigma_s = sigma_s').
+    eta : float
+        Refractive index of every material; air (n = 1) above the top face, which Fresnel reflects. The
+        other five faces are black and index matched: light reaching them leaves and never returns.
+    pixel : (x0, y0, x1, y1), mm
+        The lit rectangle: unit power enters it uniformly at normal incidence (the entry Fresnel loss excluded).
+    edges_x, edges_y : arrays, mm
+        Edges of the image's pixels (increasing).
+    n_photons, seed : int
+        Photons per channel, and the seed (the MCX seed of each channel and run derives from it).
+
+    Returns
+    -------
+    dict: ``image``, ``image_stderr`` [len(edges_y) - 1, len(edges_x) - 1, 3] (mm^-2: power leaving the top
+    through each pixel per unit area, per unit entering power, and its standard error); ``faces`` [6, 3]
+    (fraction of the entering power leaving through each of :data:`FACES`); ``runtime_s`` [3].
+    """
+    labels = np.ascontiguousarray(labels, dtype=np.uint8)
+    sigma_a, sigma_s, _ = _stack(sigma_a, sigma_s_prime, np.ones(len(np.atleast_2d(sigma_a))))
+    eta = _check_eta(eta)
+    n_photons, seed = _check_photons(n_photons, seed)
+    if labels.ndim != 3 or min(labels.shape) < 2 or labels.min() < 1 or labels.max() > len(sigma_a):
+        raise ValueError(f"labels: shape {labels.shape}, values {labels.min()} to {labels.max()}: expected a grid at "
+                         f"least 2 voxels on each side labelled 1 to {len(sigma_a)}")
+    if labels.size > MAX_VOXELS:
+        raise ValueError(f"labels: {labels.size:.3g} voxels, more than {MAX_VOXELS:.3g}")
+    x0, y0, x1, y1 = (float(value) / voxel_mm for value in pixel)
+    edges_x, edges_y = np.asarray(edges_x, dtype=float), np.asarray(edges_y, dtype=float)
+    shape = (len(edges_y) - 1, len(edges_x) - 1, CHANNELS)
+    sums, squares, faces = np.zeros(shape), np.zeros(shape), np.zeros((len(FACES), CHANNELS))
+    runtime = np.zeros(CHANNELS)
+    for c in range(CHANNELS):
+        prop = np.zeros((len(sigma_a) + 1, 4), dtype=np.float32)
+        prop[0] = (0.0, 0.0, 1.0, 1.0)
+        prop[1:] = np.stack([sigma_a[:, c], sigma_s[:, c], np.zeros(len(sigma_a)), np.full(len(sigma_a), eta)], 1)
+        min_sigma_a = float(sigma_a[:, c].min())
+        max_path_mm = min(_MAX_PATH_MM, math.log(1.0 / WEIGHT_CUTOFF) / min_sigma_a) if min_sigma_a > 0 \
+            else _MAX_PATH_MM
+        time_gate = max_path_mm * eta / _SPEED_OF_LIGHT_MM_S
+        done, run = 0, 0
+        while done < n_photons:
+            batch = min(MAX_PHOTONS_PER_RUN, n_photons - done)
+            cfg = {"nphoton": batch, "vol": labels, "prop": prop, "unitinmm": float(voxel_mm),
+                   "srctype": "planar", "srcpos": [x0, y0, 0.0], "srcdir": [0.0, 0.0, 1.0],
+                   "srcparam1": [x1 - x0, 0.0, 0.0, 0.0], "srcparam2": [0.0, y1 - y0, 0.0, 0.0],
+                   "issrcfrom0": 1, "isspecular": 0, "isreflect": 1,
+                   "bc": "aaraaa111111",  # black faces but the top (Fresnel); every face records its photons
+                   "issavedet": 1, "issaveexit": 1, "savedetflag": "px", "maxdetphoton": batch, "issave2pt": 0,
+                   "outputtype": "energy", "tstart": 0.0, "tend": time_gate, "tstep": time_gate,
+                   "minenergy": WEIGHT_CUTOFF, "seed": _mcx_seed(seed, c, run), "autopilot": 1, "gpuid": 1}
+            detp, seconds, _ = _run_mcx(cfg, len(sigma_a))
+            runtime[c] += seconds
+            weight = np.exp(-(sigma_a[:, c, None] * detp[: len(sigma_a)].astype(float) * voxel_mm).sum(axis=0))
+            x, y, z = (detp[len(sigma_a) + i].astype(float) for i in range(3))
+            face = _exit_faces(x, y, z, labels.shape)
+            faces[:, c] += np.bincount(face, weights=weight, minlength=len(FACES))
+            top = face == 2
+            for target, values in ((sums, weight[top]), (squares, weight[top] ** 2)):
+                counts, _, _ = np.histogram2d(y[top] * voxel_mm, x[top] * voxel_mm, bins=(edges_y, edges_x),
+                                              weights=values)
+                target[..., c] += counts
+            done += batch
+            run += 1
+    area = np.diff(edges_y)[:, None, None] * np.diff(edges_x)[None, :, None]
+    mean, stderr = _mean_and_stderr(sums, squares, n_photons)
+    return {"image": mean / area, "image_stderr": stderr / area, "faces": faces / n_photons, "runtime_s": runtime}
+
+
+__all__ = ["simulate_layered_reflectance", "simulate_spot_image", "simulate_pixel_light", "device_name",
+           "FACES", "MAX_PHOTONS_PER_RUN", "VOXEL_CANDIDATES_MM"]

@@ -81,6 +81,13 @@ def texture_for(path, volume) -> tuple[np.ndarray, tuple[float, float]]:
     return texture, (volume.voxel_mm[0] * factor, volume.voxel_mm[1] * factor)
 
 
+def texture_per_column(path, volume) -> np.ndarray:
+    """The texture of ``path`` (:func:`texture_for`) on each of the volume's columns [Ny, Nx, 3]."""
+    texture, column_mm = texture_for(path, volume)
+    factor = int(round(column_mm[0] / volume.voxel_mm[0]))
+    return np.repeat(np.repeat(texture, factor, axis=0), factor, axis=1)
+
+
 @dataclass(frozen=True)
 class InkCalibration:
     """Measured patches: ink coverages [n, 3] in [0, 1] and transmissions [n, 3] in (0, 1]."""
