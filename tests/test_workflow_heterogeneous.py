@@ -93,14 +93,14 @@ def test_monte_carlo_checks_the_volume_as_made_at_the_evaluation_points(made):
 def test_the_report_and_the_setup_sheet_show_every_picture_in_a_browser(made):
     snakemake(made, TINY_HETEROGENEOUS, "--report", "report.html", dry_run=False)
     table = stage_table()
-    pictures = sorted(output.file for stage in keys_of(made, "tiny-heterogeneous")
-                      for output in table.STAGES[stage].outputs.values()
-                      if output.caption is not None and output.file.endswith(".png"))
+    shown = sorted(output.file for stage in keys_of(made, "tiny-heterogeneous")
+                   for output in table.STAGES[stage].outputs.values() if output.caption is not None)
     report = (made / "report.html").read_text()
-    assert "filename=setup.html;base64," in report  # the setup sheet, a page of the report
+    missing = [name for name in set(shown) if report.count(f"filename={name};base64,") < shown.count(name)]
+    assert missing == []  # each stage's pictures, its metrics, the setup sheet
     images, console = images_in_browser(made / "report.html")
-    shown = sorted(name for name, width, height in images if width > 0 and height > 0 and name.endswith(".png"))
-    assert shown == pictures, "pictures missing from the report or not loading in the browser"
+    loaded = sorted(name for name, width, height in images if width > 0 and height > 0 and name.endswith(".png"))
+    assert loaded == [name for name in shown if name.endswith(".png")], "a picture does not load in the browser"
     assert not [line for line in console if "Uncaught" in line or "rror" in line]
     sheet, console = images_in_browser(result(made, "package", "setup.html"))
     assert sheet and all(width > 0 and height > 0 for _, width, height in sheet)

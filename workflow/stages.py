@@ -47,7 +47,7 @@ class Output:
 
     file: str
     directory: bool = False
-    caption: str | None = None  # workflow/report/<caption>.rst: the output is in the report
+    caption: str | None = None  # workflow/report/<caption>.rst: the output is in the report, under its stage
 
 
 @dataclass(frozen=True)
@@ -59,7 +59,7 @@ class Stage:
     outputs: dict
     inputs: dict = field(default_factory=dict)
     runs: Callable[[dict], bool] = lambda cfg: True
-    category: str | None = None  # the report's category of its pictures
+    category: str | None = None  # the report's category of its outputs (their subcategory: the stage)
 
 
 def machine(cfg: dict) -> str:
@@ -91,7 +91,7 @@ def has_film(cfg: dict) -> bool:
 
 TABLE = [
     Stage("calibrate", params={"materials": "materials", "calibration": "calibration", "eta": "eta"},
-          outputs={"materials": Output("materials.json"),
+          outputs={"materials": Output("materials.json", caption="metrics"),
                    "plot": Output("calibration.png", caption="calibration")},
           category="Calibration"),
     Stage("gamut", params={"hardware": "hardware", "gamut": "gamut", "seed": "seed"},
@@ -101,7 +101,7 @@ TABLE = [
           category="Gamut"),
     Stage("homogeneous", params={"target": "target", "homogeneous": "homogeneous"},
           inputs={"gamut": ("gamut", "gamut")},
-          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json", caption="metrics"),
                    "plot": Output("profiles.png", caption="homogeneous")},
           runs=lambda cfg: not heterogeneous(cfg), category="Homogeneous mapping"),
     Stage("sample", params={"target": "target", "seed": "seed", "eta": "eta"},
@@ -110,17 +110,17 @@ TABLE = [
           runs=lambda cfg: cfg["target"]["sample"] is not None, category="Target"),
     Stage("factorize", params={"target": "target"}, inputs={"atlas": ("sample", "atlas")},
           outputs={"target": Output("target.npz"), "profiles": Output("profiles.npz"),
-                   "report": Output("factorize.json"), "plot": Output("factorize.png", caption="factorize")},
+                   "report": Output("factorize.json", caption="metrics"), "plot": Output("factorize.png", caption="factorize")},
           runs=heterogeneous, category="Heterogeneous mapping"),
     Stage("initialize", params={"homogeneous": "homogeneous"},
           inputs={"profiles": ("factorize", "profiles"), "gamut": ("gamut", "gamut")},
-          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json", caption="metrics"),
                    "plot": Output("layers.png", caption="initialize")},
           runs=heterogeneous, category="Heterogeneous mapping"),
     Stage("optimize", params={"mapping": "mapping", "diffusion": "diffusion", "hardware": "hardware"},
           inputs={"volume": ("initialize", "volume"), "target": ("factorize", "target"),
                   "materials": ("calibrate", "materials")},
-          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+          outputs={"volume": Output("volume.npz"), "metrics": Output("metrics.json", caption="metrics"),
                    "plot": Output("convergence.png", caption="optimize"),
                    "layers": Output("layers.png", caption="optimized")},
           runs=heterogeneous, category="Heterogeneous mapping"),
@@ -128,28 +128,31 @@ TABLE = [
                              "hardware": "hardware"},
           inputs={"volume": ("optimize", "volume"), "target": ("factorize", "target"),
                   "materials": ("calibrate", "materials")},
-          outputs={"texture": Output("texture.exr"), "volume": Output("volume.npz"), "metrics": Output("metrics.json"),
+          outputs={"texture": Output("texture.exr"), "volume": Output("volume.npz"),
+                   "metrics": Output("metrics.json", caption="metrics"),
                    "plot": Output("texture.png", caption="texture")},
           runs=lambda cfg: heterogeneous(cfg) and cfg["texture"]["enabled"], category="Heterogeneous mapping"),
     Stage("split", params={"hardware": "hardware", "mill": ("fabrication.mill", (
               "envelope_mm", "min_piece_mm", "max_boundary_shift_mm", "boundary_tolerance_mm", "stock_allowance_mm",
               "tools", "finishing_tool"))},
           inputs={"volume": ("{volume}", "volume")},
-          outputs={"pieces": Output("pieces.npz"), "volume": Output("volume.npz"), "report": Output("split.json"),
+          outputs={"pieces": Output("pieces.npz"), "volume": Output("volume.npz"),
+                   "report": Output("split.json", caption="metrics"),
                    "plot": Output("pieces.png", caption="split")},
           runs=lambda cfg: machine(cfg) == "mill", category="Fabrication"),
     Stage("cad", params={"hardware": "hardware", "machine": "fabrication.{machine}"},
           inputs={"pieces": ("split", "pieces"), "volume": ("{made}", "volume")},
-          outputs={"files": Output("files", directory=True), "report": Output("cad.json")}),
+          outputs={"files": Output("files", directory=True), "report": Output("cad.json", caption="metrics")},
+          category="Fabrication"),
     Stage("film", params={"film": "fabrication.film"},
           inputs={"texture": ("texture", "texture"), "volume": ("{volume}", "volume")},
-          outputs={"image": Output("film.png"), "report": Output("film.json")},
-          runs=has_film),
+          outputs={"image": Output("film.png"), "report": Output("film.json", caption="metrics")},
+          runs=has_film, category="Fabrication"),
     Stage("package", params={"hardware": "hardware", "machine": "fabrication.{machine}", "target": "target"},
           inputs={"cad_files": ("cad", "files"), "cad_report": ("cad", "report"),
                   "materials": ("calibrate", "materials"), "pieces": ("split", "pieces"),
                   "volume": ("{made}", "volume"), "film": ("film", "image"), "metrics": ("{volume}", "metrics")},
-          outputs={"archive": Output("job.zip"), "manifest": Output("manifest.json"),
+          outputs={"archive": Output("job.zip"), "manifest": Output("manifest.json", caption="metrics"),
                    "setup": Output("setup.html", caption="package")},
           category="Fabrication"),
     Stage("evaluate", params={"evaluate": "evaluate", "target": "target", "diffusion": "diffusion",
@@ -160,7 +163,8 @@ TABLE = [
                   "initialized": ("initialize", "metrics"), "optimized": ("optimize", "metrics"),
                   "texture": ("texture", "texture"),
                   "textured": ("texture", "metrics")},
-          outputs={"metrics": Output("metrics.json"), "renders": Output("renders.png", caption="evaluate_renders"),
+          outputs={"metrics": Output("metrics.json", caption="metrics"),
+                   "renders": Output("renders.png", caption="evaluate_renders"),
                    "renders_exr": Output("renders.exr"), "errors": Output("errors.png", caption="evaluate_errors"),
                    "profiles": Output("profiles.png", caption="evaluate_profiles"),
                    "gamut": Output("gamut.png", caption="evaluate_gamut"), "points": Output("points.npz")},
@@ -168,7 +172,7 @@ TABLE = [
     Stage("verify", params={"verify": "verify", "seed": "seed"},
           inputs={"volume": ("{made}", "volume"), "materials": ("calibrate", "materials"),
                   "points": ("evaluate", "points")},
-          outputs={"report": Output("verify.json"), "plot": Output("verify.png", caption="verify")},
+          outputs={"report": Output("verify.json", caption="metrics"), "plot": Output("verify.png", caption="verify")},
           runs=lambda cfg: cfg["verify"]["enabled"], category="Evaluation"),
 ]
 STAGES = {stage.name: stage for stage in TABLE}

@@ -140,7 +140,8 @@ def stage_rule_outputs(stage):
         if output.directory:
             path = directory(path)
         elif output.caption is not None:
-            path = report(path, caption=f"../report/{output.caption}.rst", category=spec.category)
+            path = report(path, caption=f"../report/{output.caption}.rst", category=spec.category,
+                          subcategory=stage)
         outputs[name] = path
     return outputs
 
