@@ -325,8 +325,11 @@ def test_program_layout(job):
     _, stock, path, _, moves, _ = job
     lines = path.read_text().splitlines()
     code = [line for line in lines if not line.startswith("(")]
-    assert code[0] == "G21 G90 G17 G94" and code[1] == "G54" and code[-1] == "M30" and code[-2] == "M5"
+    # The safety line, the spindle, the offset and coolant off, up to the machine's top of travel, the end.
+    assert code[0] == f"G21 G90 G17 G94 G40 G80 G64 P{MILL.chord_tolerance_mm:.4f}" and code[1] == "G54"
+    assert code[-5:] == ["M5", "M9", "G49", "G53 G0 Z0.0000", "M30"]
     assert [line for line in code if "M6" in line] == ["T1 M6", "T2 M6", "T3 M6"]
+    assert [line for line in code if line in ("M7", "M8")] == ["M7"] * 3  # the air blast after each change
     for number in (1, 2, 3):
         assert lines[lines.index(f"T{number} M6") + 1] == f"G43 H{number}"
     assert "S12000 M3" in lines
@@ -342,7 +345,7 @@ def test_flat_top_piece_verifies(tmp_path):
     """A piece turned over for milling (flat side up in the stack) verifies too, with coolant and G55."""
     piece = heterogeneous_piece(flat="top")
     stock = Stock.for_piece(piece, 0.5)
-    params = mill(work_offset="G55", coolant=True, rest_tools=[])
+    params = mill(work_offset="G55", coolant="flood", rest_tools=[])
     path = tmp_path / "turned.ngc"
     gcode.write_program(path, piece, stock, params)
     text = path.read_text()
@@ -447,6 +450,15 @@ def test_parser_follows_modal_state():
     assert {(m.tool, m.length_offset, m.spindle_rpm, m.work_offset) for m in moves} == {(2, 2, 8000.0, "G54")}
 
 
+def test_parser_reads_the_safety_line_and_the_raise_to_the_machine_top():
+    text = "\n".join(["G21 G90 G17 G94 G40 G80 G64 P0.002", "G54", "T1 M6", "G43 H1", "S9000 M3", "M7",
+                      "G0 X1 Y2 Z5", "M5", "M9", "G49", "G53 G0 Z0", "M30"])
+    moves = gcode.parse_program(text)
+    assert [m.line for m in moves] == [7, 11]
+    assert moves[1].kind == "rapid" and moves[1].start[:2] == (1.0, 2.0) and moves[1].end == (1.0, 2.0, math.inf)
+    assert math.isnan(moves[1].start[2])  # G49 left Z unknown: the controlled point moved by the tool's length
+
+
 @pytest.mark.parametrize("bad, words", [
     ("G2 X1 Y1 I1 J0", ["line 4", "G2"]),
     ("G1 X1 Q2", ["line 4", "Q2"]),
@@ -457,6 +469,10 @@ def test_parser_follows_modal_state():
     ("G0 G1 X1", ["line 4", "modal group"]),
     ("G1 X1 X2", ["line 4", "X given twice"]),
     ("M4", ["line 4", "M4"]),
+    ("G64", ["line 4", "G64 needs its path tolerance P"]),
+    ("G0 X1 P0.01", ["line 4", "P belongs to G64"]),
+    ("G53 G0 X0 Z0", ["line 4", "G53 only as a rapid in Z"]),
+    ("G53 G1 Z0 F100", ["line 4", "G53 only as a rapid in Z"]),
 ])
 def test_parser_rejects_what_it_does_not_know(bad, words):
     text = "\n".join(["G21 G90", "T1 M6", "G43 H1", bad, "M30"])

@@ -83,6 +83,9 @@ def write_job_files(directory, pieces, volume):
     files["volume.npz"] = directory / "volume.npz"
     (directory / "assembly.step").write_text("ISO-10303-21; dummy assembly\n")
     files["assembly.step"] = directory / "assembly.step"
+    for name in ("tools.tbl", "tools.json"):
+        (directory / name).write_text(f"dummy {name}\n")
+        files[name] = directory / name
     return files
 
 
@@ -99,7 +102,8 @@ def mill_manifest(pieces, hardware, stock_z=4.0):
         stock_sizes={p.name: (p.extent_mm[0] + 1.0, p.extent_mm[1] + 1.0, stock_z) for p in pieces},
         tools={p.name: [tools[1], tools[4]] for p in pieces},
         materials=MATERIALS,
-        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step"},
+        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step",
+               "tool_table": "tools.tbl", "tool_library": "tools.json"},
         config_hash=HASH, versions=VERSIONS, extra={"envelope_mm": (660, 460, 610)},
     )
 
@@ -464,7 +468,8 @@ def flat_mill_job(target=None):
         "mill", hardware, FLAT_SIZE, pieces,
         stock_sizes={p.name: (*FLAT_SIZE[:2], p.machining_heights().nodes.max() + 1.0) for p in pieces},
         tools={p.name: [tool] for p in pieces}, materials=MILL_MATERIALS,
-        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step"},
+        files={"volume": "volume.npz", "pieces": piece_roles(pieces), "assembly": "assembly.step",
+               "tool_table": "tools.tbl", "tool_library": "tools.json"},
         config_hash=HASH, versions=VERSIONS)
     if target:
         manifest["target"] = target

@@ -75,7 +75,7 @@ CASES = [
     (MillSettings.from_config, {"work_offset": "G92"}, ["fabrication.mill.work_offset must be one of"]),
     (MillSettings.from_config, {"chord_tolerance_mm": 0}, ["fabrication.mill.chord_tolerance_mm must be positive"]),
     (MillSettings.from_config, {"rapid_mm_min": -1}, ["fabrication.mill.rapid_mm_min must be positive"]),
-    (MillSettings.from_config, {"coolant": "yes"}, ["fabrication.mill.coolant must be of type boolean"]),
+    (MillSettings.from_config, {"coolant": "yes"}, ["fabrication.mill.coolant"]),
     (SplitSettings.from_config, {"finishing_tool": 7}, ["fabrication.mill.finishing_tool: tool 7 is not"]),
     (PrinterParams.from_config, {"slice_mm": 0}, ["fabrication.printer.slice_mm must be positive"]),
     (FilmSettings.from_config, {"texture": "missing.exr"}, ["fabrication.film.texture: file 'missing.exr' does not "

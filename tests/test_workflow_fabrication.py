@@ -2,6 +2,7 @@
 
 import hashlib
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -40,6 +41,15 @@ def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     assert manifest["film"] == "film.png" and manifest["assembly_step"] == "assembly.step"
     assert [piece["name"] for piece in manifest["pieces"]] == list(reversed(manifest["assembly_order"]))
     assert reassembly.reassemble(archive).ok
+    # the shop's tool files: LinuxCNC's table and the JSON library of the programs' tools
+    with zipfile.ZipFile(archive) as job:
+        table = job.read(manifest["tool_table"]).decode().splitlines()
+        library = json.loads(job.read(manifest["tool_library"]))
+    used = sorted({number for piece in manifest["pieces"] for number in piece["tools"]})
+    diameters = {tool["number"]: tool["diameter_mm"] for tool in manifest["tools"]}
+    assert [line.split()[:2] for line in table] == [[f"T{n}", f"P{n}"] for n in used]
+    assert [float(line.split()[2][1:]) for line in table] == [diameters[n] for n in used]
+    assert [tool["number"] for tool in library["tools"]] == used and library["units"] == "mm"
     # provenance: every stage that led to the archive, its key and settings (the copy is no git work tree)
     provenance = manifest["provenance"]
     upstream = ("calibrate", "gamut", "homogeneous", "split", "cad", "film", "package")

@@ -674,7 +674,10 @@ properties:
           tools:
             description: >
               The tool changer's end mills (the paper's machine holds 16, from 6
-              mm to 0.5 mm): number, kind (flat or ball), diameter and flute length (mm).
+              mm to 0.5 mm): number, kind (flat or ball), diameter and flute
+              length (mm), and for the job's tool table and library the number
+              of flutes and the stick-out from the holder (mm; null: not
+              known), as mounted.
             type: array
             minItems: 1
             items:
@@ -686,6 +689,8 @@ properties:
                 kind: {enum: [flat, ball]}
                 diameter_mm: {type: number, exclusiveMinimum: 0}
                 flute_length_mm: {type: number, exclusiveMinimum: 0}
+                flutes: {type: integer, minimum: 1, default: 2}
+                stick_out_mm: {type: [number, "null"], exclusiveMinimum: 0, default: null}
             default:
               - {number: 1, kind: flat, diameter_mm: 6.0, flute_length_mm: 30.0}
               - {number: 2, kind: flat, diameter_mm: 3.0, flute_length_mm: 15.0}
@@ -748,9 +753,13 @@ properties:
             exclusiveMinimum: 0
             default: 5000.0
           coolant:
-            description: Command flood coolant (M8) while cutting.
-            type: boolean
-            default: false
+            description: >
+              What the programs command while cutting: flood coolant (M8),
+              mist (M7), an air blast (on the mist output, M7: the chips of
+              wax and plastics are blown clear), or dry (nothing commanded; the
+              setup sheet says so). Every program stops it (M9) at its end.
+            enum: [dry, flood, mist, air]
+            default: air
           verify_pitch_mm:
             description: >
               Grid pitch of the material-removal simulation that checks each

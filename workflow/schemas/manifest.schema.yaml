@@ -114,6 +114,14 @@ properties:
         kind: {enum: [flat, ball]}
         diameter_mm: {$ref: "#/$defs/positive"}
         flute_length_mm: {$ref: "#/$defs/positive"}
+        flutes: {type: integer, minimum: 1}
+        stick_out_mm: {oneOf: [{$ref: "#/$defs/positive"}, {type: "null"}]}
+  tool_table:
+    description: The tools as LinuxCNC's tool table (mm; each tool's length offset Z to be measured at the machine).
+    $ref: "#/$defs/file"
+  tool_library:
+    description: The tools as a JSON library (number, kind, diameter, flutes, flute length, stick-out).
+    $ref: "#/$defs/file"
   pieces:
     description: The milled pieces.
     type: array
@@ -261,7 +269,7 @@ properties:
 allOf:
   - if: {properties: {kind: {const: mill}}}
     then:
-      required: [tools, pieces, assembly_order, assembly_step]
+      required: [tools, tool_table, tool_library, pieces, assembly_order, assembly_step]
       properties:
         pieces: {minItems: 1}
         printer: {not: {}, description: a mill job has no printer section}
@@ -273,3 +281,5 @@ allOf:
         tools: {not: {}, description: a printer job has no milling tools}
         assembly_order: {not: {}, description: a printer job has no assembly order}
         assembly_step: {not: {}, description: a printer job has no assembly of pieces}
+        tool_table: {not: {}, description: a printer job has no milling tools}
+        tool_library: {not: {}, description: a printer job has no milling tools}

@@ -4,7 +4,8 @@ For the mill, per piece: the exact B-rep solid as STEP (:mod:`.solids`,
 checked by BRepCheck, volume and probed heights), an STL, and the G-code
 program (:mod:`.gcode`) verified by material removal (:mod:`.machining`: no
 overcut, rapids cut nothing, passes within the stepdown); then one assembly
-STEP of the stack coloured by material. Pieces are independent, so they are
+STEP of the stack coloured by material, and the tools the programs use as
+LinuxCNC's tool table (``tools.tbl``) and a JSON tool library (``tools.json``). Pieces are independent, so they are
 made by ``workers`` processes; their solids come back to build the assembly.
 For the printer: :func:`sssfab.fab.printer.write_printer_job`.
 """
@@ -17,9 +18,10 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from functools import singledispatch
 from pathlib import Path
 
+from ..io import atomic_path, write_json
 from ..logs import Progress
 from ..volume import LayeredVolume
-from . import gcode, machining, printer, solids
+from . import gcode, machining, printer, solids, tools
 from .colours import material_colours
 from .heightfield import Piece
 from .mill import MillSettings
@@ -28,6 +30,7 @@ from .printer import PrinterParams
 log = logging.getLogger(__name__)
 
 ASSEMBLY = "assembly.step"
+TOOL_TABLE, TOOL_LIBRARY = "tools.tbl", "tools.json"
 
 
 def piece_files(name: str) -> dict[str, str]:
@@ -96,7 +99,12 @@ def mill_job(machine: MillSettings, volume: LayeredVolume, pieces: list[Piece], 
     solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(volume.material_names),
                                solids={name: solid for name, (solid, _) in made.items()})
     log.info("assembly STEP of %d pieces written", len(pieces))
-    return {"kind": "mill", "assembly": ASSEMBLY, "pieces": [made[piece.name][1] for piece in pieces]}
+    used = [machine.tools[number] for number in sorted({n for _, report in made.values() for n in report["tools"]})]
+    with atomic_path(out_dir / TOOL_TABLE) as temporary:
+        temporary.write_text(tools.linuxcnc_tool_table(used))
+    write_json(out_dir / TOOL_LIBRARY, tools.tool_library(used))
+    return {"kind": "mill", "assembly": ASSEMBLY, "tool_table": TOOL_TABLE, "tool_library": TOOL_LIBRARY,
+            "pieces": [made[piece.name][1] for piece in pieces]}
 
 
 @make_job_files.register

@@ -7,8 +7,18 @@ RS-274/NGC (LinuxCNC's dialect), which :func:`parse_program` reads:
 
 * G0 (rapid), G1 (feed) with X, Y, Z, absolute (G90), mm (G21), XY plane
   (G17), feed per minute (G94) F; G54 to G59; G43 H (tool length offset),
-  G49; T, M6 (tool change); S, M3, M5 (spindle); M8, M9 (coolant); M2, M30;
-  N line numbers, comments in parentheses or after ";", "%" delimiters.
+  G49; G40 (no cutter compensation), G80 (no canned cycle), G64 P (path
+  blending within a tolerance, mm); G53 G0 Z (a rapid in machine
+  coordinates: read as straight up, out of the work frame); T, M6 (tool
+  change); S, M3, M5 (spindle); M7, M8, M9 (coolant); M2, M30; N line
+  numbers, comments in parentheses or after ";", "%" delimiters.
+
+Every program starts with the safety line ``G21 G90 G17 G94 G40 G80 G64 P<t>``
+(t: ``chord_tolerance_mm``), changes the tool only where the next operation's
+differs, runs the configured coolant (``coolant``: M8 flood, M7 mist or air
+blast, nothing dry) while cutting, and ends with the spindle and coolant off,
+the length offset cancelled and the spindle raised to the machine's top of
+travel (``G53 G0 Z0.0000``) before M30.
 
 The milling settings are the config's (:class:`sssfab.fab.mill.MillSettings`):
 the tools, the safe height above the stock top (every rapid across the piece
@@ -40,6 +50,8 @@ from .mill import CuttingData, MillSettings
 from .tools import Tool
 
 DECIMALS = 4
+#: The M code that starts each ``coolant`` setting but dry (the air blast on the mist output).
+COOLANT_ON = {"flood": "M8", "mist": "M7", "air": "M7"}
 _SCALE = 10**DECIMALS
 _UNKNOWN = (math.nan, math.nan, math.nan)
 
@@ -89,6 +101,13 @@ class _Program:
 
     def forget_position(self):
         self.position = [None, None, None]
+
+    def raise_to_machine_top(self):
+        """A rapid to the machine's Z0, the top of its travel (G53: machine coordinates; its length is unknown)."""
+        self.lines.append("G53 G0 Z0.0000")
+        self.motion = "G0"
+        self.counts["rapid"] += 1
+        self.forget_position()
 
     def move(self, kind: str, target):
         """A G0 ("rapid") or G1 ("feed") to ``target`` (x, y, z in mm; None keeps an axis)."""
@@ -150,25 +169,28 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings,
         f"work offset {mill.work_offset}: origin at the stock corner x = y = 0, Z = 0 on the table "
         "under the flat side, Z up; units mm",
         f"safe height Z {safe:.3f} mm; spindle {cutting.spindle_rpm:.0f} rpm, feed "
-        f"{cutting.feed_mm_min:.1f} mm/min, plunge {cutting.plunge_mm_min:.1f} mm/min",
+        f"{cutting.feed_mm_min:.1f} mm/min, plunge {cutting.plunge_mm_min:.1f} mm/min; coolant: {mill.coolant}",
     ] + ["tool " + _tool_words(op.tool) + f": {op.name}" for op in operations]
     for text in header:
         program.emit(_comment(text))
-    program.emit("G21 G90 G17 G94")
+    program.emit(f"G21 G90 G17 G94 G40 G80 G64 P{mill.chord_tolerance_mm:.4f}")
     program.emit(mill.work_offset)
     program.emit("G49")
     per_operation = []
+    spindle_tool = None
     for operation in operations:
         tool = operation.tool
         before = (dict(program.counts), dict(program.lengths), program.minutes)
         program.emit(_comment(f"{operation.name}: {_tool_words(tool)}, {len(operation.cuts)} cuts"))
-        program.emit("M5")
-        program.emit(f"T{tool.number} M6")
-        program.emit(f"G43 H{tool.number}")
-        program.forget_position()
-        program.emit(f"S{cutting.spindle_rpm:.0f} M3")
-        if mill.coolant:
-            program.emit("M8")
+        if tool.number != spindle_tool:
+            program.emit("M5")
+            program.emit(f"T{tool.number} M6")
+            program.emit(f"G43 H{tool.number}")
+            program.forget_position()
+            program.emit(f"S{cutting.spindle_rpm:.0f} M3")
+            if mill.coolant in COOLANT_ON:
+                program.emit(COOLANT_ON[mill.coolant])
+            spindle_tool = tool.number
         for cut in operation.cuts:
             first = cut.points[0]
             approach = min(safe, cut.material_top_mm + toolpath.CLEARANCE_MM)
@@ -190,8 +212,10 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings,
             "minutes": program.minutes - before[2],
         })
     program.emit("M5")
-    if mill.coolant:
+    if mill.coolant in COOLANT_ON:
         program.emit("M9")
+    program.emit("G49")
+    program.raise_to_machine_top()
     program.emit("M30")
     stats = {
         "lines": len(program.lines),
@@ -223,9 +247,9 @@ def write_program(path, piece: Piece, stock: Stock, mill: MillSettings) -> dict:
 _WORD = re.compile(r"([A-Z])([-+]?(?:\d+\.?\d*|\.\d+))")
 #: A line of upper-case words separated by single spaces (what the writer emits): read without further checks.
 _PLAIN_LINE = re.compile(r"(?:[A-Z][-+]?(?:\d+\.?\d*|\.\d+) ?)+")
-_G_CODES = {0, 1, 17, 21, 43, 49, 54, 55, 56, 57, 58, 59, 90, 94}
-_M_CODES = {2, 3, 5, 6, 8, 9, 30}
-_LETTERS = set("GMNTSFHXYZ")
+_G_CODES = {0, 1, 17, 21, 40, 43, 49, 53, 54, 55, 56, 57, 58, 59, 64, 80, 90, 94}
+_M_CODES = {2, 3, 5, 6, 7, 8, 9, 30}
+_LETTERS = set("GMNTSFHPXYZ")
 
 
 def _strip_comments(text: str, where: str) -> str:
@@ -308,6 +332,8 @@ class _Modal:
             self.spindle = self.speed
         if "H" in seen and offsets != [43]:
             raise ValueError(f"{where}: H without G43")
+        if ("P" in seen) != (64 in g_codes):
+            raise ValueError(f"{where}: G64 needs its path tolerance P (mm), and P belongs to G64 only")
         if offsets == [43]:
             self.length_offset = int(seen.get("H", self.tool if self.tool is not None else 0))
             self.position[2] = math.nan
@@ -353,7 +379,8 @@ def parse_program(text: str) -> list[Move]:
     Modal state (motion, feed, tool, length offset, spindle, work offset, G54
     until set) is carried from line to line. A tool change leaves the position
     unknown (the tool-change position), G43, G49 and a change of work offset
-    leave Z or all axes unknown, until the program names them again. Raises
+    leave Z or all axes unknown, until the program names them again; a G53 G0 Z is a
+    rapid straight up to Z = +inf (the machine's Z, out of the work frame), after which Z is unknown. Raises
     ValueError naming the line for any word, code or construct outside the
     subset, a motion before G21 and G90, a feed move without a feed rate, or
     text after M2/M30.
@@ -391,6 +418,12 @@ def parse_program(text: str) -> list[Move]:
             state.apply(seen, g_codes, m_codes, where)
         elif seen:
             state.set_feed(seen["F"], where)
+        if 53 in g_codes:
+            if state.motion != 0 or axes[0] is not None or axes[1] is not None or axes[2] is None:
+                raise ValueError(f"{where}: G53 only as a rapid in Z (G53 G0 Z...)")
+            axes[2] = math.inf  # up, out of the work frame, to a machine position the reader does not know
         if axes != [None, None, None]:
             moves.append(state.move(axes, number))
+        if 53 in g_codes:
+            state.position[2] = math.nan
     return moves

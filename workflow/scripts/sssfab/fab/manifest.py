@@ -106,8 +106,9 @@ def manifest_files(manifest: dict) -> list[str]:
     files = [manifest["volume"]] + ([manifest["film"]] if "film" in manifest else [])
     for piece in manifest.get("pieces", []):
         files += [piece["files"][role] for role in ("gcode", "step", "stl")]
-    if "assembly_step" in manifest:
-        files.append(manifest["assembly_step"])
+    for role in ("assembly_step", "tool_table", "tool_library"):
+        if role in manifest:
+            files.append(manifest[role])
     printer = manifest.get("printer")
     if printer:
         files += [printer["model_3mf"]] + [mesh["file"] for mesh in printer["meshes"]] + list(printer["slices"])
@@ -133,7 +134,7 @@ def _material_entry(material) -> dict:
 
 def _tool_entry(tool: Tool) -> dict:
     return {"number": tool.number, "kind": tool.kind, "diameter_mm": tool.diameter_mm,
-            "flute_length_mm": tool.flute_length_mm}
+            "flute_length_mm": tool.flute_length_mm, "flutes": tool.flutes, "stick_out_mm": tool.stick_out_mm}
 
 
 def _piece_entry(piece: Piece, block_mm, stock, tools, files) -> dict:
@@ -217,6 +218,7 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
                               for p in pieces]
         manifest["assembly_order"] = assembly_order(pieces)
         manifest["assembly_step"] = files["assembly"]
+        manifest["tool_table"], manifest["tool_library"] = files["tool_table"], files["tool_library"]
     else:
         if list(pieces):
             raise ValueError("a printer job has no pieces: the printer makes the whole block")

@@ -45,7 +45,7 @@ class MillSettings:
     work_offset: str
     chord_tolerance_mm: float
     rapid_mm_min: float
-    coolant: bool
+    coolant: str  # dry, flood, mist or air
     verify_pitch_mm: float
     cutting_default: CuttingData
     cutting_materials: dict[str, CuttingData]

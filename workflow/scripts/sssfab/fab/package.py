@@ -59,9 +59,12 @@ def _mill_contents(machine: MillSettings, cad_report: dict, cad_dir: Path) -> Jo
             roles[piece["name"]][role] = f"pieces/{name}"
             files[f"pieces/{name}"] = cad_dir / name
     files["assembly.step"] = cad_dir / cad_report["assembly"]
+    for role in ("tool_table", "tool_library"):
+        files[cad_report[role]] = cad_dir / cad_report[role]
     made = {entry["name"]: entry for entry in cad_report["pieces"]}
     return JobContents(
-        roles={"pieces": roles, "assembly": "assembly.step"}, files=files,
+        roles={"pieces": roles, "assembly": "assembly.step", "tool_table": cad_report["tool_table"],
+               "tool_library": cad_report["tool_library"]}, files=files,
         stock_sizes={name: entry["stock_mm"] for name, entry in made.items()},
         tools={name: [machine.tools[number] for number in entry["tools"]] for name, entry in made.items()},
         extra={"envelope_mm": machine.split.envelope_mm},

@@ -24,6 +24,7 @@ from ..render import MIN_COLOUR_SPAN_MM, colour_range, plain_colourbar, thicknes
 from ..volume import LayeredVolume
 from .heightfield import Piece
 from .manifest import validate_manifest
+from .tools import CENTRE_CUTTING_NOTE
 
 PICTURE_PX = 240
 #: The least drawn height of a layer in a section, as a share of the block's thickness (thin layers show).
@@ -304,9 +305,16 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
     def describe(n):
         return f"T{n}: {tools[n]['kind']} {tools[n]['diameter_mm']:g} mm"
 
+    def stick_out(t):
+        return "stick-out not given" if t.get("stick_out_mm") is None else f"stick-out {t['stick_out_mm']:g} mm"
+
+    files = (f"Tool table for LinuxCNC: {html.escape(manifest['tool_table'])} (mm; each tool in the pocket of its "
+             f"number; measure each tool's length offset Z, which the programs apply with G43 H); the same tools as "
+             f"a JSON library: {html.escape(manifest['tool_library'])}. {html.escape(CENTRE_CUTTING_NOTE)}")
     sections = ["<h2>Tools</h2>" + _table([(f"T{n}", f"{t['kind']} end mill, diameter {t['diameter_mm']:g} mm, "
-                                                     f"flute length {t['flute_length_mm']:g} mm")
-                                           for n, t in tools.items()])]
+                                                     f"{t['flutes']} flutes, flute length {t['flute_length_mm']:g} mm, "
+                                                     f"{stick_out(t)}")
+                                           for n, t in tools.items()]) + f"<p>{files}</p>"]
     entries = {piece["name"]: piece for piece in manifest["pieces"]}
     for step, name in enumerate(manifest["assembly_order"], start=1):
         piece = entries[name]

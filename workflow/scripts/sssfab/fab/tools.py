@@ -17,12 +17,15 @@ KINDS = ("flat", "ball")
 
 @dataclass(frozen=True)
 class Tool:
-    """An end mill: ``kind`` "flat" (square end) or "ball" (ball nose)."""
+    """An end mill: ``kind`` "flat" (square end) or "ball" (ball nose), its flutes and its stick-out from the
+    holder (mm; None where not known)."""
 
     number: int
     kind: str
     diameter_mm: float
     flute_length_mm: float
+    flutes: int = 2
+    stick_out_mm: float | None = None
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -45,7 +48,15 @@ class Tool:
 
     @classmethod
     def from_config(cls, entry: dict) -> "Tool":
-        return cls(int(entry["number"]), entry["kind"], float(entry["diameter_mm"]), float(entry["flute_length_mm"]))
+        stick_out = entry.get("stick_out_mm")
+        return cls(int(entry["number"]), entry["kind"], float(entry["diameter_mm"]), float(entry["flute_length_mm"]),
+                   int(entry.get("flutes", 2)), None if stick_out is None else float(stick_out))
+
+    def describe(self) -> str:
+        """The tool in words: kind, diameter, flutes, flute length and stick-out."""
+        stick_out = "stick-out not given" if self.stick_out_mm is None else f"stick-out {self.stick_out_mm:g} mm"
+        return (f"{self.kind} end mill {self.diameter_mm:g} mm, {self.flutes} flutes {self.flute_length_mm:g} mm "
+                f"long, {stick_out}")
 
 
 def tool_table(entries) -> dict[int, Tool]:
@@ -57,3 +68,29 @@ def tool_table(entries) -> dict[int, Tool]:
             raise ValueError(f"fabrication.mill.tools: tool number {tool.number} appears twice")
         table[tool.number] = tool
     return table
+
+
+#: What the tool files say of centre cutting: the programs never plunge into material.
+CENTRE_CUTTING_NOTE = ("No tool needs to be centre-cutting: every plunge of the programs goes down beside the stock "
+                       "or where no material is left, and tools enter the material sideways (the material-removal "
+                       "simulation of each program checks that no plunge removes material).")
+
+
+def linuxcnc_tool_table(tools) -> str:
+    """LinuxCNC's tool table (``.tbl``, mm) of ``tools``: each in the pocket of its number, diameter D, length
+    offset Z 0 (to be measured at the machine: the programs apply it with G43 H<number>)."""
+    lines = [f"T{tool.number} P{tool.number} D{tool.diameter_mm:.4f} Z+0.0000 ;{tool.describe()}; measure Z"
+             for tool in sorted(tools, key=lambda tool: tool.number)]
+    return "\n".join(lines) + "\n"
+
+
+def tool_library(tools) -> dict:
+    """The tools as a JSON library: number (= pocket), kind, diameter, flute length, flutes, stick-out (mm)."""
+    return {
+        "units": "mm",
+        "centre_cutting": CENTRE_CUTTING_NOTE,
+        "tools": [{"number": tool.number, "pocket": tool.number, "kind": tool.kind, "diameter_mm": tool.diameter_mm,
+                   "flute_length_mm": tool.flute_length_mm, "flutes": tool.flutes, "stick_out_mm": tool.stick_out_mm,
+                   "centre_cutting_required": False}
+                  for tool in sorted(tools, key=lambda tool: tool.number)],
+    }
