@@ -59,6 +59,13 @@ def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     assert provenance["stages"]["film"]["files"]["texture.exr"] == texture_sha256
     assert provenance["commit"] is None and provenance["versions"]["sssfab"]
     cad = json.loads((workdir / f"results/cad/{keys['cad']}/cad.json").read_text())
+    # per piece on the manifest and the sheet: machining time, lines, cutting data; the set-up once
+    programs = {piece["name"]: piece["program"] for piece in manifest["pieces"]}
+    assert programs == {piece["name"]: {"lines": piece["program"]["lines"], "minutes": piece["program"]["minutes"],
+                                        **piece["cutting"]} for piece in cad["pieces"]}
+    assert manifest["milling"]["work_offset"] == "G54" and manifest["milling"]["coolant"] == "air"
+    sheet = (workdir / f"results/package/{keys['package']}/setup.html").read_text()
+    assert "Set-up" in sheet and "no clamps" in sheet and "min at the programmed feeds" in sheet
     for piece in cad["pieces"]:
         assert piece["verification"]["ok"] and piece["verification"]["overcut_mm"] <= 0.005
         assert piece["solid"]["valid"] and piece["solid"]["volume_relative_error"] <= 1e-6

@@ -169,6 +169,26 @@ properties:
             step: {$ref: "#/$defs/file"}
             stl: {$ref: "#/$defs/file"}
         to_stack: {$ref: "#/$defs/transform"}
+        program:
+          description: The piece's program at a glance (the machining time at its programmed feeds, min).
+          type: object
+          additionalProperties: false
+          required: [lines, minutes, spindle_rpm, feed_mm_min, plunge_mm_min]
+          properties:
+            lines: {type: integer, minimum: 1}
+            minutes: {type: number, minimum: 0}
+            spindle_rpm: {$ref: "#/$defs/positive"}
+            feed_mm_min: {$ref: "#/$defs/positive"}
+            plunge_mm_min: {$ref: "#/$defs/positive"}
+  milling:
+    description: How the pieces are set up on the mill (the same for every piece).
+    type: object
+    additionalProperties: false
+    required: [work_offset, coolant, workholding]
+    properties:
+      work_offset: {enum: [G54, G55, G56, G57, G58, G59]}
+      coolant: {enum: [dry, flood, mist, air]}
+      workholding: {type: string}
   assembly_step:
     description: STEP of the whole stack, each piece placed by its to_stack and coloured by its material.
     $ref: "#/$defs/file"
@@ -282,4 +302,5 @@ allOf:
         assembly_order: {not: {}, description: a printer job has no assembly order}
         assembly_step: {not: {}, description: a printer job has no assembly of pieces}
         tool_table: {not: {}, description: a printer job has no milling tools}
+        milling: {not: {}, description: a printer job has no milling set-up}
         tool_library: {not: {}, description: a printer job has no milling tools}

@@ -55,11 +55,14 @@ def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path):
         problems = "; ".join(verification["problems"][:5])
         raise ValueError(f"piece {piece.name}: its program {files['gcode']} fails verification: {problems}")
     used = sorted({operation["tool"] for operation in stats["operations"]})
+    cutting = mill.cutting(piece.material)
     report = {
         "name": piece.name,
         "files": files,
         "stock_mm": [*stock.size_mm, stock.top_mm],
         "tools": used,
+        "cutting": {"spindle_rpm": cutting.spindle_rpm, "feed_mm_min": cutting.feed_mm_min,
+                    "plunge_mm_min": cutting.plunge_mm_min},
         "solid": check,
         "program": stats,
         "verification": verification,

@@ -115,6 +115,11 @@ def manifest_files(manifest: dict) -> list[str]:
     return files
 
 
+#: How a piece is held on the machine: its program machines the whole top and runs the tool past every edge.
+WORKHOLDING = ("vacuum table or double-sided tape under the flat side, no clamps: the program machines the whole "
+               "top and runs the tool past every edge of the stock")
+
+
 def _mean_depth(piece: Piece) -> float:
     """Depth (mm) of the piece's mid-surface, averaged over its area."""
     return 0.5 * (piece.flat_depth_mm + piece.surface.mean())
@@ -174,17 +179,19 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
     program uses, in order; materials: :class:`sssfab.material.Material`
     objects or names; files: the job's file names in the archive by role:
     "volume" (the LayeredVolume NPZ), optionally "film"; for the mill
-    "pieces": piece name -> {"gcode", "step", "stl"} and "assembly" (the
-    stack's STEP); for the printer
+    "pieces": piece name -> {"gcode", "step", "stl"}, "assembly" (the
+    stack's STEP), "tool_table" and "tool_library"; for the printer
     "model_3mf", "meshes" (material name -> mesh file) and "slices" (in print
     order, slice 0 on the build tray); config_hash: the stage's key; versions: package -> version
     ("sssfab" among them); extra: optionally "envelope_mm" (the machine's
-    working range) and, for the printer, "cap" ({"material", "thickness_mm"}).
+    working range); for the mill "programs" (piece name -> {"lines", "minutes",
+    "spindle_rpm", "feed_mm_min", "plunge_mm_min"}) and "milling" ({"work_offset",
+    "coolant", "workholding"}); for the printer "cap" ({"material", "thickness_mm"}).
     """
     extra = dict(extra or {})
-    unknown = sorted(set(extra) - {"envelope_mm", "cap"})
+    unknown = sorted(set(extra) - {"envelope_mm", "cap", "programs", "milling"})
     if unknown:
-        raise ValueError(f"extra: unknown key(s) {unknown}: expected envelope_mm, cap")
+        raise ValueError(f"extra: unknown key(s) {unknown}: expected envelope_mm, cap, programs, milling")
     if kind != hardware.kind:
         raise ValueError(f"kind {kind!r} differs from hardware.kind {hardware.kind!r}")
     machine = {"name": hardware.name, "kind": hardware.kind, "voxel_mm": list(hardware.voxel_mm),
@@ -216,6 +223,11 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
         manifest["tools"] = [_tool_entry(table[number]) for number in sorted(table)]
         manifest["pieces"] = [_piece_entry(p, size, stock_sizes[p.name], tools[p.name], files["pieces"][p.name])
                               for p in pieces]
+        for entry in manifest["pieces"]:
+            if entry["name"] in extra.get("programs", {}):
+                entry["program"] = dict(extra["programs"][entry["name"]])
+        if "milling" in extra:
+            manifest["milling"] = dict(extra["milling"])
         manifest["assembly_order"] = assembly_order(pieces)
         manifest["assembly_step"] = files["assembly"]
         manifest["tool_table"], manifest["tool_library"] = files["tool_table"], files["tool_library"]

@@ -299,6 +299,15 @@ def _target_rows(target: dict) -> list[tuple[str, str]]:
     return [("target", described), ("predicted error", error)]
 
 
+def _program_words(program: dict | None) -> str:
+    """A piece's program at a glance: its machining time, lines and cutting data."""
+    if program is None:
+        return ""
+    return (f": {program['minutes']:.0f} min at the programmed feeds, {program['lines']} lines; spindle "
+            f"{program['spindle_rpm']:.0f} rpm, feed {program['feed_mm_min']:g} mm/min, plunge "
+            f"{program['plunge_mm_min']:g} mm/min")
+
+
 def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
     tools = {tool["number"]: tool for tool in manifest["tools"]}
 
@@ -315,6 +324,15 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
                                                      f"{t['flutes']} flutes, flute length {t['flute_length_mm']:g} mm, "
                                                      f"{stick_out(t)}")
                                            for n, t in tools.items()]) + f"<p>{files}</p>"]
+    milling = manifest.get("milling")
+    if milling:
+        coolant = ("dry: no coolant is commanded" if milling["coolant"] == "dry"
+                   else f"{milling['coolant']} ({'M8' if milling['coolant'] == 'flood' else 'M7'}), on while cutting")
+        sections.append("<h2>Set-up</h2>" + _table([
+            ("work offset", f"{milling['work_offset']}: x = y = 0 at the stock's front left corner (its lowest x and "
+                            "y), Z = 0 on the table under the piece's flat side (touch off the table or the "
+                            "spoil board the stock stands on)"),
+            ("workholding", html.escape(milling["workholding"])), ("coolant", coolant)]))
     entries = {piece["name"]: piece for piece in manifest["pieces"]}
     for step, name in enumerate(manifest["assembly_order"], start=1):
         piece = entries[name]
@@ -326,7 +344,7 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
             ("material", f'{_swatch(colours[piece["material"]])} {html.escape(piece["material"])}'),
             ("layer", piece["layer"]),
             ("footprint", footprint), ("stock", _mm(piece["stock_mm"])),
-            ("program", html.escape(piece["files"]["gcode"])),
+            ("program", html.escape(piece["files"]["gcode"]) + _program_words(piece.get("program"))),
             ("tools", ", ".join(describe(n) for n in piece["tools"])),
             ("flat side", piece["flat"]), ("milling", milled), ("placing", placed),
             ("solid", f"{html.escape(piece['files']['step'])}, {html.escape(piece['files']['stl'])}"),
