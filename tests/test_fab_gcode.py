@@ -354,6 +354,27 @@ def test_flat_top_piece_verifies(tmp_path):
     assert report["ok"], report["problems"]
 
 
+def test_the_fanuc_post_wraps_the_same_moves_in_its_dialect(tmp_path):
+    """The Fanuc post: "%" lines around the program, its O number, G64 without a tolerance; the moves are the
+    LinuxCNC program's, and they verify."""
+    piece = heterogeneous_piece()
+    stock = Stock.for_piece(piece, 1.0)
+    texts = {}
+    for post in ("linuxcnc", "fanuc"):
+        path = tmp_path / f"piece.{post}"
+        gcode.write_program(path, piece, stock, mill(post=post), number=1002)
+        texts[post] = path.read_text()
+    lines = texts["fanuc"].splitlines()
+    assert lines[0] == lines[-1] == "%" and lines[1] == "O1002 (middle-a)" and lines[-2] == "M30"
+    assert "G21 G90 G17 G94 G40 G80 G64" in lines and not any(" P" in line for line in lines if "G64" in line)
+    moves = {post: gcode.parse_program(text) for post, text in texts.items()}
+    assert [m[:3] for m in moves["fanuc"]] == [m[:3] for m in moves["linuxcnc"]]
+    report = machining.verify(piece, moves["fanuc"], stock, mill(post="fanuc"), 0.05)
+    assert report["ok"], report["problems"]
+    with pytest.raises(ValueError, match="O number is 1 to 9999"):
+        gcode.write_program(tmp_path / "bad.nc", piece, stock, mill(post="fanuc"), number=10000)
+
+
 def test_a_slab_is_faced_with_the_flat_end_mill_instead_of_finished(tmp_path):
     """A flat shaped side: roughing, then one facing zig-zag of the flat roughing tool at the surface, no ball
     finishing; the simulated part has neither overcut nor undercut beyond the verification's tolerances."""
@@ -469,8 +490,8 @@ def test_parser_reads_the_safety_line_and_the_raise_to_the_machine_top():
     ("G0 G1 X1", ["line 4", "modal group"]),
     ("G1 X1 X2", ["line 4", "X given twice"]),
     ("M4", ["line 4", "M4"]),
-    ("G64", ["line 4", "G64 needs its path tolerance P"]),
-    ("G0 X1 P0.01", ["line 4", "P belongs to G64"]),
+    ("O1234", ["line 4", "a program number after the program's start"]),
+    ("G0 X1 P0.01", ["line 4", "belongs to G64 only"]),
     ("G53 G0 X0 Z0", ["line 4", "G53 only as a rapid in Z"]),
     ("G53 G1 Z0 F100", ["line 4", "G53 only as a rapid in Z"]),
 ])

@@ -736,6 +736,14 @@ properties:
             type: number
             exclusiveMinimum: 0
             default: 5.0
+          post:
+            description: >
+              The controller dialect of the programs: linuxcnc (RS-274/NGC,
+              .ngc, path blending G64 P at chord_tolerance_mm) or fanuc (.nc,
+              between "%" lines, an O program number per piece, G64 without a
+              tolerance).
+            enum: [linuxcnc, fanuc]
+            default: linuxcnc
           work_offset:
             description: Work coordinate system of the programs; its origin is the stock's corner x = y = 0 on the table.
             enum: [G54, G55, G56, G57, G58, G59]

@@ -33,22 +33,27 @@ ASSEMBLY = "assembly.step"
 TOOL_TABLE, TOOL_LIBRARY = "tools.tbl", "tools.json"
 
 
-def piece_files(name: str) -> dict[str, str]:
+#: The program file's extension of each post-processor (``fabrication.mill.post``).
+PROGRAM_EXTENSIONS = {"linuxcnc": "ngc", "fanuc": "nc"}
+
+
+def piece_files(name: str, post: str = "linuxcnc") -> dict[str, str]:
     """File names of one piece's STEP, STL and program."""
-    return {"step": f"{name}.step", "stl": f"{name}.stl", "gcode": f"{name}.ngc"}
+    return {"step": f"{name}.step", "stl": f"{name}.stl", "gcode": f"{name}.{PROGRAM_EXTENSIONS[post]}"}
 
 
-def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path):
-    """Solid, STEP, STL, program and its verification of one piece; returns (solid, report)."""
+def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path, number: int):
+    """Solid, STEP, STL, program (program number ``number``) and its verification of one piece; returns (solid,
+    report)."""
     started = time.monotonic()
-    files = piece_files(piece.name)
+    files = piece_files(piece.name, mill.post)
     solid = solids.piece_solid(piece)
     check = solids.check_solid(solid, piece)
     solids.require_valid(check, piece.name)
     solids.write_step(out_dir / files["step"], solid, piece.name)
     solids.write_stl(out_dir / files["stl"], piece)
     stock = machining.Stock.for_piece(piece, mill.split.stock_allowance_mm)
-    stats = gcode.write_program(out_dir / files["gcode"], piece, stock, mill)
+    stats = gcode.write_program(out_dir / files["gcode"], piece, stock, mill, number)
     moves = gcode.parse_program((out_dir / files["gcode"]).read_text())
     verification = machining.verify(piece, moves, stock, mill, mill.verify_pitch_mm)
     if not verification["ok"]:
@@ -95,7 +100,8 @@ def mill_job(machine: MillSettings, volume: LayeredVolume, pieces: list[Piece], 
     made = {}
     progress = Progress("cad", len(pieces), "pieces (solid, STEP, STL, verified program)")
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-        futures = {pool.submit(_make_piece, piece, machine, out_dir): piece.name for piece in pieces}
+        futures = {pool.submit(_make_piece, piece, machine, out_dir, 1000 + number): piece.name
+                   for number, piece in enumerate(pieces, start=1)}
         for future in as_completed(futures):
             made[futures[future]] = future.result()
             progress.advance()

@@ -8,13 +8,16 @@ RS-274/NGC (LinuxCNC's dialect), which :func:`parse_program` reads:
 * G0 (rapid), G1 (feed) with X, Y, Z, absolute (G90), mm (G21), XY plane
   (G17), feed per minute (G94) F; G54 to G59; G43 H (tool length offset),
   G49; G40 (no cutter compensation), G80 (no canned cycle), G64 P (path
-  blending within a tolerance, mm); G53 G0 Z (a rapid in machine
+  blending, within a tolerance P mm where given); G53 G0 Z (a rapid in machine
   coordinates: read as straight up, out of the work frame); T, M6 (tool
   change); S, M3, M5 (spindle); M7, M8, M9 (coolant); M2, M30; N line
-  numbers, comments in parentheses or after ";", "%" delimiters.
+  numbers, an O program number alone on its line, comments in parentheses or
+  after ";", "%" delimiters.
 
 Every program starts with the safety line ``G21 G90 G17 G94 G40 G80 G64 P<t>``
-(t: ``chord_tolerance_mm``), changes the tool only where the next operation's
+(t: ``chord_tolerance_mm``; the ``fanuc`` post writes G64 without P, and wraps
+the program between "%" lines with an O program number after the first),
+changes the tool only where the next operation's
 differs, runs the configured coolant (``coolant``: M8 flood, M7 mist or air
 blast, nothing dry) while cutting, and ends with the spindle and coolant off,
 the length offset cancelled and the spindle raised to the machine's top of
@@ -155,11 +158,17 @@ def _tool_words(tool: Tool) -> str:
     return f"T{tool.number} {tool.kind} {tool.diameter_mm:.3f} mm, flutes {tool.flute_length_mm:.1f} mm"
 
 
-def program_text(piece: Piece, stock: Stock, mill: MillSettings,
-                 operations: list[toolpath.Operation]) -> tuple[str, dict]:
-    """The program that runs ``operations`` (from :func:`toolpath.plan`), and its statistics (see write_program)."""
+def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: list[toolpath.Operation],
+                 number: int = 1) -> tuple[str, dict]:
+    """The program that runs ``operations`` (from :func:`toolpath.plan`), and its statistics (see write_program);
+    ``number``: the program number of the ``fanuc`` post (O<number>)."""
     cutting = mill.cutting(piece.material)
     program = _Program(cutting, mill.rapid_mm_min)
+    if mill.post == "fanuc":
+        if not 1 <= number <= 9999:
+            raise ValueError(f"program number {number}: a Fanuc O number is 1 to 9999")
+        program.emit("%")
+        program.emit(f"O{number:04d} {_comment(piece.name)}")
     safe = stock.top_mm + mill.safe_height_mm
     x_size, y_size = stock.size_mm
     header = [
@@ -173,7 +182,8 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings,
     ] + ["tool " + _tool_words(op.tool) + f": {op.name}" for op in operations]
     for text in header:
         program.emit(_comment(text))
-    program.emit(f"G21 G90 G17 G94 G40 G80 G64 P{mill.chord_tolerance_mm:.4f}")
+    blending = f" P{mill.chord_tolerance_mm:.4f}" if mill.post == "linuxcnc" else ""
+    program.emit(f"G21 G90 G17 G94 G40 G80 G64{blending}")
     program.emit(mill.work_offset)
     program.emit("G49")
     per_operation = []
@@ -217,6 +227,8 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings,
     program.emit("G49")
     program.raise_to_machine_top()
     program.emit("M30")
+    if mill.post == "fanuc":
+        program.emit("%")
     stats = {
         "lines": len(program.lines),
         "moves": dict(program.counts),
@@ -227,16 +239,17 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings,
     return "\n".join(program.lines) + "\n", stats
 
 
-def write_program(path, piece: Piece, stock: Stock, mill: MillSettings) -> dict:
+def write_program(path, piece: Piece, stock: Stock, mill: MillSettings, number: int = 1) -> dict:
     """Plan and write the milling program of ``piece``.
 
     Returns statistics: "lines"; "moves" and "length_mm" ({"rapid", "feed"},
     mm); "minutes" (estimated: feed moves at their feed, rapids at
     rapid_mm_min, tool changes not counted); "operations" (per operation:
-    tool, cuts, feed_moves, feed_length_mm, minutes).
+    tool, cuts, feed_moves, feed_length_mm, minutes). ``number``: the program
+    number of the ``fanuc`` post.
     """
     operations = toolpath.plan(piece, stock, mill)
-    text, stats = program_text(piece, stock, mill, operations)
+    text, stats = program_text(piece, stock, mill, operations, number)
     with atomic_path(path) as temporary:
         temporary.write_text(text)
     return stats
@@ -250,6 +263,7 @@ _PLAIN_LINE = re.compile(r"(?:[A-Z][-+]?(?:\d+\.?\d*|\.\d+) ?)+")
 _G_CODES = {0, 1, 17, 21, 40, 43, 49, 53, 54, 55, 56, 57, 58, 59, 64, 80, 90, 94}
 _M_CODES = {2, 3, 5, 6, 7, 8, 9, 30}
 _LETTERS = set("GMNTSFHPXYZ")
+_PROGRAM_NUMBER = re.compile(r"O\d{1,4}")
 
 
 def _strip_comments(text: str, where: str) -> str:
@@ -332,8 +346,8 @@ class _Modal:
             self.spindle = self.speed
         if "H" in seen and offsets != [43]:
             raise ValueError(f"{where}: H without G43")
-        if ("P" in seen) != (64 in g_codes):
-            raise ValueError(f"{where}: G64 needs its path tolerance P (mm), and P belongs to G64 only")
+        if "P" in seen and 64 not in g_codes:
+            raise ValueError(f"{where}: P (a path tolerance) belongs to G64 only")
         if offsets == [43]:
             self.length_offset = int(seen.get("H", self.tool if self.tool is not None else 0))
             self.position[2] = math.nan
@@ -395,6 +409,10 @@ def parse_program(text: str) -> list[Move]:
         if not code.strip():
             continue
         where = f"line {number}"
+        if _PROGRAM_NUMBER.fullmatch(code.strip()):
+            if moves or state.tool is not None:
+                raise ValueError(f"{where}: a program number after the program's start")
+            continue
         if state.ended:
             raise ValueError(f"{where}: {code.strip()!r} after the end of the program (M2/M30)")
         axes: list = [None, None, None]

@@ -42,6 +42,7 @@ class MillSettings:
     finish_allowance_mm: float
     finishing_stepover_mm: float
     safe_height_mm: float
+    post: str  # linuxcnc or fanuc
     work_offset: str
     chord_tolerance_mm: float
     rapid_mm_min: float
@@ -81,7 +82,7 @@ class MillSettings:
             tools=tools, roughing_tool=roughing, rest_tools=tuple(rest), finishing_tool=split.finishing_tool,
             stepdown_mm=values["stepdown_mm"], roughing_stepover=values["roughing_stepover"],
             finish_allowance_mm=values["finish_allowance_mm"], finishing_stepover_mm=values["finishing_stepover_mm"],
-            safe_height_mm=values["safe_height_mm"], work_offset=values["work_offset"],
+            safe_height_mm=values["safe_height_mm"], post=values["post"], work_offset=values["work_offset"],
             chord_tolerance_mm=values["chord_tolerance_mm"], rapid_mm_min=values["rapid_mm_min"],
             coolant=values["coolant"], verify_pitch_mm=values["verify_pitch_mm"],
             cutting_default=CuttingData(**cutting["default"]),

@@ -1,8 +1,8 @@
 """The ``package`` stage: a job's files gathered under their archive names, the manifest, the sheet, the archive.
 
 Archive layout: ``volume.npz`` (the layered volume as it will be made),
-``film.png`` (where the job has a film); for the mill ``pieces/<piece>.ngc``,
-``.step`` and ``.stl`` and ``assembly.step``; for the printer ``job.3mf``,
+``film.png`` (where the job has a film); for the mill ``pieces/<piece>.ngc`` (``.nc``: Fanuc),
+``.step`` and ``.stl``, ``assembly.step``, ``tools.tbl`` and ``tools.json``; for the printer ``job.3mf``,
 ``meshes/<material>.stl`` and ``slices/slice_NNNNN.png``. A mill archive is
 re-assembled from its own STLs (:func:`sssfab.fab.reassembly.reassemble`) before
 it is kept: the pieces must give the block back exactly.
