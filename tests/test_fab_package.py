@@ -494,7 +494,9 @@ def test_material_colours_follow_the_names():
         assert np.linalg.norm(np.subtract(unnamed[name], unnamed["red_resin"])) >= 0.3
     twice = material_colours(("white", "white-2", "black"))
     assert len(set(twice.values())) == 3 and min(max(rgb) for rgb in twice.values()) > 0  # distinct, none black
-    assert material_colours(MATERIALS) == dict(zip(MATERIALS, PALETTE[:3]))  # no colour names: the palette
+    # no colour names: the palette, in the names' order, whatever the order they are listed in
+    assert material_colours(MATERIALS) == dict(zip(sorted(MATERIALS), PALETTE[:3]))
+    assert material_colours(MATERIALS[::-1]) == material_colours(MATERIALS)
 
 
 def test_mill_sheet_draws_each_material_in_its_colour():

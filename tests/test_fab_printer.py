@@ -275,10 +275,42 @@ def test_bad_volumes_and_parameters_are_rejected(tmp_path):
     three = LayeredVolume(NAMES + ("wax",), volume.materials, volume.boundaries, (VOXEL,) * 3)
     with pytest.raises(ValueError, match="two basis materials"):
         printer.print_stack(three, "resin", 0.3)
-    with pytest.raises(ValueError, match="x extent"):
-        printer.write_printer_job(volume, "resin", printer.PrinterParams(0.1, 0.3, 0.3), tmp_path)
+    resin_colour = printer._hex_colour(material_colours(NAMES)["resin"])
+    with pytest.raises(ValueError, match="reads as empty"):
+        printer.write_printer_job(volume, "resin", printer.PrinterParams(0.1, 0.1, 0.3, empty_colour=resin_colour),
+                                  tmp_path)
     with pytest.raises(ValueError, match="slice_mm must be positive"):
         printer.PrinterParams(0.0, 0.1, 0.3)
+
+
+def test_slices_at_the_printers_layers_and_dpi_sample_the_voxels_and_leave_the_overhang_empty(tmp_path):
+    """0.027 mm slices of 600 x 300 dpi over 0.1 mm voxels: neither divides the other, so each pixel takes the
+    voxel at its centre, and the pixels whose centre overhangs the block are empty (black)."""
+    volume = random_volume(11, ny=5, nx=6, steps=10)
+    params = printer.PrinterParams(slice_mm=0.027, pixel_mm=(25.4 / 600, 25.4 / 300), cap_mm=0.3)
+    report = printer.write_printer_job(volume, "resin", params, tmp_path)["slices"]
+    stack = printer.print_stack(volume, "resin", 0.3)
+    voxels = voxelise(volume, stack.cap_steps)  # [y, x, from the top of the cap]
+    width, depth, height = stack.extent_mm  # 0.6 x 0.5 x 1.3 mm
+    assert (report["width_px"], report["height_px"], report["count"]) == (15, 6, 49)  # ceil(0.6 / 0.0423), ...
+    assert report["dpi"] == [600.0, 300.0] and not report["refines_voxels"]
+    palette = material_colours(NAMES)
+    colours = np.array([np.rint(255 * np.array(palette[name])) for name in NAMES] + [[0, 0, 0]])
+    x = (np.arange(15) + 0.5) * params.pixel_mm[0]
+    y = depth - (np.arange(6) + 0.5) * params.pixel_mm[1]
+    empty = 0
+    for s in range(49):
+        image = np.asarray(Image.open(tmp_path / "slices" / f"slice_{s:05d}.png"))
+        assert Image.open(tmp_path / "slices" / f"slice_{s:05d}.png").info["dpi"] == pytest.approx((600, 300), abs=0.01)
+        z = (s + 0.5) * 0.027
+        k = int(np.floor((height - z) / VOXEL + 1e-9))
+        for r in range(6):
+            for c in range(15):
+                beyond = x[c] >= width or y[r] < 0 or z >= height
+                expected = 2 if beyond else voxels[int(y[r] / VOXEL), int(x[c] / VOXEL), k]
+                assert np.array_equal(image[r, c], colours[expected]), (s, r, c)
+                empty += beyond
+    assert report["empty_pixels"] == empty > 0 and report["empty_colour"] == "#000000"
 
 
 def test_3mf_loads_in_trimesh(tmp_path):

@@ -136,9 +136,6 @@ def run_config(**sections):
      "fabrication.mill.finishing_tool: tool 2 (ball, 200 mm) is wider than the block it cuts, 4 x 4 mm"),
     ({"fabrication": {"mill": {}, "printer": {"cap_mm": 0.3}, "film": {}}},
      "fabrication.printer.cap_mm = 0.3 mm is not a whole number of z steps hardware.voxel_mm[2] = 0.5 mm"),
-    ({"fabrication": {"mill": {}, "printer": {"cap_mm": 0.5, "slice_mm": 0.4}, "film": {}}},
-     "the printed height hardware.volume_mm[2] + fabrication.printer.cap_mm = 4.5 mm is not a whole number of "
-     "slices fabrication.printer.slice_mm = 0.4 mm"),
 ])
 def test_checks_across_sections(sections, message):
     (problem,) = config.problems(run_config(**sections))

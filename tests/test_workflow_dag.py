@@ -15,12 +15,15 @@ import re
 import shutil
 import subprocess
 import sys
+import zipfile
+from io import BytesIO
 from pathlib import Path
 
 import numpy as np
 import OpenEXR
 import pytest
 import yaml
+from PIL import Image
 from sssfab import config, io
 from sssfab.gamut import Gamut
 from sssfab.volume import LayeredVolume
@@ -128,6 +131,18 @@ def test_a_run_writes_its_index_pointing_at_the_keyed_outputs(made):
         link = made / "results" / "runs" / "tiny" / stage
         assert link.resolve() == (made / entry["dir"]).resolve()
     assert index["config"]["hardware"]["n_layers"] == 2
+
+
+def test_the_printer_archive_describes_its_slices(made):
+    keys = keys_of(made, "tiny")
+    with zipfile.ZipFile(made / f"results/package/{keys['package']}/job.zip") as job:
+        manifest = json.loads(job.read("manifest.json"))
+        slicing = manifest["printer"]["slicing"]
+        first = Image.open(BytesIO(job.read(manifest["printer"]["slices"][0])))
+    assert first.size == (slicing["width_px"], slicing["height_px"])
+    assert first.info["dpi"] == pytest.approx(tuple(slicing["dpi"]), abs=0.01)
+    assert sorted(slicing["colours"]) == ["red", "white"] and slicing["empty_colour"] == "#000000"
+    assert slicing["slice_mm"] == 0.1 and slicing["pixel_mm"] == [0.1, 0.1] and "tray" in slicing["build_frame"]
 
 
 def test_the_stages_receive_their_config_sections_as_params(made):

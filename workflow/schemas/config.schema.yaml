@@ -801,15 +801,29 @@ properties:
             type: [string, "null"]
             default: null
           slice_mm:
-            description: Thickness of one slice image (mm).
+            description: >
+              Thickness of one slice image (mm): the printer's own layer (for
+              example 0.027 mm); need not divide the volume's z step.
             type: number
             exclusiveMinimum: 0
             default: 0.1
           pixel_mm:
-            description: Pixel pitch of the slice images (mm).
-            type: number
-            exclusiveMinimum: 0
+            description: >
+              Pixel pitch of the slice images (mm), one number or [x, y] (a
+              printer of 600 x 300 dpi: [0.04233, 0.08467]); need not divide
+              the volume's columns.
+            oneOf:
+              - {type: number, exclusiveMinimum: 0}
+              - {type: array, items: {type: number, exclusiveMinimum: 0}, minItems: 2, maxItems: 2}
             default: 0.1
+          empty_colour:
+            description: >
+              Colour (#rrggbb) of the slice pixels where nothing is printed: the
+              part of a last column, row or slice beyond the block. Voxel
+              printers read black as empty; no material may take it.
+            type: string
+            pattern: "^#[0-9a-fA-F]{6}$"
+            default: "#000000"
           cap_mm:
             description: Thickness of the resin cap printed over a support top layer and removed after printing (mm).
             type: number

@@ -221,6 +221,26 @@ properties:
         type: array
         minItems: 1
         items: {$ref: "#/$defs/file"}
+      slicing:
+        description: >
+          How the slices are made: slice thickness and pixel size (mm; x, y),
+          resolution (dpi), image size (px), the order, the image rows, the
+          build frame, each material's colour and the empty colour.
+        type: object
+        additionalProperties: false
+        required: [slice_mm, pixel_mm, dpi, width_px, height_px, order, image_rows, build_frame, colours,
+                   empty_colour]
+        properties:
+          slice_mm: {$ref: "#/$defs/positive"}
+          pixel_mm: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 2, maxItems: 2}
+          dpi: {type: array, items: {$ref: "#/$defs/positive"}, minItems: 2, maxItems: 2}
+          width_px: {type: integer, minimum: 1}
+          height_px: {type: integer, minimum: 1}
+          order: {type: string}
+          image_rows: {type: string}
+          build_frame: {type: string}
+          colours: {type: object, additionalProperties: {type: string, pattern: "^#[0-9A-F]{6}$"}}
+          empty_colour: {type: string, pattern: "^#[0-9A-F]{6}$"}
       cap:
         description: A layer printed on top of the block for printing only, removed after printing.
         type: object

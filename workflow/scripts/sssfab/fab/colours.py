@@ -1,7 +1,8 @@
 """One display colour per basis material (assembly STEP, 3MF, slices, pictures).
 
-Colours are sRGB in [0, 1] and follow from the materials' names alone, so a
-material keeps its colour across every file of a job. A material named for a
+Colours are sRGB in [0, 1] and follow from the materials' names alone (not
+from the order they are listed in), so a material keeps its colour across every
+file of a job and every job of the same materials. A material named for a
 colour ("white", "red", or a part of its name between ``_``, ``-`` or ``.``
 such as "red_resin"; any CSS colour name) is drawn in that colour; one named
 "translucent", "transparent" or "clear" in a pale glass blue; any other in
@@ -46,12 +47,12 @@ def material_colours(names) -> dict[str, tuple[float, float, float]]:
     """Material name -> sRGB in [0, 1] (module docstring); ValueError when the palette runs out."""
     names = list(names)
     colours = {}
-    for name in names:
+    for name in sorted(names):
         colour = named_colour(name)
         if colour is not None and colour not in colours.values():
             colours[name] = colour
     free = [c for c in PALETTE if all(np.linalg.norm(np.subtract(c, taken)) >= MIN_DISTANCE for taken in colours.values())]
-    unnamed = [name for name in names if name not in colours]
+    unnamed = sorted(name for name in names if name not in colours)
     if len(unnamed) > len(free):
         raise ValueError(
             f"{len(unnamed)} materials without a colour name; the palette has {len(free)} colours unlike the named ones"

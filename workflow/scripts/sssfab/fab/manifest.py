@@ -186,12 +186,13 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
     ("sssfab" among them); extra: optionally "envelope_mm" (the machine's
     working range); for the mill "programs" (piece name -> {"lines", "minutes",
     "spindle_rpm", "feed_mm_min", "plunge_mm_min"}) and "milling" ({"work_offset",
-    "coolant", "workholding"}); for the printer "cap" ({"material", "thickness_mm"}).
+    "coolant", "workholding"}); for the printer "slicing" (the slices' geometry and
+    colours, :func:`sssfab.fab.printer.write_slices`) and "cap" ({"material", "thickness_mm"}).
     """
     extra = dict(extra or {})
-    unknown = sorted(set(extra) - {"envelope_mm", "cap", "programs", "milling"})
+    unknown = sorted(set(extra) - {"envelope_mm", "cap", "programs", "milling", "slicing"})
     if unknown:
-        raise ValueError(f"extra: unknown key(s) {unknown}: expected envelope_mm, cap, programs, milling")
+        raise ValueError(f"extra: unknown key(s) {unknown}: expected envelope_mm, cap, programs, milling, slicing")
     if kind != hardware.kind:
         raise ValueError(f"kind {kind!r} differs from hardware.kind {hardware.kind!r}")
     machine = {"name": hardware.name, "kind": hardware.kind, "voxel_mm": list(hardware.voxel_mm),
@@ -239,6 +240,8 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
             "meshes": [{"material": name, "file": file} for name, file in files["meshes"].items()],
             "slices": list(files["slices"]),
         }
+        if "slicing" in extra:
+            manifest["printer"]["slicing"] = dict(extra["slicing"])
         if "cap" in extra:
             manifest["printer"]["cap"] = {"material": extra["cap"]["material"],
                                           "thickness_mm": float(extra["cap"]["thickness_mm"])}

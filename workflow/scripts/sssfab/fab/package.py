@@ -84,10 +84,14 @@ def _printer_contents(machine: PrinterParams, cad_report: dict, cad_dir: Path) -
     files.update({f"slices/{path.name}": path for path in slices})
     files["job.3mf"] = cad_dir / job["files"]["3mf"]
     cap = job["cap"]
+    slicing = {key: job["slices"][key] for key in ("slice_mm", "pixel_mm", "dpi", "width_px", "height_px", "order",
+                                                    "image_rows", "build_frame", "colours", "empty_colour")}
+    extra = {"slicing": slicing}
+    if cap["present"]:
+        extra["cap"] = {"material": cap["material"], "thickness_mm": cap["thickness_mm"]}
     return JobContents(
         roles={"model_3mf": "job.3mf", "meshes": meshes, "slices": [f"slices/{path.name}" for path in slices]},
-        files=files,
-        extra={"cap": {"material": cap["material"], "thickness_mm": cap["thickness_mm"]}} if cap["present"] else {},
+        files=files, extra=extra,
     )
 
 

@@ -22,9 +22,12 @@ on it, so there are no T-junctions. Where two parts of one solid touch along an 
 faces on that edge), the edge is split at its midpoint into one edge per part
 (the parts are kept apart), so every edge of a mesh has exactly two faces.
 
-Slices: slice 0 lies on the tray; a pixel holds the material at the centre of
-its pixel-by-slice cell (a centre on a layer boundary takes the material below
-it). Row 0 of an image is at y = Y, so an image is the top view.
+Slices, at the printer's own slice thickness and pixel pitch (x, y): slice 0
+lies on the tray; a pixel holds the material at the centre of its
+pixel-by-slice cell (a centre on a layer boundary takes the material below it),
+and the empty colour where that centre lies beyond the block (the part of a
+last column, row or slice that overhangs it). Row 0 of an image is at y = Y,
+so an image is the top view.
 """
 
 from __future__ import annotations
@@ -62,32 +65,38 @@ VOLUME_TOLERANCE = 1e-9
 
 @dataclass(frozen=True)
 class PrinterParams:
-    """The config's ``fabrication.printer`` section: slice thickness, pixel size and resin cap thickness (mm), and
-    the material the printer builds with (``resin``; None: the volume's first)."""
+    """The config's ``fabrication.printer`` section: slice thickness, pixel size (x, y; one number is both) and
+    resin cap thickness (mm), the material the printer builds with (``resin``; None: the volume's first) and the
+    colour of the pixels where nothing is printed."""
 
     slice_mm: float
-    pixel_mm: float
+    pixel_mm: float | tuple[float, float]
     cap_mm: float
     resin: str | None = None
+    empty_colour: str = "#000000"
 
     def __post_init__(self):
-        config.with_defaults("fabrication.printer", asdict(self))
+        pitch = self.pixel_mm if isinstance(self.pixel_mm, (list, tuple)) else (self.pixel_mm, self.pixel_mm)
+        object.__setattr__(self, "pixel_mm", tuple(float(v) for v in pitch))
+        config.with_defaults("fabrication.printer", dict(asdict(self), pixel_mm=list(self.pixel_mm)))
 
     @classmethod
     def from_config(cls, section: dict) -> "PrinterParams":
         return cls(**config.with_defaults("fabrication.printer", section))
 
+    @property
+    def dpi(self) -> tuple[float, float]:
+        """The slice images' resolution (x, y), dots per inch."""
+        return (25.4 / self.pixel_mm[0], 25.4 / self.pixel_mm[1])
+
     def block_problems(self, block_mm: tuple[float, float], hardware) -> list[str]:
         """What keeps this printer from a block of ``block_mm`` (x, y) in mm on ``hardware``'s grid: the cap must
-        be whole z steps, the block whole pixels, its printed height (with the cap) whole slices."""
-        z_step, height = hardware.voxel_mm[2], hardware.volume_mm[2] + self.cap_mm
-        checks = [(self.cap_mm, z_step, f"{SECTION}.cap_mm = {self.cap_mm:g} mm", f"z steps hardware.voxel_mm[2] = "
-                   f"{z_step:g} mm"),
-                  (height, self.slice_mm, f"the printed height hardware.volume_mm[2] + {SECTION}.cap_mm = {height:g} mm",
-                   f"slices {SECTION}.slice_mm = {self.slice_mm:g} mm")]
-        checks += [(length, self.pixel_mm, f"the block's {axis} extent {length:g} mm",
-                    f"pixels {SECTION}.pixel_mm = {self.pixel_mm:g} mm") for axis, length in zip("xy", block_mm)]
-        return [f"{what} is not a whole number of {of}" for value, step, what, of in checks if not _whole(value, step)]
+        be whole z steps (slices and pixels need not fit the block: beyond it they are empty)."""
+        z_step = hardware.voxel_mm[2]
+        if _whole(self.cap_mm, z_step):
+            return []
+        return [f"{SECTION}.cap_mm = {self.cap_mm:g} mm is not a whole number of z steps hardware.voxel_mm[2] = "
+                f"{z_step:g} mm"]
 
     def material_problems(self, names) -> list[str]:
         """What keeps ``names``, the basis materials, from being this printer's resin and support."""
@@ -661,15 +670,21 @@ def write_stl(path, mesh: MaterialMesh) -> None:
 
 
 def slice_grid(stack: PrintStack, params: PrinterParams) -> tuple[int, int, int]:
-    """Slice images' width and height (pixels) and the number of slices; ValueError unless whole."""
+    """Slice images' width and height (pixels) and the number of slices: enough to cover the block (cap
+    included), the last column, row or slice reaching past it where the block is not a whole number of them."""
     width_mm, depth_mm, height_mm = stack.extent_mm
-    return (_whole_steps(width_mm, params.pixel_mm, "the block's x extent"),
-            _whole_steps(depth_mm, params.pixel_mm, "the block's y extent"),
-            _whole_steps(height_mm, params.slice_mm, "the printed height (volume and cap)"))
+    return tuple(max(1, math.ceil(length / step - GRID_TOLERANCE * max(1.0, length / step)))
+                 for length, step in ((width_mm, params.pixel_mm[0]), (depth_mm, params.pixel_mm[1]),
+                                      (height_mm, params.slice_mm)))
+
+
+def _colour_bytes(hex_colour: str) -> np.ndarray:
+    return np.array([int(hex_colour[k:k + 2], 16) for k in (1, 3, 5)], np.uint8)
 
 
 def write_slices(stack: PrintStack, params: PrinterParams, directory, colours: dict) -> dict:
-    """One RGB PNG per slice (module docstring), each material in its colour; never black.
+    """One RGB PNG per slice (module docstring), each material in its colour, ``params.empty_colour`` where the
+    pixel's centre lies beyond the block; no material takes the empty colour.
 
     Returns the slice geometry, the colours, the pixel count of each material
     over all slices, and whether the slices refine the voxels exactly (then the
@@ -677,40 +692,50 @@ def write_slices(stack: PrintStack, params: PrinterParams, directory, colours: d
     """
     directory = Path(directory)
     width, height, n_slices = slice_grid(stack, params)
-    column_of_x = np.minimum(((np.arange(width) + 0.5) * params.pixel_mm / stack.column_mm[0]).astype(int),
-                             stack.columns[1] - 1)
-    row_of_y = np.minimum(((height - 0.5 - np.arange(height)) * params.pixel_mm / stack.column_mm[1]).astype(int),
-                          stack.columns[0] - 1)
-    palette = np.array([[int(round(255 * c)) for c in colours[name]] for name in stack.material_names], np.uint8)
-    if np.any(palette.max(axis=1) == 0):
-        raise ValueError("a material's slice colour is black, which voxel printers read as empty")
-    dpi = 25.4 / params.pixel_mm
-    counts = np.zeros(len(stack.material_names), np.int64)
+    width_mm, depth_mm, height_mm = stack.extent_mm
+    x = (np.arange(width) + 0.5) * params.pixel_mm[0]
+    y = depth_mm - (np.arange(height) + 0.5) * params.pixel_mm[1]  # row 0 at y = Y
+    column_of_x = np.minimum((x / stack.column_mm[0]).astype(int), stack.columns[1] - 1)
+    row_of_y = np.clip((y / stack.column_mm[1]).astype(int), 0, stack.columns[0] - 1)
+    outside = (y < 0)[:, None] | (x >= width_mm)[None, :]
+    empty = len(stack.material_names)
+    palette = np.array([[int(round(255 * c)) for c in colours[name]] for name in stack.material_names]
+                       + [_colour_bytes(params.empty_colour)], np.uint8)
+    if np.any(np.all(palette[:-1] == palette[-1], axis=1)):
+        raise ValueError(f"a material's slice colour is {SECTION}.empty_colour = {params.empty_colour}, which the "
+                         "printer reads as empty")
+    counts = np.zeros(empty + 1, np.int64)
     progress = Progress("cad: slices", n_slices, "slices")
     for s in range(n_slices):
-        depth_steps = stack.thickness_steps - (s + 0.5) * params.slice_mm / stack.z_step_mm
+        centre_mm = (s + 0.5) * params.slice_mm
+        depth_steps = stack.thickness_steps - centre_mm / stack.z_step_mm
         level = np.full(stack.columns + (1,), math.floor(depth_steps + GRID_TOLERANCE), np.int32)
         material = _material_below(stack.depths, stack.materials, level)[..., 0]
-        if np.any(material < 0):
+        if centre_mm < height_mm and np.any(material < 0):
             raise RuntimeError(f"slice {s}: a column has no material at depth {depth_steps} steps")
-        pixels = material[np.ix_(row_of_y, column_of_x)]
+        pixels = np.where(outside | (centre_mm >= height_mm), empty, material[np.ix_(row_of_y, column_of_x)])
         counts += np.bincount(pixels.ravel(), minlength=len(counts))
         with io.atomic_path(directory / f"slice_{s:05d}.png") as temporary:
-            Image.fromarray(palette[pixels]).save(temporary, dpi=(dpi, dpi), compress_level=1)
+            Image.fromarray(palette[pixels]).save(temporary, dpi=params.dpi, compress_level=1)
         progress.advance()
     for stale in directory.glob("slice_*.png"):
         if int(stale.stem.split("_")[1]) >= n_slices:
             stale.unlink()
     refines = all(abs(r - round(r)) <= GRID_TOLERANCE * r and round(r) >= 1 for r in (
-        stack.column_mm[0] / params.pixel_mm, stack.column_mm[1] / params.pixel_mm,
+        stack.column_mm[0] / params.pixel_mm[0], stack.column_mm[1] / params.pixel_mm[1],
         stack.z_step_mm / params.slice_mm))
     return {
         "directory": directory.name, "count": n_slices, "name_format": "slice_{:05d}.png",
         "order": "slice 0 on the build tray (Z from 0 to slice_mm), Z up",
-        "slice_mm": params.slice_mm, "pixel_mm": params.pixel_mm, "width_px": width, "height_px": height,
-        "image_rows": "row 0 at y = Y (top view)",
+        "slice_mm": params.slice_mm, "pixel_mm": list(params.pixel_mm), "dpi": [round(d, 3) for d in params.dpi],
+        "width_px": width, "height_px": height,
+        "image_rows": "row 0 at y = Y (top view); column 0 at x = 0",
+        "build_frame": "x, y (mm) from the block's corner, Z up from the build tray; the block's bottom face on the "
+                       "tray, its viewed face (then the cap, if any) on top",
         "colours": {name: _hex_colour(colours[name]) for name in stack.material_names},
+        "empty_colour": params.empty_colour.upper(),
         "pixel_counts": {name: int(c) for name, c in zip(stack.material_names, counts)},
+        "empty_pixels": int(counts[empty]),
         "refines_voxels": bool(refines),
     }
 
@@ -757,7 +782,7 @@ def write_printer_job(volume: LayeredVolume, resin: str, params: PrinterParams, 
     mark = time.perf_counter()
     slices = write_slices(stack, params, out_dir / "slices", colours)
     timings["slices_s"] = time.perf_counter() - mark
-    pixel_mm3 = params.pixel_mm**2 * params.slice_mm
+    pixel_mm3 = params.pixel_mm[0] * params.pixel_mm[1] * params.slice_mm
     slice_volumes = {name: count * pixel_mm3 for name, count in slices["pixel_counts"].items()}
     voxel_volumes = dict(zip(stack.material_names, stack.voxel_counts() * stack.voxel_mm3))
     slice_error = max(abs(slice_volumes[name] - voxel_volumes[name])

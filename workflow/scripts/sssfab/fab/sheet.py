@@ -355,6 +355,19 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
     return sections
 
 
+def _slicing_rows(slicing: dict | None) -> list[tuple[str, str]]:
+    """The slices' geometry and colours, for the printer's operator."""
+    if slicing is None:
+        return []
+    (px, py), (dx, dy) = slicing["pixel_mm"], slicing["dpi"]
+    colours = ", ".join(f"{_swatch(colour)} {html.escape(name)} {colour}" for name, colour in slicing["colours"].items())
+    return [("slice images", f"{slicing['width_px']} x {slicing['height_px']} px of {px:.5g} x {py:.5g} mm "
+                             f"({dx:g} x {dy:g} dpi), {slicing['slice_mm']:g} mm per slice; "
+                             f"{html.escape(slicing['image_rows'])}"),
+            ("build frame", html.escape(slicing["build_frame"])),
+            ("colours", f"{colours}; nothing printed: {slicing['empty_colour']}")]
+
+
 def _printer_sections(manifest: dict, colours: dict, volume: LayeredVolume | None) -> list[str]:
     if volume is None:
         raise ValueError("volume: a printer job's sheet shows a section of the layered volume; got none")
@@ -365,6 +378,7 @@ def _printer_sections(manifest: dict, colours: dict, volume: LayeredVolume | Non
         + [("slices", f"{len(printer['slices'])} images in print order: {html.escape(printer['slices'][0])} lies on "
                       f"the build tray (the block's bottom face), {html.escape(printer['slices'][-1])} is the top "
                       "slice")]
+        + _slicing_rows(printer.get("slicing"))
     )]
     cap = printer.get("cap")
     if cap:
