@@ -28,7 +28,8 @@ TOOLS = tool_table(TOOL_TABLE)
 PARAMS = {
     "roughing_tool": 1, "rest_tools": [2], "finishing_tool": 3, "stepdown_mm": 1.0, "roughing_stepover": 0.4,
     "finish_allowance_mm": 0.2, "finishing_stepover_mm": 0.2, "safe_height_mm": 5.0, "work_offset": "G54",
-    "cutting": {"default": {"spindle_rpm": 12000, "feed_mm_min": 1200, "plunge_mm_min": 300}}, "tools": TOOL_TABLE,
+    "cutting": {"default": {"surface_speed_m_min": 300, "chip_load_per_mm": 0.005, "plunge_fraction": 0.25}},
+    "tools": TOOL_TABLE,
 }
 
 
@@ -332,8 +333,16 @@ def test_program_layout(job):
     assert [line for line in code if line in ("M7", "M8")] == ["M7"] * 3  # the air blast after each change
     for number in (1, 2, 3):
         assert lines[lines.index(f"T{number} M6") + 1] == f"G43 H{number}"
-    assert "S12000 M3" in lines
-    assert {m.feed_mm_min for m in moves if m.kind == "feed"} == {300.0, 1200.0}
+    # Each tool at its own speed and feeds: 300 m/min on its circumference within 3000 to 24000 rpm, 0.005 mm
+    # per tooth per mm of diameter on its 2 flutes, plunging at a quarter of that.
+    speeds = {1: 15915, 2: 24000, 3: 24000}  # 6 mm, 3 mm, 2 mm ball
+    feeds = {1: 954.9, 2: 720.0, 3: 480.0}
+    for number in (1, 2, 3):
+        assert lines[lines.index(f"T{number} M6") + 2] == f"S{speeds[number]} M3"
+    assert {(m.tool, m.spindle_rpm) for m in moves if m.spindle_rpm > 0} == set(speeds.items())
+    for number in (1, 2, 3):
+        used = {m.feed_mm_min for m in moves if m.kind == "feed" and m.tool == number}
+        assert used <= {feeds[number], round(feeds[number] / 4, 1)} and feeds[number] in used
     safe = stock.top_mm + PARAMS["safe_height_mm"]
     for previous, move in zip(moves, moves[1:]):  # every XY rapid happens at the safe height
         if move.kind == "rapid" and (move.start[0], move.start[1]) != (move.end[0], move.end[1]):
@@ -521,7 +530,8 @@ def test_params_are_checked():
     stock = Stock.for_piece(piece, 1.0)
     for change, words in [({"stepdown_mm": -1}, ["stepdown_mm"]), ({"rest_tools": [9]}, ["rest_tools[0]", "9"]),
                           ({"roughing_tool": 3}, ["roughing_tool", "flat"]), ({"work_offset": "G92"}, ["work_offset"]),
-                          ({"cutting": {"default": {"spindle_rpm": 1}}}, ["cutting.default", "feed_mm_min"])]:
+                          ({"cutting": {"default": {"surface_speed_m_min": 1}}}, ["cutting.default", "chip_load"]),
+                          ({"spindle_rpm": [24000, 3000]}, ["spindle_rpm", "min < max"])]:
         with pytest.raises(ValueError) as error:
             toolpath.plan(piece, stock, mill(**change))
         for word in words:

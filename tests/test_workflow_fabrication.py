@@ -62,7 +62,9 @@ def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     # per piece on the manifest and the sheet: machining time, lines, cutting data; the set-up once
     programs = {piece["name"]: piece["program"] for piece in manifest["pieces"]}
     assert programs == {piece["name"]: {"lines": piece["program"]["lines"], "minutes": piece["program"]["minutes"],
-                                        **piece["cutting"]} for piece in cad["pieces"]}
+                                        "cutting": piece["cutting"]} for piece in cad["pieces"]}
+    assert all([entry["tool"] for entry in program["cutting"]] == piece["tools"]
+               for program, piece in zip(programs.values(), manifest["pieces"]))
     assert manifest["milling"]["work_offset"] == "G54" and manifest["milling"]["coolant"] == "air"
     sheet = (workdir / f"results/package/{keys['package']}/setup.html").read_text()
     assert "Set-up" in sheet and "no clamps" in sheet and "min at the programmed feeds" in sheet
@@ -76,7 +78,7 @@ def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
 def test_a_feed_change_reruns_only_the_programs_and_the_package(made):
     workdir, film = made
     feed = overrides(workdir, "feed", {"fabrication": {"mill": {"cutting": {"default": {
-        "spindle_rpm": 9000, "feed_mm_min": 800, "plunge_mm_min": 200}}}}})
+        "surface_speed_m_min": 200, "chip_load_per_mm": 0.004, "plunge_fraction": 0.2}}}}})
     assert set(planned(snakemake(workdir, TINY_MILL, film, feed))) == {"cad", "package", "all"}
 
 

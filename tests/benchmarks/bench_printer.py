@@ -1,7 +1,8 @@
 """Time and peak memory of a printer job for a heterogeneous 6-layer volume.
 
-Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_printer.py [columns]`` (default
-1000: the paper's 100 x 100 x 30 mm volume at 0.1 mm voxels). Prints figures; asserts nothing.
+Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_printer.py [columns] [--native]`` (default
+1000: the paper's 100 x 100 x 30 mm volume at 0.1 mm voxels; ``--native``: slices at a PolyJet printer's
+own 0.027 mm layers and 600 x 300 dpi instead of the voxels' 0.1 mm). Prints figures; asserts nothing.
 The volume alternates support and resin from the top (so it needs the resin cap); its
 five inner boundaries vary smoothly over the surface and are quantised to the 0.1 mm z grid,
 every layer at least one step thick.
@@ -23,6 +24,7 @@ VOXEL_MM = 0.1
 THICKNESS_MM = 30.0
 N_LAYERS = 6
 PARAMS = PrinterParams(slice_mm=0.1, pixel_mm=0.1, cap_mm=0.3)
+NATIVE = PrinterParams(slice_mm=0.027, pixel_mm=(25.4 / 600, 25.4 / 300), cap_mm=0.3)
 
 
 def smooth_volume(columns: int) -> LayeredVolume:
@@ -41,13 +43,14 @@ def smooth_volume(columns: int) -> LayeredVolume:
     return LayeredVolume(("support", "resin"), materials.copy(), boundaries * VOXEL_MM, (VOXEL_MM,) * 3)
 
 
-def main(columns: int) -> None:
+def main(columns: int, params: PrinterParams) -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s")
     volume = smooth_volume(columns)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     with tempfile.TemporaryDirectory() as out_dir:
         start = time.perf_counter()
-        report = write_printer_job(volume, "resin", PARAMS, out_dir)
+        report = write_printer_job(volume, "resin", params, out_dir)
+        slice_mb = sum(entry.stat().st_size for entry in os.scandir(os.path.join(out_dir, "slices"))) / 2**20
         elapsed = time.perf_counter() - start
         sizes = {name: os.path.getsize(os.path.join(out_dir, name)) / 2**20
                  for name in ("job.3mf", "resin.stl", "support.stl")}
@@ -61,10 +64,13 @@ def main(columns: int) -> None:
     checks = report["checks"]
     print(f"partition error {checks['partition_relative_error']:.2e}, overlap {checks['overlap_mm3']}, "
           f"slices match voxels: {checks['slices_match_voxels']}, passed: {checks['passed']}")
-    print(f"slices: {report['slices']['count']} of {report['slices']['width_px']} x {report['slices']['height_px']} px;"
-          f" cap {report['cap']}")
+    slices = report["slices"]
+    print(f"slices: {slices['count']} of {slices['width_px']} x {slices['height_px']} px, {slices['slice_mm']:g} mm, "
+          f"{slices['dpi'][0]:g} x {slices['dpi'][1]:g} dpi, {slice_mb:.0f} MB; cap {report['cap']}")
+    print(f"load average: {', '.join(f'{v:.2f}' for v in os.getloadavg())}")
     print("files (MB): " + ", ".join(f"{k} {v:.0f}" for k, v in sizes.items()))
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]) if len(sys.argv) > 1 else 1000)
+    arguments = [a for a in sys.argv[1:] if a != "--native"]
+    main(int(arguments[0]) if arguments else 1000, NATIVE if "--native" in sys.argv[1:] else PARAMS)

@@ -26,14 +26,18 @@ $defs:
     minItems: 3
     maxItems: 3
   cutting_data:
-    description: Cutting data of one material.
+    description: >
+      Cutting data of one material, from which each tool's follow
+      (sssfab.fab.mill.CuttingData.of): the surface speed (m/min), the chip
+      load per tooth per mm of tool diameter (mm/mm), and the plunge feed as a
+      fraction of the cutting feed.
     type: object
     additionalProperties: false
-    required: [spindle_rpm, feed_mm_min, plunge_mm_min]
+    required: [surface_speed_m_min, chip_load_per_mm, plunge_fraction]
     properties:
-      spindle_rpm: {type: number, exclusiveMinimum: 0}
-      feed_mm_min: {type: number, exclusiveMinimum: 0}
-      plunge_mm_min: {type: number, exclusiveMinimum: 0}
+      surface_speed_m_min: {type: number, exclusiveMinimum: 0, maximum: 2000}
+      chip_load_per_mm: {type: number, exclusiveMinimum: 0, maximum: 0.05}
+      plunge_fraction: {type: number, exclusiveMinimum: 0, maximum: 1}
   positive_range:
     description: "[min, max] (mm^-1); min < max."
     type: array
@@ -775,15 +779,34 @@ properties:
             type: number
             exclusiveMinimum: 0
             default: 0.2
+          spindle_rpm:
+            description: >
+              The spindle's speed range [min, max] (rpm): each tool runs at its
+              material's surface speed, held within it.
+            type: array
+            items: {type: number, exclusiveMinimum: 0}
+            minItems: 2
+            maxItems: 2
+            default: [3000, 24000]
+          max_feed_mm_min:
+            description: The fastest cutting feed the machine is run at (mm/min).
+            type: number
+            exclusiveMinimum: 0
+            default: 3000.0
           cutting:
-            description: Spindle speed and feeds; per material (by name) where given, else the default.
+            description: >
+              Cutting data per material (by name) where given, else the
+              default; each tool's spindle speed and feeds follow from it, its
+              diameter and its flutes (the defaults: rigid plastics and
+              machinable wax, a 6 mm two-flute end mill at about 16,000 rpm and
+              950 mm/min, a 0.5 mm ball at 24,000 rpm and 120 mm/min).
             type: object
             additionalProperties: false
             default: {}
             properties:
               default:
                 $ref: "#/$defs/cutting_data"
-                default: {spindle_rpm: 12000, feed_mm_min: 1200, plunge_mm_min: 300}
+                default: {surface_speed_m_min: 300, chip_load_per_mm: 0.005, plunge_fraction: 0.25}
               materials:
                 type: object
                 default: {}

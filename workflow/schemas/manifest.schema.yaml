@@ -173,13 +173,23 @@ properties:
           description: The piece's program at a glance (the machining time at its programmed feeds, min).
           type: object
           additionalProperties: false
-          required: [lines, minutes, spindle_rpm, feed_mm_min, plunge_mm_min]
+          required: [lines, minutes, cutting]
           properties:
             lines: {type: integer, minimum: 1}
             minutes: {type: number, minimum: 0}
-            spindle_rpm: {$ref: "#/$defs/positive"}
-            feed_mm_min: {$ref: "#/$defs/positive"}
-            plunge_mm_min: {$ref: "#/$defs/positive"}
+            cutting:
+              description: Each tool's spindle speed (rpm) and feeds (mm/min) in the piece's material.
+              type: array
+              minItems: 1
+              items:
+                type: object
+                additionalProperties: false
+                required: [tool, spindle_rpm, feed_mm_min, plunge_mm_min]
+                properties:
+                  tool: {type: integer, minimum: 0}
+                  spindle_rpm: {$ref: "#/$defs/positive"}
+                  feed_mm_min: {$ref: "#/$defs/positive"}
+                  plunge_mm_min: {$ref: "#/$defs/positive"}
   milling:
     description: How the pieces are set up on the mill (the same for every piece).
     type: object

@@ -15,6 +15,7 @@ from __future__ import annotations
 import logging
 import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict
 from functools import singledispatch
 from pathlib import Path
 
@@ -60,14 +61,12 @@ def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path, number: int):
         problems = "; ".join(verification["problems"][:5])
         raise ValueError(f"piece {piece.name}: its program {files['gcode']} fails verification: {problems}")
     used = sorted({operation["tool"] for operation in stats["operations"]})
-    cutting = mill.cutting(piece.material)
     report = {
         "name": piece.name,
         "files": files,
         "stock_mm": [*stock.size_mm, stock.top_mm],
         "tools": used,
-        "cutting": {"spindle_rpm": cutting.spindle_rpm, "feed_mm_min": cutting.feed_mm_min,
-                    "plunge_mm_min": cutting.plunge_mm_min},
+        "cutting": [{"tool": number, **asdict(mill.cutting(mill.tools[number], piece.material))} for number in used],
         "solid": check,
         "program": stats,
         "verification": verification,

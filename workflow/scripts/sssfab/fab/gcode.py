@@ -26,7 +26,8 @@ travel (``G53 G0 Z0.0000``) before M30.
 The milling settings are the config's (:class:`sssfab.fab.mill.MillSettings`):
 the tools, the safe height above the stock top (every rapid across the piece
 happens there), the work offset, the coolant, the rapid speed of the time
-estimate and the cutting data of the piece's material.
+estimate and each tool's cutting data in the piece's material
+(:meth:`sssfab.fab.mill.MillSettings.cutting`), set at its tool change.
 
 A cut is reached by a rapid to the safe height, across, and down to just
 above the material near its first point, then a plunge at the plunge feed
@@ -89,9 +90,10 @@ def _number(q: int) -> str:
 class _Program:
     """Lines of a program being written, its modal state and what its moves add up to."""
 
-    def __init__(self, cutting: CuttingData, rapid_mm_min: float):
+    def __init__(self, rapid_mm_min: float):
         self.lines: list[str] = []
-        self.cutting, self.rapid_mm_min = cutting, rapid_mm_min
+        self.cutting: CuttingData | None = None  # the tool's in the spindle
+        self.rapid_mm_min = rapid_mm_min
         self.position: list[int | None] = [None, None, None]  # in units of 10^-DECIMALS mm; None: unknown
         self.motion: str | None = None
         self.feed: float | None = None
@@ -154,6 +156,11 @@ def _comment(text: str) -> str:
     return "(" + text.replace("(", "[").replace(")", "]") + ")"
 
 
+def _cutting_words(cutting: CuttingData) -> str:
+    return (f"spindle {cutting.spindle_rpm:.0f} rpm, feed {cutting.feed_mm_min:.1f} mm/min, plunge "
+            f"{cutting.plunge_mm_min:.1f} mm/min")
+
+
 def _tool_words(tool: Tool) -> str:
     return f"T{tool.number} {tool.kind} {tool.diameter_mm:.3f} mm, flutes {tool.flute_length_mm:.1f} mm"
 
@@ -162,8 +169,7 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
                  number: int = 1) -> tuple[str, dict]:
     """The program that runs ``operations`` (from :func:`toolpath.plan`), and its statistics (see write_program);
     ``number``: the program number of the ``fanuc`` post (O<number>)."""
-    cutting = mill.cutting(piece.material)
-    program = _Program(cutting, mill.rapid_mm_min)
+    program = _Program(mill.rapid_mm_min)
     if mill.post == "fanuc":
         if not 1 <= number <= 9999:
             raise ValueError(f"program number {number}: a Fanuc O number is 1 to 9999")
@@ -177,9 +183,9 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
         f"stock {x_size:.3f} x {y_size:.3f} x {stock.top_mm:.3f} mm (x, y, Z)",
         f"work offset {mill.work_offset}: origin at the stock corner x = y = 0, Z = 0 on the table "
         "under the flat side, Z up; units mm",
-        f"safe height Z {safe:.3f} mm; spindle {cutting.spindle_rpm:.0f} rpm, feed "
-        f"{cutting.feed_mm_min:.1f} mm/min, plunge {cutting.plunge_mm_min:.1f} mm/min; coolant: {mill.coolant}",
-    ] + ["tool " + _tool_words(op.tool) + f": {op.name}" for op in operations]
+        f"safe height Z {safe:.3f} mm; coolant: {mill.coolant}",
+    ] + ["tool " + _tool_words(op.tool) + f": {op.name}; " + _cutting_words(mill.cutting(op.tool, piece.material))
+         for op in operations]
     for text in header:
         program.emit(_comment(text))
     blending = f" P{mill.chord_tolerance_mm:.4f}" if mill.post == "linuxcnc" else ""
@@ -197,7 +203,9 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
             program.emit(f"T{tool.number} M6")
             program.emit(f"G43 H{tool.number}")
             program.forget_position()
-            program.emit(f"S{cutting.spindle_rpm:.0f} M3")
+            program.cutting = mill.cutting(tool, piece.material)
+            program.feed = None
+            program.emit(f"S{program.cutting.spindle_rpm:.0f} M3")
             if mill.coolant in COOLANT_ON:
                 program.emit(COOLANT_ON[mill.coolant])
             spindle_tool = tool.number

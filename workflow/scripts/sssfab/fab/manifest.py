@@ -185,7 +185,7 @@ def build_manifest(kind, hardware: Hardware, block_mm, pieces, stock_sizes, tool
     order, slice 0 on the build tray); config_hash: the stage's key; versions: package -> version
     ("sssfab" among them); extra: optionally "envelope_mm" (the machine's
     working range); for the mill "programs" (piece name -> {"lines", "minutes",
-    "spindle_rpm", "feed_mm_min", "plunge_mm_min"}) and "milling" ({"work_offset",
+    "cutting": per tool {"tool", "spindle_rpm", "feed_mm_min", "plunge_mm_min"}}) and "milling" ({"work_offset",
     "coolant", "workholding"}); for the printer "slicing" (the slices' geometry and
     colours, :func:`sssfab.fab.printer.write_slices`) and "cap" ({"material", "thickness_mm"}).
     """

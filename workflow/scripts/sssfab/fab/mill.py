@@ -10,6 +10,7 @@ with messages naming the full config key.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 from .. import config
@@ -21,12 +22,34 @@ WORK_OFFSETS = ("G54", "G55", "G56", "G57", "G58", "G59")
 
 
 @dataclass(frozen=True)
+class MaterialCutting:
+    """How one material is cut (the schema's ``cutting_data``): surface speed (m/min), chip load per tooth per mm
+    of tool diameter (mm/mm), plunge feed as a fraction of the cutting feed."""
+
+    surface_speed_m_min: float
+    chip_load_per_mm: float
+    plunge_fraction: float
+
+
+@dataclass(frozen=True)
 class CuttingData:
-    """Spindle speed (rpm) and feeds (mm/min) of one material."""
+    """Spindle speed (rpm) and feeds (mm/min) of one tool in one material."""
 
     spindle_rpm: float
     feed_mm_min: float
     plunge_mm_min: float
+
+    @classmethod
+    def of(cls, tool: Tool, material: MaterialCutting, spindle_rpm: tuple[float, float],
+           max_feed_mm_min: float) -> "CuttingData":
+        """The spindle speed at the material's surface speed on the tool's circumference, n = 1000 v / (pi D),
+        held within the spindle's range; the feed n z f_z of its z flutes at the chip load f_z = c D per tooth,
+        at most the machine's; the plunge feed its fraction of that. Whole rpm, feeds to 0.1 mm/min."""
+        rpm = min(max(1000.0 * material.surface_speed_m_min / (math.pi * tool.diameter_mm), spindle_rpm[0]),
+                  spindle_rpm[1])
+        rpm = float(round(rpm))
+        feed = round(min(rpm * tool.flutes * material.chip_load_per_mm * tool.diameter_mm, max_feed_mm_min), 1)
+        return cls(rpm, feed, round(material.plunge_fraction * feed, 1))
 
 
 @dataclass(frozen=True)
@@ -48,8 +71,10 @@ class MillSettings:
     rapid_mm_min: float
     coolant: str  # dry, flood, mist or air
     verify_pitch_mm: float
-    cutting_default: CuttingData
-    cutting_materials: dict[str, CuttingData]
+    spindle_rpm: tuple[float, float]
+    max_feed_mm_min: float
+    cutting_default: MaterialCutting
+    cutting_materials: dict[str, MaterialCutting]
     split: SplitSettings
 
     @classmethod
@@ -69,6 +94,8 @@ class MillSettings:
             if tools[number].flute_length_mm < values["stepdown_mm"]:
                 problems.append(f"{SECTION}.{key}: tool {number}'s flutes ({tools[number].flute_length_mm} mm) are "
                                 f"shorter than {SECTION}.stepdown_mm = {values['stepdown_mm']}")
+        if values["spindle_rpm"][0] >= values["spindle_rpm"][1]:
+            problems.append(f"{SECTION}.spindle_rpm: the range {values['spindle_rpm']} must have min < max")
         roughing = chosen.get("roughing_tool")
         if roughing is not None and roughing.kind != "flat":
             problems.append(f"{SECTION}.roughing_tool: tool {roughing.number} is a ball end mill; roughing needs a "
@@ -85,8 +112,9 @@ class MillSettings:
             safe_height_mm=values["safe_height_mm"], post=values["post"], work_offset=values["work_offset"],
             chord_tolerance_mm=values["chord_tolerance_mm"], rapid_mm_min=values["rapid_mm_min"],
             coolant=values["coolant"], verify_pitch_mm=values["verify_pitch_mm"],
-            cutting_default=CuttingData(**cutting["default"]),
-            cutting_materials={name: CuttingData(**data) for name, data in cutting["materials"].items()},
+            spindle_rpm=tuple(values["spindle_rpm"]), max_feed_mm_min=values["max_feed_mm_min"],
+            cutting_default=MaterialCutting(**cutting["default"]),
+            cutting_materials={name: MaterialCutting(**data) for name, data in cutting["materials"].items()},
             split=split,
         )
 
@@ -104,9 +132,10 @@ class MillSettings:
                 f"block it cuts, {block_mm[0]:g} x {block_mm[1]:g} mm; choose one of at most {side:g} mm"
                 for key, tool in chosen if tool.diameter_mm > side]
 
-    def cutting(self, material: str) -> CuttingData:
-        """The cutting data of ``material`` (``cutting.materials``), else the default."""
-        return self.cutting_materials.get(material, self.cutting_default)
+    def cutting(self, tool: Tool, material: str) -> CuttingData:
+        """The spindle speed and feeds of ``tool`` in ``material`` (``cutting.materials``, else the default)."""
+        return CuttingData.of(tool, self.cutting_materials.get(material, self.cutting_default), self.spindle_rpm,
+                              self.max_feed_mm_min)
 
     @property
     def roughing_tools(self) -> tuple[Tool, ...]:

@@ -69,7 +69,7 @@ def _mill_contents(machine: MillSettings, cad_report: dict, cad_dir: Path) -> Jo
         tools={name: [machine.tools[number] for number in entry["tools"]] for name, entry in made.items()},
         extra={"envelope_mm": machine.split.envelope_mm,
                "programs": {name: {"lines": entry["program"]["lines"], "minutes": entry["program"]["minutes"],
-                                   **entry["cutting"]} for name, entry in made.items()},
+                                   "cutting": entry["cutting"]} for name, entry in made.items()},
                "milling": {"work_offset": machine.work_offset, "coolant": machine.coolant,
                            "workholding": manifest.WORKHOLDING}},
     )

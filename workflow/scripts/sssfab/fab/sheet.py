@@ -303,9 +303,9 @@ def _program_words(program: dict | None) -> str:
     """A piece's program at a glance: its machining time, lines and cutting data."""
     if program is None:
         return ""
-    return (f": {program['minutes']:.0f} min at the programmed feeds, {program['lines']} lines; spindle "
-            f"{program['spindle_rpm']:.0f} rpm, feed {program['feed_mm_min']:g} mm/min, plunge "
-            f"{program['plunge_mm_min']:g} mm/min")
+    tools = "; ".join(f"T{entry['tool']} at {entry['spindle_rpm']:.0f} rpm, feed {entry['feed_mm_min']:g}, plunge "
+                      f"{entry['plunge_mm_min']:g} mm/min" for entry in program["cutting"])
+    return f": {program['minutes']:.0f} min at the programmed feeds, {program['lines']} lines; {tools}"
 
 
 def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
