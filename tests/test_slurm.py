@@ -56,7 +56,8 @@ pytestmark = [
 
 PARTITION = "sssfab-test"  # not the default partition: a job gets it only through the profile's setting
 FIRST_STATUS_CHECK_S = 2  # the plugin's first squeue this long after a submission, then every 10 s more
-MIN_JOB_AGE_S = 300  # squeue lists a finished job this long; the plugin wants >= 3 * FIRST_STATUS_CHECK_S
+MIN_JOB_AGE_S = 1800  # squeue lists a finished job this long (longer than the run); the plugin wants >= 3 *
+# FIRST_STATUS_CHECK_S
 STARTUP_S = 30
 RUN_TIMEOUT_S = 300
 SLURM_ENV_PREFIXES = ("SLURM_", "SBATCH_", "SRUN_", "SQUEUE_", "SINFO_")

@@ -165,13 +165,13 @@ def test_a_made_config_plans_nothing(made):
 
 def test_changing_a_mapping_setting_reruns_the_mapping_and_what_follows_only(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "more-probes", {"homogeneous": {"n_probe": 8}})))
-    assert set(jobs) == {"homogeneous", "cad", "package", "evaluate", "verify", "all"}
+    assert set(jobs) == {"homogeneous", "cad", "package", "evaluate", "all"}
     assert jobs["homogeneous"].isdisjoint({keys_of(made, "tiny")["homogeneous"]})
 
 
 def test_changing_the_layer_count_reruns_the_gamut_and_what_follows_but_not_calibrate(made):
     jobs = planned(snakemake(made, TINY, overrides(made, "three-layers", {"hardware": {"n_layers": 3}})))
-    assert set(jobs) == {"gamut", "homogeneous", "cad", "package", "evaluate", "verify", "all"}
+    assert set(jobs) == {"gamut", "homogeneous", "cad", "package", "evaluate", "all"}
     assert jobs["gamut"].isdisjoint({keys_of(made, "tiny")["gamut"]})
 
 
@@ -236,7 +236,7 @@ def test_a_sweep_shares_the_stages_its_variants_agree_on(made):
     # two-marble is the tiny config already made: only the other variants' new stages run,
     # and the two three-layer variants share one gamut
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
-        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3, "verify": 3, "compare": 0}  # compare has no key
+        "gamut": 1, "homogeneous": 3, "cad": 3, "package": 3, "evaluate": 3, "compare": 0}  # compare has no key
     assert {keys_of(made, "tiny")["gamut"]}.isdisjoint(jobs["gamut"])
 
 
@@ -256,7 +256,7 @@ def test_a_sweep_is_compared_and_a_change_to_one_variant_reruns_that_variant_onl
         variants, skin={"target": {"preset": "skin2"}, "homogeneous": {"n_probe": 8}})})
     jobs = planned(snakemake(made, TINY, changed))
     assert {rule: len(keys) for rule, keys in jobs.items() if rule != "all"} == {
-        "homogeneous": 1, "cad": 1, "package": 1, "evaluate": 1, "verify": 1, "compare": 0}
+        "homogeneous": 1, "cad": 1, "package": 1, "evaluate": 1, "compare": 0}
     assert jobs["homogeneous"].isdisjoint({skin["homogeneous"]})
     assert NOTHING_TO_DO in snakemake(made, TINY, sweep)  # changed back: nothing reruns
 

@@ -34,7 +34,7 @@ def made(tmp_path_factory):
 def test_the_job_archive_holds_verified_programs_and_re_assembles(made):
     workdir, _ = made
     keys = keys_of(workdir, "tiny-mill")
-    assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package", "evaluate", "verify"}
+    assert set(keys) == {"calibrate", "gamut", "homogeneous", "split", "cad", "film", "package", "evaluate"}
     archive = workdir / f"results/package/{keys['package']}/job.zip"
     manifest = job_archive.verify_package(archive)
     assert manifest["kind"] == "mill" and manifest["config_hash"] == keys["package"]
@@ -85,7 +85,7 @@ def test_a_feed_change_reruns_only_the_programs_and_the_package(made):
 def test_a_finishing_tool_change_reruns_the_split(made):
     workdir, film = made
     tool = overrides(workdir, "tool", {"fabrication": {"mill": {"finishing_tool": 4}}})
-    assert set(planned(snakemake(workdir, TINY_MILL, film, tool))) == {"split", "cad", "package", "evaluate", "verify", "all"}
+    assert set(planned(snakemake(workdir, TINY_MILL, film, tool))) == {"split", "cad", "package", "evaluate", "all"}
 
 
 def test_a_film_resolution_change_reruns_only_the_film_and_the_package(made):

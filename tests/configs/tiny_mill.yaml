@@ -30,4 +30,4 @@ evaluate:
   image_px: 9  # a small patch: the renders of the homogeneous target are checked, not studied
 
 verify:
-  photons: 1000  # the check runs and is compared; its noise is not studied
+  enabled: false  # checked on the heterogeneous tiny run (tests/test_workflow_heterogeneous.py)

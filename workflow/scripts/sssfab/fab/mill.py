@@ -1,7 +1,8 @@
 """The milling machine's settings: the config's ``fabrication.mill`` section as one checked object.
 
 :class:`MillSettings` holds the tool table and the tools each operation uses,
-the cutting data per material, how the programs cut and how they are checked;
+the cutting data per material (each tool's speed and feeds follow, :meth:`MillSettings.cutting`),
+the controller dialect, how the programs cut and how they are checked;
 its :attr:`~MillSettings.split` part (:class:`sssfab.fab.split.SplitSettings`)
 is what the split stage reads, so that a change of the feeds does not split
 the layers again. Every check the schema cannot express is made once, here,
