@@ -175,6 +175,14 @@ def _mcx_seed(seed: int, channel: int, run: int) -> int:
     return int(state % np.uint32(2**31 - 2)) + 1
 
 
+def _time_gate(sigma_a, eta: float) -> float:
+    """MCX's time gate (s): the time light takes along a path by which every weight is below WEIGHT_CUTOFF in
+    the least absorbing material, at most _MAX_PATH_MM (see WEIGHT_CUTOFF)."""
+    min_sigma_a = float(np.min(sigma_a))
+    max_path_mm = min(_MAX_PATH_MM, math.log(1.0 / WEIGHT_CUTOFF) / min_sigma_a) if min_sigma_a > 0 else _MAX_PATH_MM
+    return max_path_mm * eta / _SPEED_OF_LIGHT_MM_S
+
+
 def _mcx_config(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_photons, mcx_seed, energy_check) -> dict:
     """The MCX configuration of one channel: layers sigma_a, sigma_s [n_layers] (mm^-1), thickness (mm).
 
@@ -194,9 +202,7 @@ def _mcx_config(sigma_a, sigma_s, thickness, eta, voxel_mm, lateral_mm, n_photon
     prop[1:, 1] = sigma_s
     prop[1:, 2] = 0.0  # isotropic phase function
     prop[1:, 3] = eta
-    min_sigma_a = float(np.min(sigma_a))
-    max_path_mm = min(_MAX_PATH_MM, math.log(1.0 / WEIGHT_CUTOFF) / min_sigma_a) if min_sigma_a > 0 else _MAX_PATH_MM
-    time_gate = max_path_mm * eta / _SPEED_OF_LIGHT_MM_S
+    time_gate = _time_gate(sigma_a, eta)
     return {
         "nphoton": int(n_photons),
         "vol": vol,
@@ -528,10 +534,7 @@ def simulate_pixel_light(labels, sigma_a, sigma_s_prime, eta, voxel_mm, pixel, e
         prop = np.zeros((len(sigma_a) + 1, 4), dtype=np.float32)
         prop[0] = (0.0, 0.0, 1.0, 1.0)
         prop[1:] = np.stack([sigma_a[:, c], sigma_s[:, c], np.zeros(len(sigma_a)), np.full(len(sigma_a), eta)], 1)
-        min_sigma_a = float(sigma_a[:, c].min())
-        max_path_mm = min(_MAX_PATH_MM, math.log(1.0 / WEIGHT_CUTOFF) / min_sigma_a) if min_sigma_a > 0 \
-            else _MAX_PATH_MM
-        time_gate = max_path_mm * eta / _SPEED_OF_LIGHT_MM_S
+        time_gate = _time_gate(sigma_a[:, c], eta)
         done, run = 0, 0
         while done < n_photons:
             batch = min(MAX_PHOTONS_PER_RUN, n_photons - done)
