@@ -307,6 +307,34 @@ def test_undercut_within_scallop_and_what_the_tool_cannot_reach(job):
     assert report["undercut_mm"]["p99"] == pytest.approx(np.percentile(left, 99))
 
 
+def _edge_band_left(piece) -> tuple[float, dict]:
+    """The most material left within 0.15 mm of the footprint's edges, and the program's verify report."""
+    stock = Stock.for_piece(piece, 1.0)
+    moves = gcode.parse_program(gcode.program_text(piece, stock, MILL, toolpath.plan(piece, stock, MILL))[0])
+    report = machining.verify(piece, moves, stock, MILL, 0.05)
+    zmap = machining.simulate(moves, TOOLS, stock, 0.05)
+    xs, ys = zmap.coordinates()
+    xx, yy = np.meshgrid(xs, ys)
+    left = zmap.heights - piece.machining_heights().at(xx, yy)
+    edge = np.minimum(np.minimum(xx, xs[-1] - xx), np.minimum(yy, ys[-1] - yy))
+    return float(left[edge <= 0.15].max()), report
+
+
+def test_finishing_runs_past_the_edges_and_leaves_no_lip(monkeypatch):
+    """A surface rising steeply from its edges (slope 0.65): the finishing lines run on past the edges, so
+    the whole face, edges included, is within the boundary tolerance (0.02 mm); lines ending on the edges
+    would leave a lip of a quarter millimetre there."""
+    jj, ii = np.mgrid[0:11, 0:13].astype(float)
+    heights = 1.0 + 2.5 * np.sin(np.pi * ii / 12) * np.sin(np.pi * jj / 10)
+    piece = Piece("dome", 1, "marble", "bottom", 5.0, Heightfield(5.0 - heights, (1.0, 1.0)))
+    lip, report = _edge_band_left(piece)
+    assert report["ok"], report["problems"]
+    assert lip <= 0.02 and report["undercut_mm"]["max"] <= 0.02
+    monkeypatch.setattr(toolpath, "_edge_overrun", lambda *args: (0.0, math.inf))
+    ending_on_edges, _ = _edge_band_left(piece)
+    assert ending_on_edges > 0.2
+
+
 def test_stats_agree_with_the_parsed_moves(job):
     _, _, path, stats, moves, _ = job
     known = [m for m in moves if np.all(np.isfinite(m.start)) and np.all(np.isfinite(m.end))]
@@ -348,6 +376,37 @@ def test_program_layout(job):
         if move.kind == "rapid" and (move.start[0], move.start[1]) != (move.end[0], move.end[1]):
             assert move.start[2] == pytest.approx(safe, abs=1e-4) and move.end[2] == pytest.approx(safe, abs=1e-4)
     assert all(re.fullmatch(r"-?\d+\.\d{4}", word[1:]) for line in code for word in line.split() if word[0] in "XYZ")
+
+
+def test_a_program_is_safe_for_any_block_within_the_stock_tolerance(tmp_path):
+    """The stock is the thinnest purchasable block that holds the piece even at its thinnest; the program
+    starts from the thickest, so both extremes verify (no rapid in material, every pass within the step
+    down). A program planned for the nominal block alone is caught on the thickest."""
+    piece = heterogeneous_piece()
+    top = float(piece.machining_heights().nodes.max())
+    stock = Stock.for_piece(piece, 1.0, heights_mm=(3, 4, 5, 6, 8, 10), tolerance_mm=0.5)
+    assert top + 1.5 <= stock.top_mm and stock.top_mm in (3, 4, 5, 6, 8, 10)
+    assert stock.top_mm - 1 < top + 1.5  # the thinnest that holds it
+    path = tmp_path / "toleranced.ngc"
+    gcode.write_program(path, piece, stock, MILL)
+    text = path.read_text()
+    assert f"safe for any block up to {stock.max_top_mm:.3f} mm" in text
+    moves = gcode.parse_program(text)
+    for block in (stock.max_top_mm, stock.top_mm, stock.min_top_mm):
+        report = machining.verify(piece, moves, Stock(stock.size_mm, block), MILL, 0.05)
+        assert report["ok"], (block, report["problems"])
+        assert report["stock_top_mm"] == block and report["rapids"]["max_removed_mm"] == 0.0
+        assert max(report["depth_of_cut_mm"][t.number] for t in MILL.roughing_tools) <= MILL.stepdown_mm + 5e-4
+    nominal = gcode.parse_program(gcode.program_text(piece, Stock(stock.size_mm, stock.top_mm), MILL,
+                                                     toolpath.plan(piece, Stock(stock.size_mm, stock.top_mm),
+                                                                   MILL))[0])
+    report = machining.verify(piece, nominal, stock, MILL, 0.05)  # judged on the thickest block
+    assert not report["ok"] and report["stock_top_mm"] == stock.max_top_mm
+    assert any("more than stepdown_mm" in problem for problem in report["problems"]), report["problems"]
+    with pytest.raises(ValueError, match=r"needs stock at least .* fabrication.mill.stock_heights_mm is 4"):
+        Stock.for_piece(piece, 1.0, heights_mm=(3, 4), tolerance_mm=0.5)
+    with pytest.raises(ValueError, match="outside the stock"):
+        stock.as_bought(stock.max_top_mm + 0.1)
 
 
 def test_flat_top_piece_verifies(tmp_path):

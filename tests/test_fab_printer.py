@@ -219,9 +219,26 @@ def test_job_files_agree_with_the_voxels(tmp_path):
     for name, (_, surface) in objects.items():
         assert surface.is_watertight and surface.volume == pytest.approx(exact[name], rel=1e-9)
 
-    # STL per material (single precision).
+    # STL per material (single precision), watertight in a reader that merges equal positions: the parts of
+    # a solid that touch along an edge (the random volume has many) lie 1 um apart at its midpoint.
+    meshes = {mesh.name: mesh for mesh in printer.material_meshes(printer.print_stack(volume, "resin", 0.3))}
     for name in NAMES:
-        assert trimesh.load(tmp_path / f"{name}.stl").volume == pytest.approx(exact[name], rel=1e-6)
+        stl = trimesh.load(tmp_path / f"{name}.stl")  # vertices merged by position
+        assert stl.is_watertight and stl.is_winding_consistent
+        mesh = meshes[name]
+        assert len(mesh.midpoints) > 0
+        assert not trimesh.Trimesh(mesh.vertices, mesh.faces).is_watertight  # the midpoints on the edge merge
+        apart = mesh.parts_apart(printer.STL_SEPARATION_MM)
+        moved = np.linalg.norm(apart - mesh.vertices, axis=1)
+        assert np.allclose(moved[mesh.midpoints], printer.STL_SEPARATION_MM) and moved.sum() == pytest.approx(
+            printer.STL_SEPARATION_MM * len(mesh.midpoints))
+        # Each moved midpoint, inward, takes from its part at most a cone of its faces' area times the distance.
+        separated = trimesh.Trimesh(apart, mesh.faces, process=False)
+        assert stl.volume == pytest.approx(separated.volume, rel=1e-6)
+        touching = np.isin(mesh.faces, mesh.midpoints).any(axis=1)
+        bound = printer.STL_SEPARATION_MM * trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).area_faces[
+            touching].sum() / 3.0
+        assert 0.0 < exact[name] - separated.volume <= bound
     assert (tmp_path / "job.json").is_file()
 
 

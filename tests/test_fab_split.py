@@ -258,16 +258,23 @@ def test_pieces_have_one_flat_side_and_the_minimal_thickness(made):
 
 
 def test_stock_and_envelope(made):
+    """Each piece's stock: its footprint, the thinnest listed thickness that holds it with the allowance at
+    the thinnest within the tolerance; the thickest block must fit the machine's travel."""
     *_, pieces = made
-    allowance = 1.0
+    heights = (2.0, 3.0, 4.0, 6.0, 9.0)
+    settings = split.SplitSettings.from_config({"stock_allowance_mm": 1.0, "stock_heights_mm": list(heights),
+                                                "stock_tolerance_mm": 0.25})
     for piece in pieces:
-        x, y, z = split.stock_size_mm(piece, allowance)
-        assert (x, y) == (NX * VOXEL[0], NY * VOXEL[1])
-        depth_range = piece.thickness().nodes.max()
-        assert z == pytest.approx(depth_range + allowance, abs=1e-12)
-    split.check_envelope(pieces, allowance, (660.0, 460.0, 610.0))
+        stock = settings.stock(piece)
+        assert stock.size_mm == (NX * VOXEL[0], NY * VOXEL[1])
+        needed = piece.thickness().nodes.max() + 1.25
+        assert stock.top_mm == min(h for h in heights if h >= needed)
+        assert stock.max_top_mm == stock.top_mm + 0.25
+    split.check_envelope(pieces, settings)
+    tight = split.SplitSettings.from_config({"stock_heights_mm": list(heights), "stock_tolerance_mm": 0.25,
+                                             "envelope_mm": [660.0, 460.0, 5.0]})
     with pytest.raises(ValueError, match="piece layer2"):
-        split.check_envelope(pieces[3:], allowance, (660.0, 460.0, 5.0))
+        split.check_envelope(pieces[3:], tight)
 
 
 def test_pieces_file_round_trip(made, tmp_path):

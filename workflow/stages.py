@@ -134,7 +134,7 @@ TABLE = [
           runs=lambda cfg: heterogeneous(cfg) and cfg["texture"]["enabled"], category="Heterogeneous mapping"),
     Stage("split", params={"hardware": "hardware", "mill": ("fabrication.mill", (
               "envelope_mm", "min_piece_mm", "max_boundary_shift_mm", "boundary_tolerance_mm", "stock_allowance_mm",
-              "tools", "finishing_tool"))},
+              "stock_heights_mm", "stock_tolerance_mm", "tools", "finishing_tool"))},
           inputs={"volume": ("{volume}", "volume")},
           outputs={"pieces": Output("pieces.npz"), "volume": Output("volume.npz"),
                    "report": Output("split.json", caption="metrics"),

@@ -671,10 +671,30 @@ properties:
             exclusiveMinimum: 0
             default: 0.02
           stock_allowance_mm:
-            description: Raw stock left above a piece's highest point, faced off by the program (mm).
+            description: >
+              Raw stock left above a piece's highest point in the thinnest
+              block within stock_tolerance_mm, faced off by the program (mm).
             type: number
             exclusiveMinimum: 0
             default: 1.0
+          stock_heights_mm:
+            description: >
+              The block thicknesses one can buy (mm): each piece is milled from
+              the thinnest that holds it with the allowance and the tolerance;
+              empty: a block made to the piece's exact height. The footprint
+              is sawn to the piece's (x, y).
+            type: array
+            items: {type: number, exclusiveMinimum: 0}
+            default: [3, 4, 5, 6, 8, 10, 12, 15, 20, 25, 30, 35, 40, 45, 50, 60, 70, 80, 90, 100, 110, 120, 130,
+                      140, 150, 175, 200, 250, 300]
+          stock_tolerance_mm:
+            description: >
+              How much thinner or thicker (mm) a block may be than its nominal
+              thickness: the programs start from the thickest, so that every
+              cut stays within stepdown_mm and every rapid clears the block.
+            type: number
+            minimum: 0
+            default: 0.5
           tools:
             description: >
               The tool changer's end mills (the paper's machine holds 16, from 6

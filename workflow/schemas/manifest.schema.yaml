@@ -194,11 +194,15 @@ properties:
     description: How the pieces are set up on the mill (the same for every piece).
     type: object
     additionalProperties: false
-    required: [work_offset, coolant, workholding]
+    required: [work_offset, coolant, workholding, stock_tolerance_mm]
     properties:
       work_offset: {enum: [G54, G55, G56, G57, G58, G59]}
       coolant: {enum: [dry, flood, mist, air]}
       workholding: {type: string}
+      stock_tolerance_mm:
+        description: How much thinner or thicker a block may be than its stock_mm (mm); the programs are safe for all.
+        type: number
+        minimum: 0
   assembly_step:
     description: STEP of the whole stack, each piece placed by its to_stack and coloured by its material.
     $ref: "#/$defs/file"

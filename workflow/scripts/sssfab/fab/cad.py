@@ -53,7 +53,7 @@ def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path, number: int):
     solids.require_valid(check, piece.name)
     solids.write_step(out_dir / files["step"], solid, piece.name)
     solids.write_stl(out_dir / files["stl"], piece)
-    stock = machining.Stock.for_piece(piece, mill.split.stock_allowance_mm)
+    stock = mill.split.stock(piece)
     stats = gcode.write_program(out_dir / files["gcode"], piece, stock, mill, number)
     moves = gcode.parse_program((out_dir / files["gcode"]).read_text())
     verification = machining.verify(piece, moves, stock, mill, mill.verify_pitch_mm)
@@ -65,6 +65,7 @@ def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path, number: int):
         "name": piece.name,
         "files": files,
         "stock_mm": [*stock.size_mm, stock.top_mm],
+        "stock_tolerance_mm": stock.tolerance_mm,
         "tools": used,
         "cutting": [{"tool": number, **asdict(mill.cutting(mill.tools[number], piece.material))} for number in used],
         "solid": check,

@@ -24,8 +24,8 @@ the length offset cancelled and the spindle raised to the machine's top of
 travel (``G53 G0 Z0.0000``) before M30.
 
 The milling settings are the config's (:class:`sssfab.fab.mill.MillSettings`):
-the tools, the safe height above the stock top (every rapid across the piece
-happens there), the work offset, the coolant, the rapid speed of the time
+the tools, the safe height above the top of the thickest block within the
+stock's tolerance (every rapid across the piece happens there), the work offset, the coolant, the rapid speed of the time
 estimate and each tool's cutting data in the piece's material
 (:meth:`sssfab.fab.mill.MillSettings.cutting`), set at its tool change.
 
@@ -175,12 +175,13 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
             raise ValueError(f"program number {number}: a Fanuc O number is 1 to 9999")
         program.emit("%")
         program.emit(f"O{number:04d} {_comment(piece.name)}")
-    safe = stock.top_mm + mill.safe_height_mm
+    safe = stock.max_top_mm + mill.safe_height_mm
     x_size, y_size = stock.size_mm
     header = [
         "sssfab milling program",
         f"piece {piece.name}: layer {piece.layer}, material {piece.material}, flat side {piece.flat}",
-        f"stock {x_size:.3f} x {y_size:.3f} x {stock.top_mm:.3f} mm (x, y, Z)",
+        f"stock {x_size:.3f} x {y_size:.3f} x {stock.top_mm:.3f} mm (x, y, Z), thickness within +-"
+        f"{stock.tolerance_mm:.3f} mm: safe for any block up to {stock.max_top_mm:.3f} mm",
         f"work offset {mill.work_offset}: origin at the stock corner x = y = 0, Z = 0 on the table "
         "under the flat side, Z up; units mm",
         f"safe height Z {safe:.3f} mm; coolant: {mill.coolant}",

@@ -67,24 +67,63 @@ PAIRS_PER_CHUNK = 1 << 16
 
 @dataclass(frozen=True)
 class Stock:
-    """The raw block: the footprint [0, X] x [0, Y] (``size_mm``) from Z = 0 to ``top_mm`` (mm)."""
+    """The raw block: the footprint [0, X] x [0, Y] (``size_mm``) from Z = 0 to ``top_mm`` (mm).
+
+    ``top_mm`` is the nominal thickness; a block as bought may be up to
+    ``tolerance_mm`` thinner or thicker. Programs are planned for the thickest
+    (:attr:`max_top_mm`): their first level, approach and safe height start
+    from it, so that every cut stays within the step down and every rapid
+    clears the block for any thickness within the tolerance.
+    """
 
     size_mm: tuple[float, float]
     top_mm: float
+    tolerance_mm: float = 0.0
 
     def __post_init__(self):
         if len(self.size_mm) != 2 or not all(np.isfinite(self.size_mm)) or min(self.size_mm) <= 0:
             raise ValueError(f"stock size_mm = {self.size_mm}: expected two positive lengths (x, y)")
         if not (np.isfinite(self.top_mm) and self.top_mm > 0):
             raise ValueError(f"stock top_mm = {self.top_mm}: expected a positive height")
+        if not 0 <= self.tolerance_mm < self.top_mm:
+            raise ValueError(f"stock tolerance_mm = {self.tolerance_mm}: expected a length >= 0 below the "
+                             f"thickness {self.top_mm}")
+
+    @property
+    def max_top_mm(self) -> float:
+        """The thickest block within the tolerance (mm)."""
+        return self.top_mm + self.tolerance_mm
+
+    @property
+    def min_top_mm(self) -> float:
+        """The thinnest block within the tolerance (mm)."""
+        return self.top_mm - self.tolerance_mm
+
+    def as_bought(self, top_mm: float) -> "Stock":
+        """The block as it is on the table, ``top_mm`` thick (within the tolerance)."""
+        if not self.min_top_mm - 1e-9 <= top_mm <= self.max_top_mm + 1e-9:
+            raise ValueError(f"a block of {top_mm} mm is outside the stock's {self.top_mm} +- {self.tolerance_mm} mm")
+        return Stock(self.size_mm, float(top_mm))
 
     @classmethod
-    def for_piece(cls, piece: Piece, allowance_mm: float) -> "Stock":
-        """The footprint of ``piece`` up to its highest point plus ``allowance_mm``."""
+    def for_piece(cls, piece: Piece, allowance_mm: float, heights_mm=(), tolerance_mm: float = 0.0) -> "Stock":
+        """The block ``piece`` is milled from: even the thinnest within ``tolerance_mm`` leaves ``allowance_mm``
+        above the piece's highest point. Its thickness is the thinnest of ``heights_mm`` (the thicknesses one
+        can buy) that does; with none given, exactly that much."""
         if not allowance_mm >= 0:
             raise ValueError(f"stock allowance_mm = {allowance_mm}: expected a length >= 0")
-        top = float(piece.machining_heights().nodes.max()) + allowance_mm
-        return cls(tuple(float(v) for v in piece.extent_mm), top)
+        if not tolerance_mm >= 0:
+            raise ValueError(f"stock tolerance_mm = {tolerance_mm}: expected a length >= 0")
+        needed = float(piece.machining_heights().nodes.max()) + allowance_mm + tolerance_mm
+        top = needed
+        if len(heights_mm):
+            fitting = [float(h) for h in heights_mm if h >= needed - 1e-9]
+            if not fitting:
+                raise ValueError(f"piece {piece.name}: needs stock at least {needed:.3f} mm thick (its highest point, "
+                                 f"the allowance {allowance_mm} mm and the tolerance {tolerance_mm} mm); the thickest "
+                                 f"of fabrication.mill.stock_heights_mm is {max(heights_mm)} mm")
+            top = min(fitting)
+        return cls(tuple(float(v) for v in piece.extent_mm), top, float(tolerance_mm))
 
 
 @dataclass(frozen=True)
@@ -270,9 +309,13 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
     "depth_of_cut_mm" (per tool, the deepest pass; for the roughing and rest
     tools at most stepdown_mm); "flute_engagement_mm" (per tool; at most its
     flute length); "positioning_moves" (moves from an unknown position, which
-    must be rapids above the stock); "pitch_mm", "moves", "passes".
+    must be rapids above the stock); "stock_top_mm", the block simulated: the
+    thickest within the stock's tolerance (the deepest first cuts, the highest
+    material under the rapids; the surface left is the same for any);
+    "pitch_mm", "moves", "passes".
     """
     tools = mill.tools
+    stock = stock.as_bought(stock.max_top_mm)
     zmap, passes, swept = _remove(moves, tools, stock, pitch_mm)
     xs, ys = zmap.coordinates()
     xx, yy = np.meshgrid(xs, ys)
@@ -322,6 +365,7 @@ def verify(piece: Piece, moves: "list[Move]", stock: Stock, mill: "MillSettings"
     return {
         "ok": not problems,
         "problems": problems,
+        "stock_top_mm": stock.top_mm,
         "pitch_mm": list(zmap.pitch_mm),
         "overcut_mm": overcut,
         "overcut_limit_mm": OVERCUT_LIMIT_MM,

@@ -71,7 +71,8 @@ def _mill_contents(machine: MillSettings, cad_report: dict, cad_dir: Path) -> Jo
                "programs": {name: {"lines": entry["program"]["lines"], "minutes": entry["program"]["minutes"],
                                    "cutting": entry["cutting"]} for name, entry in made.items()},
                "milling": {"work_offset": machine.work_offset, "coolant": machine.coolant,
-                           "workholding": manifest.WORKHOLDING}},
+                           "workholding": manifest.WORKHOLDING,
+                           "stock_tolerance_mm": machine.split.stock_tolerance_mm}},
     )
 
 

@@ -21,6 +21,9 @@ where neighbours are equal. Each face's outline carries every vertex that lies
 on it, so there are no T-junctions. Where two parts of one solid touch along an edge only (four
 faces on that edge), the edge is split at its midpoint into one edge per part
 (the parts are kept apart), so every edge of a mesh has exactly two faces.
+The 3MF keeps them apart by index; an STL, which has positions only, by
+moving each part's midpoint ``STL_SEPARATION_MM`` into that part, so that a
+reader that merges equal positions finds every edge in two faces too.
 
 Slices, at the printer's own slice thickness and pixel pitch (x, y): slice 0
 lies on the tray; a pixel holds the material at the centre of its
@@ -61,6 +64,9 @@ SECTION = "fabrication.printer"
 WALL_ROWS_PER_CHUNK = 64
 #: Relative tolerance of the job's volume checks.
 VOLUME_TOLERANCE = 1e-9
+#: How far (mm) an STL moves the midpoint of a split edge into its own part: 1 um, far below the printer's
+#: resolution and some 60 single-precision steps at 130 mm, so that no reader merges the two parts' midpoints.
+STL_SEPARATION_MM = 1e-3
 
 
 @dataclass(frozen=True)
@@ -369,12 +375,13 @@ def _ragged_arange(starts, counts, reverse):
 
 
 def _stair_mesh(stack: PrintStack, material: int):
-    """Closed stair surface of one material: vertices [n, 3] (mm, build frame) and faces [m, 3], outward."""
+    """Closed stair surface of one material: vertices [n, 3] (mm, build frame), faces [m, 3] (outward), and
+    the split edges' midpoints with their directions inward (:func:`_split_touching_edges`)."""
     ny, nx = stack.columns
     lattice = _Lattice(nx, ny, stack.cap_steps, stack.height_steps)
     cells = _horizontal_faces(stack, material)
     if len(cells[0]) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3), np.int64)
+        return np.zeros((0, 3)), np.zeros((0, 3), np.int64), np.zeros(0, np.int64), np.zeros((0, 3))
     h_level, h_orient, j0, j1, i0, i1 = _rectangles(*cells)
     x_wall = _walls(stack, material, "x")
     xi, xj0, xj1, x_top, x_bottom, x_state = _wall_strips(x_wall[0], x_wall[1], *x_wall[2:])
@@ -478,8 +485,10 @@ def _split_touching_edges(vertices, faces, n_lattice):
     (both outward normals point away from it), and each pair gets its own
     midpoint vertex, so the parts touch but share no edge. One axis at a time:
     a triangle has at most one lattice edge along each axis.
-    Returns (vertices, faces).
+    Returns (vertices, faces, midpoints, inward): the midpoint vertices and,
+    for each, the unit direction into its part (the quadrant's bisector).
     """
+    midpoints, inward = [np.zeros(0, np.int64)], [np.zeros((0, 3))]
     for axis in (2, 0, 1):
         ends = np.stack([faces, np.roll(faces, -1, axis=1)], axis=-1)  # [m, 3 edges, 2]
         candidate = np.all(ends < n_lattice, axis=-1)
@@ -522,19 +531,36 @@ def _split_touching_edges(vertices, faces, n_lattice):
             raise RuntimeError("stair mesh: the faces of a shared edge do not bound two quadrants")
         pair = np.where(first_with_third[:, None], [0, 1, 0, 1], [0, 1, 1, 0])
         midpoint = len(vertices) + 2 * np.arange(len(t))[:, None] + pair
+        outward = normal / np.linalg.norm(normal, axis=-1, keepdims=True)
+        bisector = -np.stack([(outward * (pair == q)[..., None]).sum(axis=1) for q in (0, 1)], axis=1)
+        midpoints.append(len(vertices) + np.arange(2 * len(t)))
+        inward.append((bisector / np.linalg.norm(bisector, axis=-1, keepdims=True)).reshape(-1, 3))
         vertices = np.vstack([vertices, np.repeat(0.5 * (vertices[u[:, 0]] + vertices[v[:, 0]]), 2, axis=0)])
         faces[t.ravel()] = np.column_stack([u.ravel(), midpoint.ravel(), w.ravel()])
         faces = np.vstack([faces, np.column_stack([midpoint.ravel(), v.ravel(), w.ravel()])])
-    return vertices, faces
+    return vertices, faces, np.concatenate(midpoints), np.concatenate(inward)
 
 
 @dataclass(frozen=True)
 class MaterialMesh:
-    """A material's solid as a closed triangle mesh in the build frame (mm)."""
+    """A material's solid as a closed triangle mesh in the build frame (mm).
+
+    ``midpoints``: the vertices that split an edge where two parts of the
+    solid touch (module docstring), ``inward`` [len(midpoints), 3] the unit
+    direction from each into its own part.
+    """
 
     name: str
     vertices: np.ndarray
     faces: np.ndarray
+    midpoints: np.ndarray
+    inward: np.ndarray
+
+    def parts_apart(self, distance_mm: float) -> np.ndarray:
+        """The vertices with each split edge's midpoints moved ``distance_mm`` into their own parts."""
+        vertices = self.vertices.copy()
+        vertices[self.midpoints] += distance_mm * self.inward
+        return vertices
 
     def volume_mm3(self) -> float:
         """Enclosed volume (mm^3), by the divergence theorem, in chunks."""
@@ -550,11 +576,11 @@ def material_meshes(stack: PrintStack) -> list[MaterialMesh]:
     meshes = []
     for index, name in enumerate(stack.material_names):
         start = time.perf_counter()
-        vertices, faces = _stair_mesh(stack, index)
+        vertices, faces, midpoints, inward = _stair_mesh(stack, index)
         if len(faces) == 0:
             log.info("no %s in the volume", name)
             continue
-        meshes.append(MaterialMesh(name, vertices, faces))
+        meshes.append(MaterialMesh(name, vertices, faces, midpoints, inward))
         log.info("mesh of %s: %d triangles, %d vertices (%.1f s)", name, len(faces), len(vertices),
                  time.perf_counter() - start)
     return meshes
@@ -664,9 +690,10 @@ def _write_rows(stream, row_format: str, rows: np.ndarray, batch: int = 1 << 16)
 
 
 def write_stl(path, mesh: MaterialMesh) -> None:
-    """Binary STL of one material's mesh."""
+    """Binary STL of one material's mesh, its touching parts ``STL_SEPARATION_MM`` apart (module docstring)."""
     with io.atomic_path(path) as temporary:
-        trimesh.Trimesh(mesh.vertices, mesh.faces, process=False).export(temporary, file_type="stl")
+        trimesh.Trimesh(mesh.parts_apart(STL_SEPARATION_MM), mesh.faces, process=False).export(temporary,
+                                                                                              file_type="stl")
 
 
 def slice_grid(stack: PrintStack, params: PrinterParams) -> tuple[int, int, int]:

@@ -332,6 +332,9 @@ def _mill_sections(manifest: dict, pieces: dict, colours: dict) -> list[str]:
             ("work offset", f"{milling['work_offset']}: x = y = 0 at the stock's front left corner (its lowest x and "
                             "y), Z = 0 on the table under the piece's flat side (touch off the table or the "
                             "spoil board the stock stands on)"),
+            ("stock", f"blocks of the thickness each piece lists, within +-{milling['stock_tolerance_mm']:g} mm "
+                      "(every program starts from the thickest: no rapid meets it, no cut is deeper than the step "
+                      "down), sawn to the piece's footprint; the flat side down on the table"),
             ("workholding", html.escape(milling["workholding"])), ("coolant", coolant)]))
     entries = {piece["name"]: piece for piece in manifest["pieces"]}
     for step, name in enumerate(manifest["assembly_order"], start=1):

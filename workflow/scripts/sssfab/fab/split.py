@@ -55,7 +55,8 @@ class SplitSettings:
     """
 
     KEYS: ClassVar[tuple[str, ...]] = ("envelope_mm", "min_piece_mm", "max_boundary_shift_mm", "boundary_tolerance_mm",
-                                       "stock_allowance_mm", "tools", "finishing_tool")
+                                       "stock_allowance_mm", "stock_heights_mm", "stock_tolerance_mm", "tools",
+                                       "finishing_tool")
 
     tools: dict[int, Tool]
     finishing_tool: Tool
@@ -64,6 +65,12 @@ class SplitSettings:
     max_boundary_shift_mm: float
     boundary_tolerance_mm: float
     stock_allowance_mm: float
+    stock_heights_mm: tuple[float, ...]
+    stock_tolerance_mm: float
+
+    def stock(self, piece: Piece) -> Stock:
+        """The block ``piece`` is milled from (:meth:`sssfab.fab.machining.Stock.for_piece`)."""
+        return Stock.for_piece(piece, self.stock_allowance_mm, self.stock_heights_mm, self.stock_tolerance_mm)
 
     @classmethod
     def from_config(cls, section: dict) -> "SplitSettings":
@@ -80,7 +87,9 @@ class SplitSettings:
                    envelope_mm=tuple(values["envelope_mm"]), min_piece_mm=values["min_piece_mm"],
                    max_boundary_shift_mm=values["max_boundary_shift_mm"],
                    boundary_tolerance_mm=values["boundary_tolerance_mm"],
-                   stock_allowance_mm=values["stock_allowance_mm"])
+                   stock_allowance_mm=values["stock_allowance_mm"],
+                   stock_heights_mm=tuple(sorted(values["stock_heights_mm"])),
+                   stock_tolerance_mm=values["stock_tolerance_mm"])
 
 
 def _layer_material(volume: LayeredVolume, layer: int) -> str | None:
@@ -270,22 +279,16 @@ def split_layers(volume_as_made: LayeredVolume, surfaces: list[Heightfield], min
     return pieces
 
 
-def stock_size_mm(piece: Piece, allowance_mm: float) -> tuple[float, float, float]:
-    """The raw block (x, y, z in mm) a piece is milled from (:meth:`sssfab.fab.machining.Stock.for_piece`)."""
-    stock = Stock.for_piece(piece, allowance_mm)
-    return (*stock.size_mm, stock.top_mm)
-
-
-def check_envelope(pieces: list[Piece], allowance_mm: float, envelope_mm) -> None:
-    """Raise ValueError naming the first piece whose stock does not fit the machine's travel (x, y, z in mm)."""
-    envelope = tuple(float(e) for e in envelope_mm)
-    if len(envelope) != 3:
-        raise ValueError(f"envelope_mm must be three lengths (x, y, z in mm), got {envelope_mm}")
+def check_envelope(pieces: list[Piece], settings: SplitSettings) -> None:
+    """Raise ValueError naming the first piece whose stock (the thickest block within its tolerance) does not
+    fit the machine's travel (x, y, z in mm), or for which no stock thickness is listed."""
+    envelope = settings.envelope_mm
     for piece in pieces:
-        stock = stock_size_mm(piece, allowance_mm)
-        if any(s > e for s, e in zip(stock, envelope)):
+        stock = settings.stock(piece)
+        size = (*stock.size_mm, stock.max_top_mm)
+        if any(s > e for s, e in zip(size, envelope)):
             raise ValueError(
-                f"piece {piece.name}: its stock of {stock[0]:.1f} x {stock[1]:.1f} x {stock[2]:.1f} mm does not fit "
+                f"piece {piece.name}: its stock of {size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} mm does not fit "
                 f"the machine's travel of {envelope[0]:.1f} x {envelope[1]:.1f} x {envelope[2]:.1f} mm"
             )
 
@@ -352,7 +355,7 @@ def split_volume(volume: LayeredVolume, min_layer_mm: float, settings: SplitSett
         volume, settings.finishing_tool, settings.max_boundary_shift_mm, settings.boundary_tolerance_mm, min_layer_mm
     )
     pieces = split_layers(as_made, surfaces, settings.min_piece_mm)
-    check_envelope(pieces, settings.stock_allowance_mm, settings.envelope_mm)
+    check_envelope(pieces, settings)
     report["pieces"] = [
         {
             "name": piece.name,
@@ -360,7 +363,8 @@ def split_volume(volume: LayeredVolume, min_layer_mm: float, settings: SplitSett
             "material": piece.material,
             "flat": piece.flat,
             "origin_mm": list(piece.origin_mm),
-            "stock_mm": list(stock_size_mm(piece, settings.stock_allowance_mm)),
+            "stock_mm": [*settings.stock(piece).size_mm, settings.stock(piece).top_mm],
+            "stock_tolerance_mm": settings.stock_tolerance_mm,
             "min_thickness_mm": float(piece.thickness().nodes.min()),
             "volume_mm3": piece.volume_mm3(),
         }

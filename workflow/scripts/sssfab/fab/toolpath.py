@@ -29,11 +29,13 @@ offset of that window at a time over all positions at once. Positions whose
 tool meets no part of the footprint see no material: -inf.
 
 Planning (:func:`plan`): roughing with a flat end mill in levels from the
-stock top down, rest machining with smaller tools where the earlier ones left
-material, both leaving the finish allowance above their drop-cutter surface;
-then finishing rasters along x and along y on the finishing tool's
-drop-cutter surface, sampled at a spacing proven to keep every straight move
-within the chord tolerance of it (:func:`_finishing_spacing`). A flat shaped
+top of the thickest block within the stock's tolerance down, rest machining
+with smaller tools where the earlier ones left material, both leaving the
+finish allowance above their drop-cutter surface; then finishing rasters
+along x and along y on the finishing tool's drop-cutter surface, each line
+running past the footprint's edges (:func:`_edge_overrun`), sampled at a
+spacing proven to keep every straight move within the chord tolerance of
+it (:func:`_finishing_spacing`). A flat shaped
 side (a slab) is instead faced: one zig-zag of the flat roughing tool at the
 surface's height, rows at most the roughing stepover apart from edge to edge,
 which cuts the plane exactly (a flat end mill leaves no scallop). Cuts are
@@ -245,6 +247,11 @@ MIN_CUT_MM = 0.01
 CLEARANCE_MM = 1.0
 #: Most finishing samples a program may need (a flat end mill follows slopes only at a tiny spacing).
 MAX_FINISHING_SAMPLES = 1e7
+#: A ball's finishing lines run R (sin(theta) + OVERRUN_MARGIN) past the footprint's edges, theta the
+#: steepest slope angle there, as far as the sine of the contact angle beyond them stays within
+#: MAX_CONTACT_SINE (:func:`_edge_overrun`).
+OVERRUN_MARGIN = 0.1
+MAX_CONTACT_SINE = 0.95
 #: Points dropped from a cut may lie at most this far (mm) from the straight move that replaces them.
 COLLINEAR_MM = 1e-6
 
@@ -442,8 +449,9 @@ def _roughing(surface, tool, grid, stock, allowance, stepdown, stepover,
     vertices = _floor_vertices(xy, floor, 0.5 * allowance - gap, 0.5 * allowance)
     floor_path = np.column_stack([xy[vertices], floor[vertices]])
     tips = _interpolated(xy, vertices, floor)
-    cuts = [Cut(_drop_collinear(_lead_in(_over_level(floor_path, level), (1.0, 0.0), tool.radius_mm)), stock.top_mm)
-            for level in _levels(stock.top_mm, float(floor[vertices].min()), stepdown)]
+    top = stock.max_top_mm
+    cuts = [Cut(_drop_collinear(_lead_in(_over_level(floor_path, level), (1.0, 0.0), tool.radius_mm)), top)
+            for level in _levels(top, float(floor[vertices].min()), stepdown)]
     on_lines = np.full((len(rows), len(grid.x)), np.inf)
     line_index = np.searchsorted(rows, path_rows)
     is_line = rows[np.minimum(line_index, len(rows) - 1)] == path_rows
@@ -531,6 +539,30 @@ def _clear_entries(visit: np.ndarray, clear: np.ndarray) -> np.ndarray:
     return visit
 
 
+def _ball_spacing(sin_theta: np.ndarray, radius: float, tolerance: float) -> np.ndarray:
+    """The largest h (at most R / 4) with h^2 / (8 R cos^3(theta')) <= ``tolerance``, sin(theta') = sin(theta)
+    + h / R (:func:`_finishing_spacing`), for each ``sin_theta``."""
+    cap = 0.25 * radius
+
+    def rise(h):
+        sin = sin_theta + h / radius
+        cos2 = np.clip(1.0 - sin**2, 0.0, None)
+        return np.where(sin < 1.0, h**2 / (8.0 * radius * np.maximum(cos2, 1e-200) ** 1.5), np.inf)
+
+    lo, hi = np.zeros_like(sin_theta), np.full_like(sin_theta, cap)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        ok = rise(mid) <= tolerance
+        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
+    return np.where(rise(np.full_like(sin_theta, cap)) <= tolerance, cap, lo)
+
+
+def _neighbourhood_slope(features: _SurfaceFeatures, tool: Tool) -> np.ndarray:
+    """The steepest triangle slope within R + R / 4 of each grid square [ny, nx] (R the tool radius)."""
+    reach = int(np.ceil(1.25 * tool.radius_mm / min(features.px, features.py)))
+    return scipy.ndimage.maximum_filter(features.slope, size=2 * reach + 1, mode="nearest")
+
+
 def _finishing_spacing(features: _SurfaceFeatures, tool: Tool, tolerance: float) -> np.ndarray:
     """Sample spacing (mm) along finishing lines from each grid square [ny, nx], proven safe.
 
@@ -546,54 +578,74 @@ def _finishing_spacing(features: _SurfaceFeatures, tool: Tool, tolerance: float)
     Flat: the drop-cutter is s-Lipschitz there, so by at most s h / 2. The
     spacing is the largest h (at most R / 4) with that bound <= ``tolerance``.
     """
-    radius = tool.radius_mm
-    cap = 0.25 * radius
-    reach = int(np.ceil((radius + cap) / min(features.px, features.py)))
-    slope = scipy.ndimage.maximum_filter(features.slope, size=2 * reach + 1, mode="nearest")
+    slope = _neighbourhood_slope(features, tool)
     if tool.kind == "flat":
-        return np.minimum(cap, 2.0 * tolerance / np.maximum(slope, 1e-12))
-    sin_theta = slope / np.sqrt(1.0 + slope**2)
-
-    def rise(h):
-        sin = sin_theta + h / radius
-        cos2 = np.clip(1.0 - sin**2, 0.0, None)
-        return np.where(sin < 1.0, h**2 / (8.0 * radius * np.maximum(cos2, 1e-200) ** 1.5), np.inf)
-
-    lo, hi = np.zeros_like(slope), np.full_like(slope, cap)
-    for _ in range(60):
-        mid = 0.5 * (lo + hi)
-        ok = rise(mid) <= tolerance
-        lo, hi = np.where(ok, mid, lo), np.where(ok, hi, mid)
-    return np.where(rise(np.full_like(slope, cap)) <= tolerance, cap, lo)
+        return np.minimum(0.25 * tool.radius_mm, 2.0 * tolerance / np.maximum(slope, 1e-12))
+    return _ball_spacing(slope / np.sqrt(1.0 + slope**2), tool.radius_mm, tolerance)
 
 
-def _sample_leg(start: float, stop: float, spacing: np.ndarray, pitch: float) -> np.ndarray:
+def _edge_overrun(features: _SurfaceFeatures, tool: Tool, tolerance: float) -> tuple[float, float]:
+    """How far (mm) finishing lines run past the footprint's edges, and their sample spacing (mm) there.
+
+    A ball touches a surface whose slope angle is theta R sin(theta) from its
+    axis (:func:`_finishing_spacing`), on the uphill side: where the surface
+    rises from an edge into the piece, a line that ends on the edge touches it
+    only that far inside and leaves a lip between. Running on d = R
+    (sin(theta) + ``OVERRUN_MARGIN``) past the edge brings the contact to the
+    edge. Beyond it the ball touches the surface near the edge or the edge
+    itself, whose points lie d across and, along the edge, at most R
+    sin(theta) from the axis: the spacing proof holds with the contact's sine
+    sqrt((d / R)^2 + sin(theta)^2), and d is cut back so that it stays within
+    ``MAX_CONTACT_SINE``. A flat end mill's disk reaches the edge from an
+    axis on it: no overrun.
+    """
+    if tool.kind == "flat":
+        return 0.0, float("inf")
+    slope = _neighbourhood_slope(features, tool)
+    band = int(np.ceil(tool.radius_mm / min(features.px, features.py)))
+    edges = np.ones(slope.shape, bool)
+    edges[band:-band, band:-band] = False
+    steepest = float(slope[edges].max())
+    sin_edge = steepest / math.sqrt(1.0 + steepest**2)
+    overrun = min(sin_edge + OVERRUN_MARGIN, math.sqrt(max(MAX_CONTACT_SINE**2 - sin_edge**2, 0.0)))
+    contact = math.hypot(overrun, sin_edge)
+    spacing = _ball_spacing(np.array([contact]), tool.radius_mm, tolerance)[0]
+    return overrun * tool.radius_mm, float(spacing)
+
+
+def _sample_leg(start: float, stop: float, spacing: np.ndarray, pitch: float, beyond: float) -> np.ndarray:
     """Positions from ``start`` to ``stop`` (both included) along one grid axis.
 
     ``spacing``: the largest sample spacing (mm) in each grid cell along the
-    axis; each part of the leg inside one cell is split evenly at its spacing.
+    axis, ``beyond`` the one outside them; each part of the leg inside one
+    cell (or outside all) is split evenly at its spacing.
     """
     lo, hi = min(start, stop), max(start, stop)
-    inner = np.arange(np.floor(lo / pitch) + 1, np.ceil(hi / pitch)) * pitch
+    inner = np.arange(np.ceil(lo / pitch), np.floor(hi / pitch) + 1) * pitch
     bounds = np.concatenate([[lo], inner[(inner > lo) & (inner < hi)], [hi]])
-    cells = np.clip(np.floor(0.5 * (bounds[:-1] + bounds[1:]) / pitch).astype(int), 0, len(spacing) - 1)
+    cells = np.floor(0.5 * (bounds[:-1] + bounds[1:]) / pitch).astype(int)
+    inside = (cells >= 0) & (cells < len(spacing))
+    allowed = np.where(inside, spacing[np.clip(cells, 0, len(spacing) - 1)], beyond)
     lengths = np.diff(bounds)
-    counts = np.maximum(1, np.ceil(lengths / spacing[cells] - 1e-9).astype(int))
+    counts = np.maximum(1, np.ceil(lengths / allowed - 1e-9).astype(int))
     part = np.repeat(np.arange(len(counts)), counts)
     within = np.arange(counts.sum()) - np.repeat(np.cumsum(counts) - counts, counts)
     positions = np.append(bounds[part] + lengths[part] * within / counts[part], hi)
     return positions if start <= stop else positions[::-1]
 
 
-def _finishing_raster(size_mm, pitch, spacing: np.ndarray, stepover: float, along: int) -> np.ndarray:
+def _finishing_raster(size_mm, pitch, spacing: np.ndarray, stepover: float, along: int,
+                      overrun: tuple[float, float]) -> np.ndarray:
     """Tool-axis positions [n, 2] of a zig-zag finishing raster along axis ``along`` (0: x, 1: y).
 
     Lines at most ``stepover`` apart, the footprint's two edges included, each
-    sampled by :func:`_sample_leg`; consecutive lines are joined along the
-    other axis at the footprint's edge.
+    running ``overrun`` = (distance, spacing) mm past both ends of the
+    footprint (:func:`_edge_overrun`) and sampled by :func:`_sample_leg`;
+    consecutive lines are joined along the other axis there.
     """
     across = 1 - along
     length, width = size_mm[along], size_mm[across]
+    distance, beyond = overrun
     lines = np.linspace(0.0, width, int(np.ceil(width / stepover - 1e-9)) + 1)
     # spacing is [ny, nx]: the cells along the line are a row (along x) or a column (along y).
     cells = spacing if along == 0 else spacing.T
@@ -601,12 +653,13 @@ def _finishing_raster(size_mm, pitch, spacing: np.ndarray, stepover: float, alon
     parts = []
     for k, line in enumerate(lines):
         row = cells[min(max(int(np.floor(line / pitch[across])), 0), n_across - 1)]
-        start, stop = (0.0, length) if k % 2 == 0 else (length, 0.0)
-        samples = _sample_leg(start, stop, row, pitch[along])
+        ends = (-distance, length + distance)
+        start, stop = ends if k % 2 == 0 else ends[::-1]
+        samples = _sample_leg(start, stop, row, pitch[along], beyond)
         parts.append(np.column_stack([samples, np.full(len(samples), line)]))
         if k + 1 < len(lines):
-            column = cells[:, min(max(int(np.floor(stop / pitch[along])), 0), cells.shape[1] - 1)]
-            link = _sample_leg(line, lines[k + 1], column, pitch[across])[1:-1]
+            edge = cells[:, min(max(int(np.floor(stop / pitch[along])), 0), cells.shape[1] - 1)]
+            link = _sample_leg(line, lines[k + 1], np.minimum(edge, beyond), pitch[across], beyond)[1:-1]
             parts.append(np.column_stack([np.full(len(link), stop), link]))
     positions = np.concatenate(parts)
     return positions if along == 0 else positions[:, ::-1]
@@ -614,7 +667,8 @@ def _finishing_raster(size_mm, pitch, spacing: np.ndarray, stepover: float, alon
 
 def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation:
     """A zig-zag raster along x, then one along y, at the drop-cutter height, sampled by :func:`_finishing_spacing`."""
-    spacing = _finishing_spacing(_SurfaceFeatures(surface), tool, tolerance)
+    features = _SurfaceFeatures(surface)
+    spacing = _finishing_spacing(features, tool, tolerance)
     px, py = surface.pitch_mm
     samples = 2.0 * float(np.sum(px * py / (stepover * spacing)))  # about, both rasters
     if samples > MAX_FINISHING_SAMPLES:
@@ -622,9 +676,10 @@ def _finishing(surface, tool, grid, remaining, stepover, tolerance) -> Operation
                          f"{tolerance} needs about {samples:.3g} samples (at most {MAX_FINISHING_SAMPLES:.0e}); use a "
                          "ball end mill as fabrication.mill.finishing_tool or a larger tolerance")
     material_at_start = float(_material_in_disk(remaining, grid, np.array([0]), tool.radius_mm)[0, 0])
+    overrun = _edge_overrun(features, tool, tolerance)
     cuts = []
     for along in (0, 1):
-        xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, stepover, along)
+        xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, stepover, along, overrun)
         z = drop_cutter(surface, tool, xy[:, 0], xy[:, 1])
         points = _lead_in(np.column_stack([xy, z]), (1.0 - along, float(along)), tool.radius_mm)
         cuts.append(Cut(_drop_collinear(points), material_at_start))
@@ -649,8 +704,9 @@ def _facing(height_mm: float, tool: Tool, size_mm, stepover: float, material_top
 def _lead_in(points: np.ndarray, direction, radius_mm: float) -> np.ndarray:
     """The cut ``points`` [n, 3] (mm) preceded by a start ``radius_mm`` + CLEARANCE_MM outside the footprint.
 
-    The first point must lie on the footprint's edge and ``direction`` (a unit
-    vector along x or y) point into the footprint across that edge. The start
+    The first point must lie on the footprint's edge or beyond it, and
+    ``direction`` (a unit vector along x or y) point into the footprint
+    across that edge. The start
     lies back along ``direction`` at the first point's height: the tool goes
     down clear of the stock, then feeds in sideways. Moving out along the
     edge's normal, a tool sees a part of what it sees on the edge, so the
@@ -699,9 +755,9 @@ def plan(piece: Piece, stock: Stock, mill: "MillSettings") -> list[Operation]:
     if not np.allclose(stock.size_mm, surface.extent_mm, rtol=0.0, atol=1e-9):
         raise ValueError(f"stock {stock.size_mm} mm: expected the footprint of piece {piece.name}, "
                          f"{surface.extent_mm} mm")
-    if stock.top_mm < surface.nodes.max():
-        raise ValueError(f"stock top {stock.top_mm} mm is below the highest point of piece {piece.name}, "
-                         f"{surface.nodes.max():.4f} mm")
+    if stock.min_top_mm < surface.nodes.max():
+        raise ValueError(f"stock of {stock.top_mm} +- {stock.tolerance_mm} mm: its thinnest block is below the highest "
+                         f"point of piece {piece.name}, {surface.nodes.max():.4f} mm")
     allowance = mill.finish_allowance_mm
     steepest = float(_SurfaceFeatures(surface).slope.max())
     spacing = min(ROUGH_SPACING_MM, allowance / max(steepest, 1e-9))
@@ -710,7 +766,7 @@ def plan(piece: Piece, stock: Stock, mill: "MillSettings") -> list[Operation]:
                          f"samples would have to be {spacing:.3g} mm apart (at least {MIN_ROUGH_SPACING_MM} mm); "
                          "raise the allowance")
     grid = _Grid.over(stock.size_mm, spacing)
-    remaining = np.full((len(grid.y), len(grid.x)), stock.top_mm)
+    remaining = np.full((len(grid.y), len(grid.x)), stock.max_top_mm)
     gap = 0.5 * steepest * max(grid.spacing)  # the flat drop-cutter is steepest-Lipschitz
     roughing_tool = mill.roughing_tool
     operation, rows, z_rows = _roughing(surface, roughing_tool, grid, stock, allowance, mill.stepdown_mm,
