@@ -237,7 +237,8 @@ def _plunges(moves):
 
 def test_no_tool_plunges_into_material(job):
     """Every Z-only feed move cuts nothing in the simulation (the stock before and after it are the same);
-    the roughing and finishing tools go down beside the stock, more than their radius away from it."""
+    the roughing tool goes down beside the stock, more than its radius away from it, the rest tool and the
+    finisher's lines along y beside it or over what is already cut."""
     piece, stock, _, _, moves, report = job
     plunges = _plunges(moves)
     assert len(plunges) == report["plunges"]["moves"]
@@ -248,16 +249,31 @@ def test_no_tool_plunges_into_material(job):
         assert np.max(before - after) <= machining.CHECK_TOLERANCE_MM, f"line {moves[k].line}"
         x, y, _ = moves[k].end
         beside = np.hypot(max(-x, 0.0, x - stock.size_mm[0]), max(-y, 0.0, y - stock.size_mm[1]))
-        if moves[k].tool != PARAMS["rest_tools"][0]:
+        if moves[k].tool == PARAMS["roughing_tool"]:
             assert beside > TOOLS[moves[k].tool].radius_mm
-    # The rest tool enters inside the footprint too, where roughing left nothing under it.
-    assert any(0.0 < moves[k].end[0] < stock.size_mm[0] for k in plunges if moves[k].tool == 2)
+    # The rest tool enters inside the footprint too, where roughing left nothing under it, and so does the
+    # finisher over its finished surface.
+    for tool in (2, 3):
+        assert any(0.0 < moves[k].end[0] < stock.size_mm[0] and 0.0 < moves[k].end[1] < stock.size_mm[1]
+                   for k in plunges if moves[k].tool == tool)
 
 
-def _finishing_moves(moves):
-    """The finishing tool's feed moves with a horizontal part, but for its lead-ins from beside the stock."""
-    return [m for m in moves if m.tool == PARAMS["finishing_tool"] and m.kind == "feed" and np.all(np.isfinite(m.start))
-            and (m.start[0], m.start[1]) != (m.end[0], m.end[1]) and min(m.start[:2]) >= 0.0]
+def _finishing_moves(moves, extent=(np.inf, np.inf), led_in_only=False):
+    """The finishing tool's feed moves with a horizontal part, but for the first of each cut (a lead-in from
+    beside the stock or the start of a ramp onto the finished surface); ``led_in_only``: only those of the
+    cuts led in from beside the stock, the footprint ``extent`` (x, y mm)."""
+    kept, led_in = [], True
+    for before, m in zip(moves, moves[1:]):
+        if m.tool != PARAMS["finishing_tool"] or m.kind != "feed" or not np.all(np.isfinite(m.start)):
+            continue
+        if (m.start[0], m.start[1]) == (m.end[0], m.end[1]):  # the approach of a cut
+            x, y = m.end[:2]
+            led_in = not (0.0 <= x <= extent[0] and 0.0 <= y <= extent[1])
+            continue
+        if before.kind == "feed" and (before.start[0], before.start[1]) != (before.end[0], before.end[1]) and \
+                min(m.start[:2]) >= 0.0 and (led_in or not led_in_only):
+            kept.append(m)
+    return kept
 
 
 def _path_above_drop_cutter(surface, moves, samples=12):
@@ -272,39 +288,74 @@ def _path_above_drop_cutter(surface, moves, samples=12):
 
 def test_finishing_moves_do_not_cut_through_walls(job):
     piece, _, _, _, moves, _ = job
-    lowest, highest = _path_above_drop_cutter(piece.machining_heights(), _finishing_moves(moves))
+    lowest, _ = _path_above_drop_cutter(piece.machining_heights(), _finishing_moves(moves))
     assert lowest >= -(MILL.chord_tolerance_mm + 2e-4)  # the proven chord bound, plus G-code rounding
+    _, highest = _path_above_drop_cutter(piece.machining_heights(), _finishing_moves(moves, piece.extent_mm, led_in_only=True))
     assert highest < 0.05
 
 
-def test_undercut_within_scallop_and_what_the_tool_cannot_reach(job):
-    """Left material is at most what the ball leaves from the nearest raster position along x or along y
-    (the drop-cutter there plus the ball's profile: the scallop and the unreachable), plus the most a
-    finishing move runs above the drop-cutter."""
+def _raster_reach(surface, ball, xs, ys, lines, along):
+    """What a full raster of ``ball`` along axis ``along`` over ``lines`` leaves at most at the nodes (xs, ys):
+    the drop-cutter at the nearest line position plus the ball's profile at the distance across."""
+    coords = ys if along == 0 else xs
+    nearest = lines[np.abs(coords[:, None] - lines[None, :]).argmin(axis=1)]
+    if along == 0:  # lines along x at y = nearest[j]
+        px, py = np.meshgrid(xs, nearest)
+        offset = np.abs(ys - nearest)[:, None]
+    else:
+        px, py = np.meshgrid(nearest, ys)
+        offset = np.abs(xs - nearest)[None, :]
+    return toolpath.drop_cutter(surface, ball, px, py) + ball.profile(offset)
+
+
+def test_undercut_within_the_scallop_tolerance_or_what_two_rasters_leave(job):
+    """Left material is within the scallop tolerance wherever full rasters along x and along y would leave
+    more (there the lines along y run), at most what they leave (from the nearest line position: the scallop
+    and the unreachable), plus the most a finishing move runs above the drop-cutter."""
     piece, stock, _, _, moves, report = job
     surface = piece.machining_heights()
     zmap = machining.simulate(moves, TOOLS, stock, PITCH)  # the Z-map verify judged
     xs, ys = zmap.coordinates()
     ball = TOOLS[PARAMS["finishing_tool"]]
-    stepover = PARAMS["finishing_stepover_mm"]
-    reach = np.full(zmap.heights.shape, np.inf)
-    for along, (size, coords) in enumerate([(stock.size_mm[1], ys), (stock.size_mm[0], xs)]):
-        lines = np.linspace(0.0, size, math.ceil(size / stepover - 1e-9) + 1)
-        nearest = lines[np.abs(coords[:, None] - lines[None, :]).argmin(axis=1)]
-        if along == 0:  # lines along x at y = nearest[j]
-            px, py = np.meshgrid(xs, nearest)
-            offset = np.abs(ys - nearest)[:, None]
-        else:
-            px, py = np.meshgrid(nearest, ys)
-            offset = np.abs(xs - nearest)[None, :]
-        reach = np.minimum(reach, toolpath.drop_cutter(surface, ball, px, py) + ball.profile(offset))
-    _, above = _path_above_drop_cutter(surface, _finishing_moves(moves), samples=40)
+    stepover = toolpath.finishing_stepover(ball, PARAMS["finishing_stepover_mm"], MILL.finishing_scallop_mm)
+    lines_x, lines_y = toolpath._raster_lines(stock.size_mm, stepover)
+    both = np.minimum(_raster_reach(surface, ball, xs, ys, lines_y, 0), _raster_reach(surface, ball, xs, ys, lines_x, 1))
     xx, yy = np.meshgrid(xs, ys)
     left = zmap.heights - surface.at(xx, yy)
-    bound = reach - surface.at(xx, yy) + above
+    _, above = _path_above_drop_cutter(surface, _finishing_moves(moves, piece.extent_mm, led_in_only=True), samples=40)
+    bound = np.maximum(MILL.finishing_scallop_mm, both - surface.at(xx, yy) + above)
     assert np.all(left <= bound + 1e-4)
     assert report["undercut_mm"]["max"] == pytest.approx(left.max())
     assert report["undercut_mm"]["p99"] == pytest.approx(np.percentile(left, 99))
+
+
+def test_lines_along_y_only_where_those_along_x_leave_too_much():
+    """On a gentle surface one raster along x finishes all; over a valley along x (which lines along x,
+    0.24 mm apart, cross at a kink of the drop-cutter) lines along y run about the valley only, entering over
+    the finished surface by a ramp or from beside the stock, and the program verifies."""
+    jj, ii = np.mgrid[0:17, 0:13].astype(float)
+    gentle = Piece("gentle", 1, "marble", "bottom", 4.0, Heightfield(2.0 + 0.3 * np.sin(ii / 2.0) * np.cos(jj / 3.0),
+                                                                    (1.0, 1.0)))
+    finishing = toolpath.plan(gentle, Stock.for_piece(gentle, 1.0), MILL)[-1]
+    assert finishing.name == "finishing" and len(finishing.cuts) == 1
+    valley = Piece("valley", 1, "marble", "bottom", 4.0,
+                   Heightfield(1.5 + 0.6 * np.exp(-((jj - 8.0) / 1.2) ** 2) + 0.05 * ii, (1.0, 1.0)))
+    stock = Stock.for_piece(valley, 1.0)
+    first, *more = toolpath.plan(valley, stock, MILL)[-1].cuts
+    assert more
+    inside = [cut.points[:, :2] for cut in more]
+    assert all(np.all(np.abs(points[:, 1] - 8.0) < 5.0) for points in inside)  # about the valley
+    along_y = sum(np.linalg.norm(np.diff(points, axis=0), axis=1).sum() for points in inside)
+    assert along_y < 0.6 * np.linalg.norm(np.diff(first.points[:, :2], axis=0), axis=1).sum()
+    surface = valley.machining_heights()
+    for cut in more:
+        start = cut.points[0]
+        if 0.0 <= start[0] <= 12.0 and 0.0 <= start[1] <= 16.0:  # over the finished surface, coming down
+            assert start[2] > toolpath.drop_cutter(surface, MILL.finishing_tool, start[0], start[1])
+            assert cut.points[1, 2] <= start[2]
+    moves = gcode.parse_program(gcode.program_text(valley, stock, MILL, toolpath.plan(valley, stock, MILL))[0])
+    report = machining.verify(valley, moves, stock, MILL, 0.05)
+    assert report["ok"], report["problems"]
 
 
 def _edge_band_left(piece) -> tuple[float, dict]:

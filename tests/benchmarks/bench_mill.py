@@ -7,6 +7,12 @@ inner boundaries vary smoothly over the surface (1.5 to 3.5 mm and 7 to 9 mm dee
 percent of the columns stepped by 1 mm, quantised to the 0.1 mm z grid, so that the middle
 layer's pieces can be cut apart by a plane. The settings are
 the defaults of ``fabrication.mill`` (2 mm ball finisher), with two worker processes.
+
+``BEFORE`` holds the programs of the same volume and settings from commit b9fa168, before the
+finishing ran one raster along x spaced for ``finishing_scallop_mm`` with lines along y only where
+those leave more (a raster along x and one along y, lines 0.2 mm apart, then): lines, bytes and
+estimated minutes per piece, measured by planning and writing each program (``toolpath.plan`` and
+``gcode.program_text``) at that commit; the run prints its own beside them.
 """
 
 import logging
@@ -24,6 +30,14 @@ from sssfab.fab import cad, package, split
 from sssfab.fab.mill import MillSettings
 from sssfab.material import Material
 from sssfab.volume import Hardware, LayeredVolume
+
+#: Per piece at b9fa168: (lines, bytes, minutes) of its program (module docstring).
+BEFORE = {
+    "layer0": (886566, 15133817, 413.8),
+    "layer1-upper": (883338, 15078487, 403.5),
+    "layer1-lower": (883329, 15032514, 411.9),
+    "layer2": (886083, 16821507, 419.7),
+}
 
 MATERIALS = [
     Material("white", [0.010, 0.012, 0.015], [3.0, 3.1, 3.2]),
@@ -72,11 +86,22 @@ def main(columns: int) -> None:
     for entry in report["boundaries"]:
         print(f"boundary {entry['boundary']}: interference {entry['raw_interference_mm']:.3f} -> "
               f"{entry['interference_mm']:.4f} mm, max shift {entry['max_shift_mm']:.3f} mm")
+    totals = np.zeros((2, 3))
     for piece in cad_report["pieces"]:
-        v = piece["verification"]
-        print(f"{piece['name']}: {piece['program']['lines']} lines, {piece['program']['minutes']:.0f} min milling, "
-              f"overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm, "
-              f"made in {piece['seconds']:.1f} s")
+        v, program = piece["verification"], piece["program"]
+        now = (program["lines"], program["bytes"], program["minutes"])
+        before = BEFORE.get(piece["name"]) if columns == 130 else None
+        print(f"{piece['name']}: {now[0]} lines, {now[1] / 1e6:.1f} MB, {now[2]:.0f} min milling ("
+              + ", ".join(f"{op['operation']} {op['minutes']:.0f}" for op in program["operations"]) + ")"
+              + (f"; before {before[0]} lines, {before[1] / 1e6:.1f} MB, {before[2]:.0f} min" if before else "")
+              + f"; overcut {v['overcut_mm']:.4f} mm, undercut max {v['undercut_mm']['max']:.3f} mm, "
+              f"p99 {v['undercut_mm']['p99']:.4f} mm, made in {piece['seconds']:.1f} s")
+        if before:
+            totals += np.array([now, before])
+    if totals[1, 2] > 0:
+        print(f"job: {totals[0, 0]:.0f} lines, {totals[0, 1] / 1e6:.0f} MB, {totals[0, 2] / 60:.1f} h milling; before "
+              f"{totals[1, 0]:.0f} lines, {totals[1, 1] / 1e6:.0f} MB, {totals[1, 2] / 60:.1f} h "
+              f"({totals[0, 2] / totals[1, 2]:.0%} of the time)")
     print("time (s): " + ", ".join(f"{k} {v:.1f}" for k, v in timings.items()) + f", total {total:.1f}")
     own, workers = (resource.getrusage(who).ru_maxrss / 1024 for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
     print(f"archive {archive_mb:.0f} MB; peak RSS of this process {own:.0f} MB, of the workers {workers:.0f} MB")

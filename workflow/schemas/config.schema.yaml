@@ -751,10 +751,23 @@ properties:
             minimum: 0
             default: 0.2
           finishing_stepover_mm:
-            description: Distance between finishing raster lines (mm).
+            description: >
+              Largest distance between finishing raster lines (mm); a ball's
+              lines are closer where finishing_scallop_mm needs it, a flat end
+              mill's are this far apart.
             type: number
             exclusiveMinimum: 0
-            default: 0.2
+            default: 0.5
+          finishing_scallop_mm:
+            description: >
+              Most material a ball's finishing may leave between its lines
+              (mm; half the default boundary tolerance, each of the two pieces
+              that meet there may leave it): its lines along x are spaced for
+              it over slopes up to 0.4, lines along y run only where those
+              leave more.
+            type: number
+            exclusiveMinimum: 0
+            default: 0.01
           safe_height_mm:
             description: Height above the stock top of every rapid move (mm).
             type: number

@@ -32,8 +32,8 @@ estimate and each tool's cutting data in the piece's material
 A cut is reached by a rapid to the safe height, across, and down to just
 above the material near its first point, then a plunge at the plunge feed
 to that point, which lies beside the stock or where no material is left
-(:mod:`sssfab.fab.toolpath`): tools enter material sideways, never
-straight down. Feed moves use the plunge feed where they go down more
+(:mod:`sssfab.fab.toolpath`): tools enter material sideways or on a
+ramp, never straight down. Feed moves use the plunge feed where they go down more
 steeply than 45 degrees, the cutting feed otherwise. Numbers have four
 decimals (0.0001 mm).
 """
@@ -238,20 +238,22 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
     program.emit("M30")
     if mill.post == "fanuc":
         program.emit("%")
+    text = "\n".join(program.lines) + "\n"
     stats = {
         "lines": len(program.lines),
+        "bytes": len(text.encode()),
         "moves": dict(program.counts),
         "length_mm": dict(program.lengths),
         "minutes": program.minutes,
         "operations": per_operation,
     }
-    return "\n".join(program.lines) + "\n", stats
+    return text, stats
 
 
 def write_program(path, piece: Piece, stock: Stock, mill: MillSettings, number: int = 1) -> dict:
     """Plan and write the milling program of ``piece``.
 
-    Returns statistics: "lines"; "moves" and "length_mm" ({"rapid", "feed"},
+    Returns statistics: "lines", "bytes"; "moves" and "length_mm" ({"rapid", "feed"},
     mm); "minutes" (estimated: feed moves at their feed, rapids at
     rapid_mm_min, tool changes not counted); "operations" (per operation:
     tool, cuts, feed_moves, feed_length_mm, minutes). ``number``: the program

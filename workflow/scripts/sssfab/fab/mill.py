@@ -65,6 +65,7 @@ class MillSettings:
     roughing_stepover: float
     finish_allowance_mm: float
     finishing_stepover_mm: float
+    finishing_scallop_mm: float
     safe_height_mm: float
     post: str  # linuxcnc or fanuc
     work_offset: str
@@ -110,6 +111,7 @@ class MillSettings:
             tools=tools, roughing_tool=roughing, rest_tools=tuple(rest), finishing_tool=split.finishing_tool,
             stepdown_mm=values["stepdown_mm"], roughing_stepover=values["roughing_stepover"],
             finish_allowance_mm=values["finish_allowance_mm"], finishing_stepover_mm=values["finishing_stepover_mm"],
+            finishing_scallop_mm=values["finishing_scallop_mm"],
             safe_height_mm=values["safe_height_mm"], post=values["post"], work_offset=values["work_offset"],
             chord_tolerance_mm=values["chord_tolerance_mm"], rapid_mm_min=values["rapid_mm_min"],
             coolant=values["coolant"], verify_pitch_mm=values["verify_pitch_mm"],
