@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sssfab.fab import gcode, machining, toolpath
+from sssfab.fab import dropcutter, finishing, gcode, machining, toolpath
 from sssfab.fab.heightfield import Heightfield, Piece
 from sssfab.fab.machining import Stock
 from sssfab.fab.mill import MillSettings
@@ -150,7 +150,7 @@ def test_drop_cutter_matches_brute_force(kind, diameter):
     surface = Heightfield(rng.uniform(1.0, 3.0, (6, 8)), (1.0, 0.8))  # 7 x 4 mm, steep random facets
     tool = Tool(1, kind, diameter, 10.0)
     x, y = rng.uniform(-1.5, 8.5, 60), rng.uniform(-1.5, 5.5, 60)  # beside the footprint too
-    z = toolpath.drop_cutter(surface, tool, x, y)
+    z = dropcutter.drop_cutter(surface, tool, x, y)
     reference = (ball_brute_force if kind == "ball" else flat_brute_force)(surface, tool.radius_mm, x, y)
     np.testing.assert_array_equal(np.isfinite(z), np.isfinite(reference))
     assert np.isfinite(z).sum() > 30
@@ -176,7 +176,7 @@ def test_drop_cutter_matches_brute_force(kind, diameter):
 
 def test_drop_cutter_sees_nothing_beside_the_footprint():
     surface = Heightfield(np.full((3, 3), 2.0), (1.0, 1.0))
-    z = toolpath.drop_cutter(surface, TOOLS[3], np.array([-1.01, 1.0, 2.5, 3.5]), np.array([1.0, 1.0, 1.0, 2.9]))
+    z = dropcutter.drop_cutter(surface, TOOLS[3], np.array([-1.01, 1.0, 2.5, 3.5]), np.array([1.0, 1.0, 1.0, 2.9]))
     assert z[0] == -np.inf and z[3] == -np.inf
     assert z[1] == pytest.approx(2.0)
     assert z[2] == pytest.approx(2.0 + np.sqrt(1.0 - 0.5**2) - 1.0)  # the ball beside it, resting on its edge
@@ -282,7 +282,7 @@ def _path_above_drop_cutter(surface, moves, samples=12):
     a, b = np.array([m.start for m in moves]), np.array([m.end for m in moves])
     points = a[:, None, :] + t[None, :, None] * (b - a)[:, None, :]
     ball = TOOLS[PARAMS["finishing_tool"]]
-    gap = points[..., 2] - toolpath.drop_cutter(surface, ball, points[..., 0], points[..., 1])
+    gap = points[..., 2] - dropcutter.drop_cutter(surface, ball, points[..., 0], points[..., 1])
     return gap.min(), gap.max()
 
 
@@ -305,7 +305,7 @@ def _raster_reach(surface, ball, xs, ys, lines, along):
     else:
         px, py = np.meshgrid(nearest, ys)
         offset = np.abs(xs - nearest)[None, :]
-    return toolpath.drop_cutter(surface, ball, px, py) + ball.profile(offset)
+    return dropcutter.drop_cutter(surface, ball, px, py) + ball.profile(offset)
 
 
 def test_undercut_within_the_scallop_tolerance_or_what_two_rasters_leave(job):
@@ -317,8 +317,8 @@ def test_undercut_within_the_scallop_tolerance_or_what_two_rasters_leave(job):
     zmap = machining.simulate(moves, TOOLS, stock, PITCH)  # the Z-map verify judged
     xs, ys = zmap.coordinates()
     ball = TOOLS[PARAMS["finishing_tool"]]
-    stepover = toolpath.finishing_stepover(ball, PARAMS["finishing_stepover_mm"], MILL.finishing_scallop_mm)
-    lines_x, lines_y = toolpath._raster_lines(stock.size_mm, stepover)
+    stepover = finishing.finishing_stepover(ball, PARAMS["finishing_stepover_mm"], MILL.finishing_scallop_mm)
+    lines_x, lines_y = finishing._raster_lines(stock.size_mm, stepover)
     both = np.minimum(_raster_reach(surface, ball, xs, ys, lines_y, 0), _raster_reach(surface, ball, xs, ys, lines_x, 1))
     xx, yy = np.meshgrid(xs, ys)
     left = zmap.heights - surface.at(xx, yy)
@@ -351,7 +351,7 @@ def test_lines_along_y_only_where_those_along_x_leave_too_much():
     for cut in more:
         start = cut.points[0]
         if 0.0 <= start[0] <= 12.0 and 0.0 <= start[1] <= 16.0:  # over the finished surface, coming down
-            assert start[2] > toolpath.drop_cutter(surface, MILL.finishing_tool, start[0], start[1])
+            assert start[2] > dropcutter.drop_cutter(surface, MILL.finishing_tool, start[0], start[1])
             assert cut.points[1, 2] <= start[2]
     moves = gcode.parse_program(gcode.program_text(valley, stock, MILL, toolpath.plan(valley, stock, MILL))[0])
     report = machining.verify(valley, moves, stock, MILL, 0.05)
@@ -381,7 +381,7 @@ def test_finishing_runs_past_the_edges_and_leaves_no_lip(monkeypatch):
     lip, report = _edge_band_left(piece)
     assert report["ok"], report["problems"]
     assert lip <= 0.02 and report["undercut_mm"]["max"] <= 0.02
-    monkeypatch.setattr(toolpath, "_edge_overrun", lambda *args: (0.0, math.inf))
+    monkeypatch.setattr(finishing, "_edge_overrun", lambda *args: (0.0, math.inf))
     ending_on_edges, _ = _edge_band_left(piece)
     assert ending_on_edges > 0.2
 

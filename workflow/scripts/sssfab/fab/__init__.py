@@ -4,7 +4,9 @@ Modules: ``heightfield`` (the piecewise-linear surfaces every piece is cut to),
 ``boundaries`` (layer boundaries made cuttable by the finishing tool),
 ``split`` (the split stage: layers into pieces with one flat side), ``solids``
 (STEP and STL), ``mill`` (the milling machine's settings),
-``toolpath``/``gcode``/``machining`` (milling programs and their check),
+``dropcutter``/``cuts``/``toolpath``/``finishing`` (the milling toolpaths:
+tool heights over a surface, cuts and their entries, roughing and rest
+machining, finishing), ``gcode``/``machining`` (programs and their check),
 ``printer`` (3MF, meshes and slices for the multi-material printer), ``cad``
 (the cad stage: the files a machine runs), ``film`` (the film stage: the
 colour texture as an ink image), ``manifest``, ``sheet``, ``archive`` and

@@ -47,7 +47,7 @@ from typing import NamedTuple
 import numpy as np
 
 from ..io import atomic_path
-from . import toolpath
+from . import cuts, toolpath
 from .heightfield import Piece
 from .machining import Stock
 from .mill import CuttingData, MillSettings
@@ -165,7 +165,7 @@ def _tool_words(tool: Tool) -> str:
     return f"T{tool.number} {tool.kind} {tool.diameter_mm:.3f} mm, flutes {tool.flute_length_mm:.1f} mm"
 
 
-def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: list[toolpath.Operation],
+def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: list[cuts.Operation],
                  number: int = 1) -> tuple[str, dict]:
     """The program that runs ``operations`` (from :func:`toolpath.plan`), and its statistics (see write_program);
     ``number``: the program number of the ``fanuc`` post (O<number>)."""
@@ -212,7 +212,7 @@ def program_text(piece: Piece, stock: Stock, mill: MillSettings, operations: lis
             spindle_tool = tool.number
         for cut in operation.cuts:
             first = cut.points[0]
-            approach = min(safe, cut.material_top_mm + toolpath.CLEARANCE_MM)
+            approach = min(safe, cut.material_top_mm + cuts.CLEARANCE_MM)
             program.move("rapid", (None, None, safe))
             program.move("rapid", (first[0], first[1], None))
             if first[2] >= approach:
