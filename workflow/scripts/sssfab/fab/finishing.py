@@ -204,6 +204,7 @@ class _Raster:
 
 
 def _raster(surface, tool, spacing, lines, along, overrun) -> _Raster:
+    """The zig-zag raster of ``tool`` along axis ``along`` over ``lines``, its tips on the drop-cutter."""
     xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, lines, along, overrun)
     return _Raster(along, lines, np.column_stack([xy, drop_cutter(surface, tool, xy[:, 0], xy[:, 1])]))
 
