@@ -18,6 +18,7 @@ from __future__ import annotations
 import logging
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 import scipy.ndimage
@@ -77,10 +78,10 @@ def _neighbourhood_slope(features: SurfaceFeatures, tool: Tool) -> np.ndarray:
     return scipy.ndimage.maximum_filter(features.slope, size=2 * reach + 1, mode="nearest")
 
 
-def _finishing_spacing(features: SurfaceFeatures, tool: Tool, tolerance: float) -> np.ndarray:
+def _finishing_spacing(slope: np.ndarray, tool: Tool, tolerance: float) -> np.ndarray:
     """Sample spacing (mm) along finishing lines from each grid square [ny, nx], proven safe.
 
-    Let s bound the slope of every triangle within R + h of the square (R the
+    ``slope``: :func:`_neighbourhood_slope`. Let s bound the slope of every triangle within R + h of the square (R the
     tool radius, h the spacing) and sin(theta) = s / sqrt(1 + s^2). Ball: at a
     tool position x0 the contact point p, the maximiser of p_z + sqrt(R^2 -
     |x0 - p|^2), satisfies |x0 - p| <= R sin(theta) (the contact normal lies in
@@ -92,13 +93,13 @@ def _finishing_spacing(features: SurfaceFeatures, tool: Tool, tolerance: float) 
     Flat: the drop-cutter is s-Lipschitz there, so by at most s h / 2. The
     spacing is the largest h (at most R / 4) with that bound <= ``tolerance``.
     """
-    slope = _neighbourhood_slope(features, tool)
     if tool.kind == "flat":
         return np.minimum(0.25 * tool.radius_mm, 2.0 * tolerance / np.maximum(slope, 1e-12))
     return _ball_spacing(slope / np.sqrt(1.0 + slope**2), tool.radius_mm, tolerance)
 
 
-def _edge_overrun(features: SurfaceFeatures, tool: Tool, tolerance: float) -> tuple[float, float]:
+def _edge_overrun(features: SurfaceFeatures, slope: np.ndarray, tool: Tool,
+                  tolerance: float) -> tuple[float, float]:
     """How far (mm) finishing lines run past the footprint's edges, and their sample spacing (mm) there.
 
     A ball touches a surface whose slope angle is theta R sin(theta) from its
@@ -111,11 +112,10 @@ def _edge_overrun(features: SurfaceFeatures, tool: Tool, tolerance: float) -> tu
     sin(theta) from the axis: the spacing proof holds with the contact's sine
     sqrt((d / R)^2 + sin(theta)^2), and d is cut back so that it stays within
     ``MAX_CONTACT_SINE``. A flat end mill's disk reaches the edge from an
-    axis on it: no overrun.
+    axis on it: no overrun. ``slope``: :func:`_neighbourhood_slope`.
     """
     if tool.kind == "flat":
         return 0.0, float("inf")
-    slope = _neighbourhood_slope(features, tool)
     band = int(np.ceil(tool.radius_mm / min(features.px, features.py)))
     edges = np.ones(slope.shape, bool)
     edges[band:-band, band:-band] = False
@@ -193,6 +193,7 @@ class _Raster:
     lines: np.ndarray
     tips: np.ndarray  # [n, 3] tool tips in program order (x, y, Z)
 
+    @cached_property
     def line_paths(self) -> list[tuple[np.ndarray, np.ndarray]]:
         """Per line, the positions along it (increasing) and the tip heights there (mm)."""
         on_line = np.isin(self.tips[:, 1 - self.along], self.lines)
@@ -231,7 +232,7 @@ def _raster_left(surface, tool, raster: _Raster, x: np.ndarray, y: np.ndarray) -
     along, lines = raster.along, raster.lines
     positions, across = (x, y) if along == 0 else (y, x)
     step = float(positions[1] - positions[0])
-    paths = raster.line_paths()
+    paths = raster.line_paths
     nearest = np.searchsorted(lines, across)
     reach = np.full((len(across), len(positions)), np.inf)
     gap = float(np.diff(lines).min()) if len(lines) > 1 else np.inf
@@ -322,7 +323,7 @@ def _second_raster_cuts(surface, tool, first: _Raster, second: _Raster, spacing:
         runs.append(_line_runs(needed[:, (columns > lo) & (columns < hi)].any(axis=1), positions, tool.radius_mm,
                                extent))
     cells = spacing if along == 1 else spacing.T  # [across the lines, along them]
-    paths = second.line_paths()
+    paths = second.line_paths
     cuts, covered = [], 0.0
     for first_line, patch in _patches(runs):
         # Zig-zag: line n runs forward (n even) or back; it turns onto line n + 1 at the farther end of the two.
@@ -408,7 +409,8 @@ def finish(surface, tool, material_at_start: float, stepover, tolerance, scallop
     end mill: a zig-zag along x and one along y, lines ``stepover`` apart.
     """
     features = SurfaceFeatures(surface)
-    spacing = _finishing_spacing(features, tool, tolerance)
+    slope = _neighbourhood_slope(features, tool)
+    spacing = _finishing_spacing(slope, tool, tolerance)
     stepover = finishing_stepover(tool, stepover, scallop)
     px, py = surface.pitch_mm
     samples = 2.0 * float(np.sum(px * py / (stepover * spacing)))  # about, both rasters
@@ -416,7 +418,7 @@ def finish(surface, tool, material_at_start: float, stepover, tolerance, scallop
         raise ValueError(f"finishing with tool {tool.number} ({tool.kind}) within fabrication.mill.chord_tolerance_mm = "
                          f"{tolerance} needs about {samples:.3g} samples (at most {MAX_FINISHING_SAMPLES:.0e}); use a "
                          "ball end mill as fabrication.mill.finishing_tool or a larger tolerance")
-    overrun = _edge_overrun(features, tool, tolerance)
+    overrun = _edge_overrun(features, slope, tool, tolerance)
     across_x, across_y = _raster_lines(surface.extent_mm, stepover)
     first = _raster(surface, tool, spacing, across_y, 0, overrun)
     second = _raster(surface, tool, spacing, across_x, 1, overrun)

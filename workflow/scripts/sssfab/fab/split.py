@@ -279,18 +279,19 @@ def split_layers(volume_as_made: LayeredVolume, surfaces: list[Heightfield], min
     return pieces
 
 
-def check_envelope(pieces: list[Piece], settings: SplitSettings) -> None:
-    """Raise ValueError naming the first piece whose stock (the thickest block within its tolerance) does not
-    fit the machine's travel (x, y, z in mm), or for which no stock thickness is listed."""
+def check_envelope(pieces: list[Piece], settings: SplitSettings) -> list[Stock]:
+    """The stock of each piece; ValueError naming the first piece whose stock (the thickest block within its
+    tolerance) does not fit the machine's travel (x, y, z in mm), or for which no stock thickness is listed."""
     envelope = settings.envelope_mm
-    for piece in pieces:
-        stock = settings.stock(piece)
+    stocks = [settings.stock(piece) for piece in pieces]
+    for piece, stock in zip(pieces, stocks):
         size = (*stock.size_mm, stock.max_top_mm)
         if any(s > e for s, e in zip(size, envelope)):
             raise ValueError(
                 f"piece {piece.name}: its stock of {size[0]:.1f} x {size[1]:.1f} x {size[2]:.1f} mm does not fit "
                 f"the machine's travel of {envelope[0]:.1f} x {envelope[1]:.1f} x {envelope[2]:.1f} mm"
             )
+    return stocks
 
 
 def save_pieces(path, pieces: list[Piece], report: dict) -> None:
@@ -355,7 +356,7 @@ def split_volume(volume: LayeredVolume, min_layer_mm: float, settings: SplitSett
         volume, settings.finishing_tool, settings.max_boundary_shift_mm, settings.boundary_tolerance_mm, min_layer_mm
     )
     pieces = split_layers(as_made, surfaces, settings.min_piece_mm)
-    check_envelope(pieces, settings)
+    stocks = check_envelope(pieces, settings)
     report["pieces"] = [
         {
             "name": piece.name,
@@ -363,12 +364,12 @@ def split_volume(volume: LayeredVolume, min_layer_mm: float, settings: SplitSett
             "material": piece.material,
             "flat": piece.flat,
             "origin_mm": list(piece.origin_mm),
-            "stock_mm": [*settings.stock(piece).size_mm, settings.stock(piece).top_mm],
-            "stock_tolerance_mm": settings.stock_tolerance_mm,
+            "stock_mm": [*stock.size_mm, stock.top_mm],
+            "stock_tolerance_mm": stock.tolerance_mm,
             "min_thickness_mm": float(piece.thickness().nodes.min()),
             "volume_mm3": piece.volume_mm3(),
         }
-        for piece in pieces
+        for piece, stock in zip(pieces, stocks)
     ]
     log.info("split into %d pieces: %s", len(pieces), ", ".join(piece.name for piece in pieces))
     return pieces, as_made, report

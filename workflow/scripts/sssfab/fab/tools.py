@@ -72,8 +72,9 @@ def tool_table(entries) -> dict[int, Tool]:
 
 #: What the tool files say of centre cutting: the programs never plunge into material.
 CENTRE_CUTTING_NOTE = ("No tool needs to be centre-cutting: every plunge of the programs goes down beside the stock "
-                       "or where no material is left, and tools enter the material sideways (the material-removal "
-                       "simulation of each program checks that no plunge removes material).")
+                       "or where no material is left, and tools enter the material sideways or, the finisher over "
+                       "its finished surface, down a shallow ramp (the material-removal simulation of each program "
+                       "checks that no plunge removes material).")
 
 
 def linuxcnc_tool_table(tools) -> str:
