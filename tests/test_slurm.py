@@ -3,10 +3,11 @@
 The test starts a one-node cluster from the distribution's packages (munged,
 slurmctld, slurmd) in a temporary directory: its own slurm.conf, munge key,
 sockets, ports, state, spool and log files; nothing of the machine's own SLURM
-or munge setup is read or changed. It runs the tiny config through the SLURM
-executor plugin as a user would, checks that each stage ran as a SLURM job with
-the threads, memory and time its rule declares, and that the outputs equal
-those of a local run. It stops only the daemons it started, by the pids they
+or munge setup is read or changed. It runs the tiny config's first stages (up
+to the homogeneous mapping: every stage's rule comes from the one stage table)
+through the SLURM executor plugin as a user would, checks that each ran as a
+SLURM job with the threads, memory and time its rule declares, and that the
+outputs equal those of a local run. It stops only the daemons it started, by the pids they
 recorded.
 
 What a cluster without an accounting database needs:
@@ -37,7 +38,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from test_workflow_dag import STAGES, TINY, copy_workflow, run_index, snakemake
+from test_workflow_dag import STAGES, TINY, copy_workflow, run_index
 
 pytest.importorskip("snakemake_executor_plugin_slurm", reason="snakemake-executor-plugin-slurm is not installed")
 
@@ -60,6 +61,8 @@ MIN_JOB_AGE_S = 1800  # squeue lists a finished job this long (longer than the r
 # FIRST_STATUS_CHECK_S
 STARTUP_S = 30
 RUN_TIMEOUT_S = 300
+UNTIL = "homogeneous"  # the stages run on the cluster: this one and what it needs
+ON_SLURM = STAGES[:STAGES.index(UNTIL) + 1]
 SLURM_ENV_PREFIXES = ("SLURM_", "SBATCH_", "SRUN_", "SQUEUE_", "SINFO_")
 RULE_JOB = re.compile(r"^rule (\w+):\n((?:    .*\n)*)", re.MULTILINE)  # a remote job Snakemake plans (its block)
 SUBMITTED = re.compile(r"^Job (\d+) has been submitted with SLURM jobid (\d+)", re.MULTILINE)
@@ -230,9 +233,10 @@ def cluster(tmp_path_factory):
 
 
 def snakemake_on_slurm(workdir: Path, cluster: Cluster) -> str:
-    """Run the tiny config with the SLURM profile; return the output. SIGINT on a timeout cancels the jobs."""
+    """Run the tiny config's stages up to ``UNTIL`` with the SLURM profile; return the output. SIGINT on a
+    timeout cancels the jobs."""
     command = [
-        sys.executable, "-m", "snakemake", "--workflow-profile", "profiles/slurm", "--configfile", TINY,
+        sys.executable, "-m", "snakemake", "--workflow-profile", "profiles/slurm", "--configfile", TINY, "--until", UNTIL,
         "--slurm-status-command", "squeue", "--slurm-init-seconds-before-status-checks", str(FIRST_STATUS_CHECK_S),
         "--slurm-keep-successful-logs", "--retries", "0",
     ]
@@ -271,11 +275,10 @@ def without_timings(value):
     return value
 
 
-def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(cluster, tmp_path):
+def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(cluster, tiny_run, tmp_path):
     on_slurm = copy_workflow(tmp_path / "slurm")
     output = snakemake_on_slurm(on_slurm, cluster)
-    local = copy_workflow(tmp_path / "local")
-    snakemake(local, TINY, dry_run=False)
+    local = tiny_run
 
     # each stage was submitted once, and ran to completion on the cluster with what its rule declares
     slurm_job_ids = dict(SUBMITTED.findall(output))
@@ -283,13 +286,16 @@ def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(clu
         rule: (block, slurm_job_ids.get(re.search(r"^    jobid: (\d+)$", block, re.MULTILINE)[1]))
         for rule, block in RULE_JOB.findall(output)
     }
-    assert sorted(submitted) == sorted(STAGES) and len(slurm_job_ids) == len(STAGES), output
+    assert sorted(submitted) == sorted(ON_SLURM) and len(slurm_job_ids) == len(ON_SLURM), output
     assert all(job_id is not None for _, job_id in submitted.values()), output
-    assert "localrule all:" in output and not re.search(r"^localrule (?!all:)", output, re.MULTILINE)
+    assert not re.search(r"^localrule ", output, re.MULTILINE)
     queue = cluster.query("squeue", "--states=all", "--noheader", "--format=%i|%k|%T|%P|%C|%m|%l")
     jobs = {job_id: rest for job_id, *rest in (line.split("|") for line in queue.splitlines())}
-    assert len(jobs) == len(STAGES), queue
-    keys = {stage: entry["key"] for stage, entry in run_index(on_slurm, "tiny")["stages"].items()}
+    assert len(jobs) == len(ON_SLURM), queue
+    # the keys of the local run (an index is written only for a run whose outputs all exist): each job's name
+    # holds its key, and its outputs lie under it
+    local_index = run_index(local, "tiny")
+    keys = {stage: entry["key"] for stage, entry in local_index["stages"].items()}
     for rule, (block, job_id) in submitted.items():
         threads = re.search(r"^    threads: (\d+)$", block, re.MULTILINE)
         resources = dict(re.findall(r"(\w+)=([^,\n]+)", re.search(r"^    resources: (.*)$", block, re.MULTILINE)[1]))
@@ -301,11 +307,9 @@ def test_the_tiny_config_runs_as_slurm_jobs_and_makes_what_a_local_run_makes(clu
         job_log = on_slurm / ".snakemake" / "slurm_logs" / f"rule_{rule}" / keys[rule] / f"{job_id}.log"
         assert f"Finished jobid: 0 (Rule: {rule})" in job_log.read_text()
 
-    # the same keys, and the same numbers, as a local run
-    local_index, slurm_index = run_index(local, "tiny"), run_index(on_slurm, "tiny")
-    assert slurm_index["stages"] == local_index["stages"]
-    for entry in slurm_index["stages"].values():
-        for path in entry["outputs"].values():
+    # the same numbers as a local run
+    for stage in ON_SLURM:
+        for path in local_index["stages"][stage]["outputs"].values():
             if path.endswith(".json"):
                 made, expected = (json.loads((run / path).read_text()) for run in (on_slurm, local))
                 assert without_timings(made) == without_timings(expected), path

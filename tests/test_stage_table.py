@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 from sssfab import config
-from test_workflow_dag import REPO, TINY, copy_workflow, keys_of, overrides, planned, snakemake, stage_table
+from test_workflow_dag import REPO, TINY, copy_run, keys_of, overrides, planned, snakemake, stage_table
 
 ROW = '''
 TABLE.append(Stage("summary", params={"run": "run"}, inputs={"volume": ("{made}", "volume"), "gamut": ("gamut", "gamut")},
@@ -42,8 +42,8 @@ io.write_json(snakemake.output.summary, {"run": snakemake.params.run["name"], "s
 
 
 @pytest.mark.slow  # a whole-workflow run
-def test_a_new_stage_is_a_row_a_rule_file_and_a_script(tmp_path):
-    workdir = copy_workflow(tmp_path)
+def test_a_new_stage_is_a_row_a_rule_file_and_a_script(tiny_run, tmp_path):
+    workdir = copy_run(tiny_run, tmp_path)  # the other stages have run
     with open(workdir / "workflow" / "stages.py", "a") as table:
         table.write(ROW)
     (workdir / "workflow" / "rules" / "summary.smk").write_text(RULE)
@@ -51,7 +51,7 @@ def test_a_new_stage_is_a_row_a_rule_file_and_a_script(tmp_path):
     assert "summary" in stage_table(workdir).stages_of(config.load([workdir / "config" / "config.yaml",
                                                                      workdir / TINY]))
     jobs = planned(snakemake(workdir, TINY))
-    assert len(jobs["summary"]) == 1
+    assert {rule: len(keys) for rule, keys in jobs.items()} == {"summary": 1, "all": 0}
     snakemake(workdir, TINY, dry_run=False)  # rule all asks for it
     keys = keys_of(workdir, "tiny")
     summary = json.loads((workdir / "results" / "summary" / keys["summary"] / "summary.json").read_text())

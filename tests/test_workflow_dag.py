@@ -66,6 +66,13 @@ def copy_workflow(destination: Path) -> Path:
     return destination
 
 
+def copy_run(run: Path, destination: Path) -> Path:
+    """A copy of the workflow directory ``run``, its results and Snakemake's records included (times kept, so
+    that Snakemake sees the outputs as they were)."""
+    shutil.copytree(run, destination, symlinks=True, dirs_exist_ok=True)
+    return destination
+
+
 def snakemake(workdir: Path, *configfiles: str, dry_run: bool = True) -> str:
     """Run Snakemake in ``workdir`` with the default workflow profile; return its output (stdout + stderr)."""
     command = [sys.executable, "-m", "snakemake", "--configfile", *configfiles]
@@ -108,11 +115,14 @@ def keys_of(workdir: Path, run: str) -> dict[str, str]:
 
 
 @pytest.fixture(scope="module")
-def made(tmp_path_factory) -> Path:
+def made(tiny_run, tmp_path_factory) -> Path:
     """A copy of the workflow in which the tiny config has run (tests that add runs to it come last)."""
-    workdir = copy_workflow(tmp_path_factory.mktemp("made"))
-    snakemake(workdir, TINY, dry_run=False)
-    return workdir
+    return copy_run(tiny_run, tmp_path_factory.mktemp("made"))
+
+
+def test_a_workflow_moved_with_its_results_reruns_nothing(made, tmp_path):
+    # no job's params hold where the workflow lies (the package's provenance finds its git state by itself)
+    assert NOTHING_TO_DO in snakemake(copy_run(made, tmp_path / "moved"), TINY)
 
 
 def test_a_fresh_config_plans_each_stage_once_with_the_default_profile(tmp_path):

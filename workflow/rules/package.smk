@@ -7,7 +7,6 @@ rule package:
     params:
         **stage_rule_params("package"),
         provenance=stage_provenance("package"),
-        workflow_root=workflow.basedir,
     log:
         stage_log("package"),
     benchmark:

@@ -1,4 +1,10 @@
-"""Stage package: one job archive for the machine (manifest, setup sheet, files, checksums)."""
+"""Stage package: one job archive for the machine (manifest, setup sheet, files, checksums).
+
+The provenance's git state is that of the workflow this script belongs to (workflow/scripts/ under its root):
+no parameter of the job, so that a moved or cloned checkout does not rerun it.
+"""
+
+from pathlib import Path
 
 from sssfab import io, logs, provenance
 from sssfab.fab import machine_settings, package, split
@@ -23,5 +29,5 @@ package.package_job(
     output.setup,
     target=TargetSpec.from_config(params.target),
     metrics=io.read_json(inputs.metrics),
-    provenance=provenance.record(params.workflow_root, params.provenance),
+    provenance=provenance.record(Path(snakemake.scriptdir).parents[1], params.provenance),
 )
