@@ -53,6 +53,7 @@ class SurfaceFeatures:
     """
 
     def __init__(self, surface: Heightfield):
+        self.surface = surface
         z = surface.nodes
         px, py = surface.pitch_mm
         self.px, self.py = px, py
@@ -179,15 +180,16 @@ def _drop_chunk(features: SurfaceFeatures, ball: bool, radius: float, x, y):
     return best
 
 
-def drop_cutter(heightfield: Heightfield, tool: Tool, x, y) -> np.ndarray:
+def drop_cutter(surface: "Heightfield | SurfaceFeatures", tool: Tool, x, y) -> np.ndarray:
     """Lowest tool-tip height Z (mm) at tool-axis positions (x, y) (mm, arrays of one shape).
 
     The tool, lowered along its axis, touches but does not enter the piece
-    under ``heightfield`` (machine frame). -inf where the tool meets no part of
-    the footprint (no material there).
+    under ``surface`` (machine frame): a heightfield, or its
+    :class:`SurfaceFeatures` (computed once for many calls). -inf where the
+    tool meets no part of the footprint (no material there).
     """
     x, y = np.broadcast_arrays(np.asarray(x, float), np.asarray(y, float))
-    features = SurfaceFeatures(heightfield)
+    features = surface if isinstance(surface, SurfaceFeatures) else SurfaceFeatures(surface)
     ball = tool.kind == "ball"
     flat_x, flat_y = x.ravel(), y.ravel()
     out = np.empty(flat_x.shape)

@@ -204,10 +204,10 @@ class _Raster:
         return [(tips[a:b, self.along], tips[a:b, 2]) for a, b in zip(bounds[:-1], bounds[1:])]
 
 
-def _raster(surface, tool, spacing, lines, along, overrun) -> _Raster:
+def _raster(features: SurfaceFeatures, tool, spacing, lines, along, overrun) -> _Raster:
     """The zig-zag raster of ``tool`` along axis ``along`` over ``lines``, its tips on the drop-cutter."""
-    xy = _finishing_raster(surface.extent_mm, surface.pitch_mm, spacing, lines, along, overrun)
-    return _Raster(along, lines, np.column_stack([xy, drop_cutter(surface, tool, xy[:, 0], xy[:, 1])]))
+    xy = _finishing_raster(features.surface.extent_mm, features.surface.pitch_mm, spacing, lines, along, overrun)
+    return _Raster(along, lines, np.column_stack([xy, drop_cutter(features, tool, xy[:, 0], xy[:, 1])]))
 
 
 def _scallop_grid(size_mm, lines, along: int) -> tuple[np.ndarray, np.ndarray]:
@@ -219,35 +219,67 @@ def _scallop_grid(size_mm, lines, along: int) -> tuple[np.ndarray, np.ndarray]:
             np.linspace(0.0, size_mm[across], int(np.ceil(size_mm[across] * SCALLOP_SAMPLES / gap)) + 1))
 
 
-def _raster_left(surface, tool, raster: _Raster, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """An upper bound [len(y), len(x)] of the material a ball's raster leaves above the surface at (x, y).
+def _line_tips(raster: _Raster, positions: np.ndarray, pad: int) -> np.ndarray:
+    """Tip heights [lines, len(positions) + 2 pad] of each line of ``raster`` at ``positions`` (evenly spaced,
+    extended by ``pad`` steps on both sides), inf off the line (mm)."""
+    step = float(positions[1] - positions[0])
+    at = positions[0] + np.arange(-pad, len(positions) + pad) * step
+    return np.array([np.where((at >= where[0]) & (at <= where[-1]), np.interp(at, where, height), np.inf)
+                     for where, height in raster.line_paths])
+
+
+
+def _raster_left(surface, tool, raster: _Raster, x: np.ndarray, y: np.ndarray, points=None) -> np.ndarray:
+    """An upper bound of the material a ball's raster leaves above the surface: [len(y), len(x)] on the grid
+    (x, y), or at its points ``points`` = (j, i) only (mm).
 
     The tool at any tip of its lines (the straight moves through each line's
     samples, taken at the grid's positions along the lines, within its radius
     along and across) removes all above its tip plus the ball's profile at the
     distance; the lowest of these bounds what is left. (On a slope the ball
     touches the surface uphill of its axis, so the tips at a point's own
-    position along the nearest lines alone bound it loosely.)
+    position along the nearest lines alone bound it loosely.) On the grid,
+    for the points at one distance d across from a line, the lowest over
+    the shifts s along it of tip(p + s) + profile(hypot(d, s)) is the line's
+    tips eroded by the structure -profile (``scipy.ndimage.grey_erosion``),
+    one erosion per distance.
     """
     along, lines = raster.along, raster.lines
     positions, across = (x, y) if along == 0 else (y, x)
     step = float(positions[1] - positions[0])
-    paths = raster.line_paths
-    nearest = np.searchsorted(lines, across)
-    reach = np.full((len(across), len(positions)), np.inf)
+    pad = int(tool.radius_mm / step)
+    shifts = np.arange(-pad, pad + 1) * step
+    tips = _line_tips(raster, positions, pad)
     gap = float(np.diff(lines).min()) if len(lines) > 1 else np.inf
     width = int(np.ceil(tool.radius_mm / gap)) + 1
-    reach_steps = int(tool.radius_mm / step)
-    for shift in range(-reach_steps, reach_steps + 1):
-        at = positions + shift * step
-        path = np.array([np.where((at >= where[0]) & (at <= where[-1]), np.interp(at, where, height), np.inf)
-                         for where, height in paths])  # [lines, positions]
+    if points is not None:
+        j, i = points
+        at_along, at_across = (i, y[j]) if along == 0 else (j, x[i])
+        nearest = np.searchsorted(lines, at_across)
+        left = np.full(len(j), np.inf)
         for offset in range(-width, width + 1):
             k = np.clip(nearest + offset, 0, len(lines) - 1)
-            profile = tool.profile(np.hypot(across - lines[k], shift * step))  # inf beyond the radius
-            rows = np.flatnonzero(np.isfinite(profile))
-            if len(rows):
-                reach[rows] = np.minimum(reach[rows], path[k[rows]] + profile[rows, None])
+            for t, shift in enumerate(shifts):
+                profile = tool.profile(np.hypot(at_across - lines[k], shift))  # inf beyond the radius
+                np.minimum(left, tips[k, at_along + t] + profile, out=left)
+        return left - surface.at(x[i], y[j])
+    nearest = np.searchsorted(lines, across)
+    pairs = [(np.arange(len(across)), np.clip(nearest + offset, 0, len(lines) - 1)) for offset in range(-width, width + 1)]
+    rows = np.concatenate([r for r, _ in pairs])
+    k = np.concatenate([k for _, k in pairs])
+    distance = np.abs(across[rows] - lines[k])
+    keep = distance <= tool.radius_mm
+    rows, k, distance = rows[keep], k[keep], distance[keep]
+    reach = np.full((len(across), len(positions)), np.inf)
+    groups, group = np.unique(np.round(distance, 9), return_inverse=True)
+    for g in range(len(groups)):
+        chosen = group == g
+        profile = tool.profile(np.hypot(distance[chosen].max(), shifts))  # the farthest: a bound for all
+        footprint = np.isfinite(profile)
+        eroded = scipy.ndimage.grey_erosion(tips, footprint=footprint[None, :],
+                                            structure=-np.where(footprint, profile, 0.0)[None, :],
+                                            mode="constant", cval=np.inf)[:, pad:pad + len(positions)]
+        np.minimum.at(reach, rows[chosen], eroded[k[chosen]])
     if along == 1:
         reach = reach.T
     xx, yy = np.meshgrid(x, y)
@@ -292,8 +324,8 @@ def _line_runs(wanted: np.ndarray, positions: np.ndarray, radius: float, extent:
     return runs
 
 
-def _second_raster_cuts(surface, tool, first: _Raster, second: _Raster, spacing: np.ndarray, tolerance: float,
-                        overrun: tuple[float, float]) -> tuple[list[Cut], dict]:
+def _second_raster_cuts(features: SurfaceFeatures, tool, first: _Raster, second: _Raster, spacing: np.ndarray,
+                        tolerance: float, overrun: tuple[float, float]) -> tuple[list[Cut], dict]:
     """Cuts of ``second`` (the raster across ``first``) where it lowers what ``first`` leaves above
     ``tolerance`` (``SCALLOP_MARGIN`` of it, judged on :func:`_scallop_grid`).
 
@@ -304,10 +336,12 @@ def _second_raster_cuts(surface, tool, first: _Raster, second: _Raster, spacing:
     A patch from the footprint's edge is led in from beside the stock; one
     inside starts over finished surface (:func:`_ramp_in`).
     """
-    along = second.along
+    surface, along = features.surface, second.along
     x, y = _scallop_grid(surface.extent_mm, first.lines, first.along)
     left_first = _raster_left(surface, tool, first, x, y)
-    needed = (left_first > SCALLOP_MARGIN * tolerance) & (_raster_left(surface, tool, second, x, y) < left_first)
+    needed = left_first > SCALLOP_MARGIN * tolerance
+    j, i = np.nonzero(needed)
+    needed[j, i] = _raster_left(surface, tool, second, x, y, (j, i)) < left_first[j, i]
     # The most left within the tool's radius (and a grid step) of each grid point.
     reach = [2 * int(np.ceil(tool.radius_mm / (c[1] - c[0]))) + 3 for c in (y, x)]
     around = scipy.ndimage.maximum_filter(left_first, size=reach, mode="nearest")
@@ -324,7 +358,7 @@ def _second_raster_cuts(surface, tool, first: _Raster, second: _Raster, spacing:
                                extent))
     cells = spacing if along == 1 else spacing.T  # [across the lines, along them]
     paths = second.line_paths
-    cuts, covered = [], 0.0
+    patches, links, covered = [], [], 0.0
     for first_line, patch in _patches(runs):
         # Zig-zag: line n runs forward (n even) or back; it turns onto line n + 1 at the farther end of the two.
         ranges = []
@@ -353,11 +387,18 @@ def _second_raster_cuts(surface, tool, first: _Raster, second: _Raster, spacing:
                 edge = cells[:, min(max(int(np.floor(end / surface.pitch_mm[along])), 0), cells.shape[1] - 1)]
                 link = _sample_leg(lines[k], lines[k + 1], np.minimum(edge, beyond), surface.pitch_mm[1 - along],
                                    beyond)[1:-1]
-                link_xy = np.zeros((len(link), 2))
-                link_xy[:, along], link_xy[:, 1 - along] = end, link
-                tips.append(np.column_stack([np.full(len(link), end), link,
-                                             drop_cutter(surface, tool, link_xy[:, 0], link_xy[:, 1])]))
+                tips.append(np.column_stack([np.full(len(link), end), link, np.full(len(link), np.nan)]))
+                links.append(tips[-1])  # its heights below, all links at once
                 covered += lines[k + 1] - lines[k]
+        patches.append((tips, entry))
+    if links:
+        link_tips = np.concatenate(links)
+        xy = link_tips[:, [1, 0]] if along == 1 else link_tips[:, :2]
+        heights = np.split(drop_cutter(features, tool, xy[:, 0], xy[:, 1]), np.cumsum([len(t) for t in links])[:-1])
+        for link, z in zip(links, heights):
+            link[:, 2] = z
+    cuts = []
+    for tips, entry in patches:
         points = np.concatenate(tips)  # (along, across, Z)
         points = points[:, [1, 0, 2]] if along == 1 else points
         if entry is None:
@@ -420,15 +461,15 @@ def finish(surface, tool, material_at_start: float, stepover, tolerance, scallop
                          "ball end mill as fabrication.mill.finishing_tool or a larger tolerance")
     overrun = _edge_overrun(features, slope, tool, tolerance)
     across_x, across_y = _raster_lines(surface.extent_mm, stepover)
-    first = _raster(surface, tool, spacing, across_y, 0, overrun)
-    second = _raster(surface, tool, spacing, across_x, 1, overrun)
+    first = _raster(features, tool, spacing, across_y, 0, overrun)
+    second = _raster(features, tool, spacing, across_x, 1, overrun)
     cuts = [Cut(drop_collinear(lead_in(first.tips, (1.0, 0.0), tool.radius_mm)), material_at_start)]
     log.info("finishing with tool %d along x: %d lines %.3f mm apart, %d moves", tool.number, len(across_y),
              across_y[1] - across_y[0], len(cuts[0].points) - 1)
     if tool.kind == "flat":
         cuts.append(Cut(drop_collinear(lead_in(second.tips, (0.0, 1.0), tool.radius_mm)), material_at_start))
         return Operation("finishing", tool, cuts)
-    more, report = _second_raster_cuts(surface, tool, first, second, spacing, scallop, overrun)
+    more, report = _second_raster_cuts(features, tool, first, second, spacing, scallop, overrun)
     log.info("finishing with tool %d along y where the lines along x leave more than %.4f mm (%d of %d points; "
              "at most %.4f mm): %d cuts, %.0f mm", tool.number, scallop, report["needing_it"], report["judged_points"],
              report["most_left_by_first_mm"], report["cuts"], report["length_mm"])
