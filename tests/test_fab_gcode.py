@@ -329,6 +329,27 @@ def test_undercut_within_the_scallop_tolerance_or_what_two_rasters_leave(job):
     assert report["undercut_mm"]["p99"] == pytest.approx(np.percentile(left, 99))
 
 
+def test_the_bound_of_what_a_raster_leaves_is_the_same_at_single_points_as_on_the_grid():
+    """The finisher's bound of what one raster leaves, by erosion on its judging grid and point by point (where
+    the second raster is judged), at random points of a bumpy surface, for lines along x and along y."""
+    jj, ii = np.mgrid[0:13, 0:11].astype(float)
+    surface = Heightfield(2.0 + 0.4 * np.sin(ii / 1.5) * np.cos(jj / 2.0), (1.0, 1.0))
+    ball = MILL.finishing_tool
+    features = dropcutter.SurfaceFeatures(surface)
+    slope = finishing._neighbourhood_slope(features, ball)
+    spacing = finishing._finishing_spacing(slope, ball, MILL.chord_tolerance_mm)
+    overrun = finishing._edge_overrun(features, slope, ball, MILL.chord_tolerance_mm)
+    lines = finishing._raster_lines(surface.extent_mm, 0.3)
+    x, y = finishing._scallop_grid(surface.extent_mm, lines[1], 0)  # the first raster's, along x
+    rng = np.random.default_rng(3)
+    for along in (0, 1):
+        raster = finishing._raster(features, ball, spacing, lines[1 - along], along, overrun)
+        grid = finishing._raster_left(surface, ball, raster, x, y)
+        assert np.all(np.isfinite(grid)) and grid.max() > 0.0
+        j, i = rng.integers(0, len(y), 400), rng.integers(0, len(x), 400)
+        np.testing.assert_allclose(finishing._raster_left(surface, ball, raster, x, y, (j, i)), grid[j, i], atol=1e-9)
+
+
 def test_lines_along_y_only_where_those_along_x_leave_too_much():
     """On a gentle surface one raster along x finishes all; over a valley along x (which lines along x,
     0.24 mm apart, cross at a kink of the drop-cutter) lines along y run about the valley only, entering over

@@ -228,7 +228,6 @@ def _line_tips(raster: _Raster, positions: np.ndarray, pad: int) -> np.ndarray:
                      for where, height in raster.line_paths])
 
 
-
 def _raster_left(surface, tool, raster: _Raster, x: np.ndarray, y: np.ndarray, points=None) -> np.ndarray:
     """An upper bound of the material a ball's raster leaves above the surface: [len(y), len(x)] on the grid
     (x, y), or at its points ``points`` = (j, i) only (mm).
