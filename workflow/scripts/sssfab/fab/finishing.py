@@ -148,6 +148,15 @@ def _sample_leg(start: float, stop: float, spacing: np.ndarray, pitch: float, be
     return positions if start <= stop else positions[::-1]
 
 
+def _link(cells: np.ndarray, end: float, start: float, stop: float, pitch: tuple[float, float],
+          beyond: float) -> np.ndarray:
+    """Positions across (mm) strictly between lines ``start`` and ``stop`` of a move along a line's end, at
+    ``end`` along: sampled by :func:`_sample_leg` at the spacing of the cells there (``cells`` [across, along],
+    ``pitch`` (along, across)), at most ``beyond`` (:func:`_edge_overrun`)."""
+    edge = cells[:, min(max(int(np.floor(end / pitch[0])), 0), cells.shape[1] - 1)]
+    return _sample_leg(start, stop, np.minimum(edge, beyond), pitch[1], beyond)[1:-1]
+
+
 def _finishing_raster(size_mm, pitch, spacing: np.ndarray, lines: np.ndarray, along: int,
                       overrun: tuple[float, float]) -> np.ndarray:
     """Tool-axis positions [n, 2] of a zig-zag finishing raster along axis ``along`` (0: x, 1: y).
@@ -171,8 +180,7 @@ def _finishing_raster(size_mm, pitch, spacing: np.ndarray, lines: np.ndarray, al
         samples = _sample_leg(start, stop, row, pitch[along], beyond)
         parts.append(np.column_stack([samples, np.full(len(samples), line)]))
         if k + 1 < len(lines):
-            edge = cells[:, min(max(int(np.floor(stop / pitch[along])), 0), cells.shape[1] - 1)]
-            link = _sample_leg(line, lines[k + 1], np.minimum(edge, beyond), pitch[across], beyond)[1:-1]
+            link = _link(cells, stop, line, lines[k + 1], (pitch[along], pitch[across]), beyond)
             parts.append(np.column_stack([np.full(len(link), stop), link]))
     positions = np.concatenate(parts)
     return positions if along == 0 else positions[:, ::-1]
@@ -355,7 +363,8 @@ def _second_raster_cuts(features: SurfaceFeatures, tool, first: _Raster, second:
         hi = lines[k + 1] if k + 1 < len(lines) else np.inf
         runs.append(_line_runs(needed[:, (columns > lo) & (columns < hi)].any(axis=1), positions, tool.radius_mm,
                                extent))
-    cells = spacing if along == 1 else spacing.T  # [across the lines, along them]
+    cells = spacing if along == 0 else spacing.T  # [across the lines, along them]
+    pitch = (surface.pitch_mm[along], surface.pitch_mm[1 - along])
     paths = second.line_paths
     patches, links, covered = [], [], 0.0
     for first_line, patch in _patches(runs):
@@ -383,9 +392,7 @@ def _second_raster_cuts(features: SurfaceFeatures, tool, first: _Raster, second:
             covered += b - a
             if n + 1 < len(ranges):
                 end = pos[-1]
-                edge = cells[:, min(max(int(np.floor(end / surface.pitch_mm[along])), 0), cells.shape[1] - 1)]
-                link = _sample_leg(lines[k], lines[k + 1], np.minimum(edge, beyond), surface.pitch_mm[1 - along],
-                                   beyond)[1:-1]
+                link = _link(cells, end, lines[k], lines[k + 1], pitch, beyond)
                 tips.append(np.column_stack([np.full(len(link), end), link, np.full(len(link), np.nan)]))
                 links.append(tips[-1])  # its heights below, all links at once
                 covered += lines[k + 1] - lines[k]
