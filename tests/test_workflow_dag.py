@@ -200,20 +200,9 @@ def test_spelling_the_same_settings_differently_keeps_every_key(made):
 
 
 def test_switching_back_to_an_earlier_config_reruns_nothing(made, tmp_path):
-    workdir = copy_workflow(tmp_path)
-    snakemake(workdir, TINY, dry_run=False)
+    # (that two runs of one config make the same numbers is shown by test_slurm against the shared run)
+    workdir = copy_run(made, tmp_path / "switched")
     first = keys_of(workdir, "tiny")
-    # the same config run twice (here and in ``made``) gives the same bytes and the same numbers
-    assert keys_of(made, "tiny") == first
-    for stage, output in (("calibrate", "materials"), ("gamut", "gamut"), ("homogeneous", "metrics"),
-                          ("homogeneous", "volume"), ("package", "archive")):
-        path = stage_table().output_paths(stage, first[stage])[output]
-        assert (made / path).read_bytes() == (workdir / path).read_bytes(), path
-    evaluated = [json.loads((root / stage_table().output_paths("evaluate", first["evaluate"])["metrics"]).read_text())
-                 for root in (made, workdir)]
-    for metrics in evaluated:
-        metrics.pop("run_time_s")  # the stages' run times, from their benchmarks
-    assert evaluated[0] == evaluated[1]
     made_first = {path: path.stat().st_mtime_ns for stage in STAGES for path in (workdir / "results" / stage).glob("*/*")}
     more_probes = overrides(workdir, "more-probes", {"homogeneous": {"n_probe": 8}})
     snakemake(workdir, TINY, more_probes)  # a dry run changes nothing, the index included
