@@ -116,6 +116,7 @@ def test_queries_are_within_ten_percent_of_brute_force(small):
         check_layout(tuple((int(m), int(s)) for m, s in layout if m >= 0), hw, len(MATERIALS))
     assert np.mean(found <= 1.10 * best + 1e-6) >= 0.99
     assert np.all(found >= best * (1 - 1e-9))  # no layout better than every layout: errors are honest
+    np.testing.assert_array_equal(found, gamut.relative_errors(wanted, small.embed_layouts(found_layouts)))  # ... exact
     computed = small.counts["slab_spectra"] + small.counts["group_spectra"] + small.counts["final_spectra"]
     assert computed > 0 and len(layouts) == 14409
 

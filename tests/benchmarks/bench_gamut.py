@@ -1,6 +1,7 @@
 """Speed of the gamut stage: build the gamuts of the shipped machines and map a 130 x 130 target field.
 
-Run: ``.venv/bin/python tests/benchmarks/bench_gamut.py`` (prints figures; asserts nothing).
+Run: ``.venv/bin/python tests/benchmarks/bench_gamut.py`` (prints figures, the load average and the
+memory bandwidth measured in the same run; asserts nothing).
 The basis materials are the sample's ground truth (config/samples/measurements/README.md),
 so the figures do not depend on the calibration. Targets: semi-infinite materials whose
 coefficients vary over a 130 x 130 grid between those of the basis materials, as the
@@ -14,6 +15,7 @@ import resource
 import time
 
 import numpy as np
+from bench_mapping import bandwidth_gb_s
 from sssfab import gamut, optics
 from sssfab.material import Material
 from sssfab.volume import Hardware
@@ -60,7 +62,8 @@ def target_field(materials, size=130, seed=0):
 
 
 def main():
-    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores")
+    print(f"machine: {platform.processor() or platform.machine()}, {os.cpu_count()} cores, load average "
+          f"{os.getloadavg()[0]:.1f}, memory bandwidth {bandwidth_gb_s():.1f} GB/s (numpy copy)")
     for name, (materials, section) in MACHINES.items():
         start = time.perf_counter()
         g = gamut.build_gamut(materials, Hardware.from_config(section), SETTINGS, seed=0)
@@ -76,8 +79,10 @@ def main():
         _, errors = g.query(spectra, n_probe=4, n_starts=3)
         mapping = time.perf_counter() - start
         print(f"{name}: mapped {len(spectra)} target profiles in {mapping:.1f} s "
-              f"(median Eq. 5 error {np.median(errors):.2e}, 90th percentile {np.percentile(errors, 90):.2e})")
-    print(f"peak memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB")
+              f"(median Eq. 5 error {np.median(errors):.2e}, 90th percentile {np.percentile(errors, 90):.2e}); "
+              f"the refinement computed {g.counts['refine_spectra']:,} layout spectra")
+    print(f"peak memory: {resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MB; "
+          f"load average {os.getloadavg()[0]:.1f} at the end")
 
 
 if __name__ == "__main__":

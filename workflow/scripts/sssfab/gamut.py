@@ -30,6 +30,8 @@ Query (:meth:`Gamut.query`): the nearest final clusters by their
 representatives; among their members, by exact spectra, the best layout of
 each of the few best material sequences; then a pattern search that moves
 single layer boundaries while the exact error drops (all constraints kept).
+Neighbouring targets try the same layouts: each layout's spectrum is computed
+once per query.
 """
 
 from __future__ import annotations
@@ -50,7 +52,8 @@ from .volume import Hardware, LayeredVolume, Layout, check_layout
 
 log = logging.getLogger(__name__)
 
-REFINE_CHUNK = 512  # targets refined together: bounds the candidate spectra held at once (~100 MB)
+ERROR_CHUNK = 8192  # (target, candidate) pairs whose Eq. 5 errors are evaluated together (~12 MB)
+SPECTRA_CHUNK = 4096  # layouts whose spectra are computed together (~40 MB of slab terms)
 
 
 @dataclass(frozen=True)
@@ -144,6 +147,20 @@ def material_sequences(layouts: np.ndarray, n_materials: int) -> np.ndarray:
 def relative_errors(target: np.ndarray, candidates: np.ndarray) -> np.ndarray:
     """Eq. 5 between embedded target(s) [..., D] and candidates [..., D] (broadcast)."""
     return np.sum((candidates - target) ** 2, axis=-1) / np.sum(target**2, axis=-1)
+
+
+def _squared_distances(targets: np.ndarray, candidates: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """Squared distances [n_t, n_c] between vectors [n_t, D] and [n_c, D] near ``centre`` [D], by matrix products.
+
+    |t - c|^2 = |t'|^2 - 2 t'.c' + |c'|^2 with t' = t - centre, c' = c - centre: the round-off is
+    relative to the spread about the centre, not to the vectors' own length.
+    """
+    targets, candidates = targets - centre, candidates - centre
+    out = targets @ candidates.T
+    out *= -2.0
+    out += np.sum(targets**2, axis=1)[:, None]
+    out += np.sum(candidates**2, axis=1)[None, :]
+    return out
 
 
 def cluster_by_tolerance(
@@ -262,19 +279,15 @@ class Gamut:
         self.counts: dict[str, int] = {}
 
     # ----------------------------------------------------------------- exact spectra
-    def layout_spectra(self, layouts: np.ndarray, below: np.ndarray | None = None, depth: int | None = None,
-                       first: int = 0):
+    def layout_spectra(self, layouts: np.ndarray) -> np.ndarray:
         """Exact reflectance spectra [n, n_k, 3] of layouts [n, N_l, 2] (material, steps); material -1 pads.
 
-        With ``below``, ``depth`` and ``first``: the spectra of layers first .. depth-1
-        over a base of reflectances ``below`` [n, 2, n_k, 3] (None: the black backing);
-        layer 0 faces the air, the others are inner layers. With ``first`` > 0
-        the result is such a base's pair of reflectances (beam, diffuse)
-        (:func:`sssfab.optics.add_layer`).
+        Layers are added bottom up over the black backing (:func:`sssfab.optics.add_layer`); layer 0
+        faces the air, the others are inner layers.
         """
         layouts = np.asarray(layouts)
-        depth = layouts.shape[1] if depth is None else depth
-        for layer in range(depth - 1, first - 1, -1):
+        below = None
+        for layer in range(layouts.shape[1] - 1, -1, -1):
             mat, steps = layouts[:, layer, 0], layouts[:, layer, 1]
             present = mat >= 0
             if not present.any():
@@ -478,21 +491,11 @@ class Gamut:
         exact = self.final_exact[:, dims]
         probed = self.nearest_clusters(targets, n_probe, dims)
         n_starts = 1 if sequence is not None else n_starts
-        starts = np.empty((len(targets), n_starts), dtype=np.int64)
-        # Refinement moves boundaries but never changes materials: start from the best
-        # layout of each of the n_starts best material sequences.
         codes = material_sequences(self.final_layouts, len(self.materials))
-        allowed = None if sequence is None else np.flatnonzero(codes == sequence)
-        if allowed is not None and allowed.size == 0:
+        allowed = None if sequence is None else codes == sequence
+        if allowed is not None and not allowed.any():
             raise ValueError(f"no layout of the gamut has the material sequence {sequence}")
-        for q, clusters in enumerate(probed):
-            items = np.concatenate([self.cluster_members(c) for c in clusters])
-            if allowed is not None:
-                items = np.intersect1d(items, allowed)
-                items = allowed if items.size == 0 else items
-            items = items[np.argsort(np.sum((exact[items] - targets[q]) ** 2, axis=1))]
-            _, first = np.unique(codes[items], return_index=True)
-            starts[q] = np.resize(items[np.sort(first)[:n_starts]], n_starts)
+        starts = self._starts(targets, exact, dims, probed, codes, n_starts, allowed)
         # Where fewer than n_starts sequences were found, a start repeats: it is refined once.
         first_time = np.ones(starts.shape, dtype=bool)
         for j in range(1, n_starts):
@@ -502,12 +505,62 @@ class Gamut:
         errors = relative_errors(repeated, exact[starts.ravel()])
         if refine:
             todo = np.flatnonzero(first_time.ravel())
-            for chunk in np.array_split(todo, max(1, len(todo) // REFINE_CHUNK)):
-                layouts[chunk], errors[chunk] = self.refine(repeated[chunk], layouts[chunk], errors[chunk], dims)
+            layouts[todo], errors[todo] = self.refine(repeated[todo], layouts[todo], errors[todo], dims,
+                                                      exact[starts.ravel()[todo]])
         errors = np.where(first_time, errors.reshape(len(targets), n_starts), np.inf)
         pick = np.argmin(errors, axis=1)
         layouts = layouts.reshape(len(targets), n_starts, self.hardware.n_layers, 2)
         return layouts[np.arange(len(targets)), pick], errors[np.arange(len(targets)), pick]
+
+    def _starts(self, targets, exact, dims, probed, codes, n_starts: int, allowed) -> np.ndarray:
+        """The refinement's starts [n_q, n_starts] (indices of final layouts) of :meth:`query`.
+
+        Refinement moves boundaries but never changes materials: each target starts from the
+        layout nearest to it (squared distance of the embedded ``exact`` spectra) of each of
+        its ``n_starts`` best material sequences (``codes``) among the members of its
+        ``probed`` clusters [n_q, n_probe] (with the mask ``allowed``, only those; where the
+        probed clusters hold none, the nearest allowed layout of the whole set). Where fewer
+        sequences are found, the starts repeat cyclically.
+        """
+        n_q = len(targets)
+        # per cluster and sequence in it: (target, code, distance, layout) of the nearest member
+        found = [(np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64), np.zeros(0), np.zeros(0, dtype=np.int64))]
+        pairs = np.argsort(probed.ravel(), kind="stable")
+        bounds = np.searchsorted(probed.ravel()[pairs], np.arange(len(self.final_centres) + 1))
+        for cluster in np.flatnonzero(np.diff(bounds)):
+            members = self.cluster_members(cluster)
+            if allowed is not None:
+                members = members[allowed[members]]
+            if members.size == 0:
+                continue
+            members = members[np.argsort(codes[members], kind="stable")]
+            heads = np.flatnonzero(np.r_[True, np.diff(codes[members]) != 0])
+            which = pairs[bounds[cluster] : bounds[cluster + 1]] // probed.shape[1]
+            distance = _squared_distances(targets[which], exact[members], self.final_centres[cluster, dims])
+            for head, tail in zip(heads, np.r_[heads[1:], members.size]):
+                nearest = members[head + np.argmin(distance[:, head:tail], axis=1)]
+                found.append((which, np.full(which.size, codes[nearest[0]]),
+                              np.sum((exact[nearest] - targets[which]) ** 2, axis=1), nearest))
+        target, code, distance, layout = (np.concatenate(column) for column in zip(*found))
+        order = np.lexsort((distance, code, target))  # the nearest of each sequence of each target ...
+        target, code, distance, layout = target[order], code[order], distance[order], layout[order]
+        nearest = np.ones(target.size, dtype=bool)
+        nearest[1:] = (target[1:] != target[:-1]) | (code[1:] != code[:-1])
+        target, distance, layout = target[nearest], distance[nearest], layout[nearest]
+        order = np.lexsort((distance, target))  # ... the sequences of each target by that distance
+        target, layout = target[order], layout[order]
+        begin = np.searchsorted(target, np.arange(n_q))
+        count = np.diff(np.r_[begin, target.size])
+        starts = np.empty((n_q, n_starts), dtype=np.int64)
+        some = count > 0
+        for j in range(n_starts):
+            starts[some, j] = layout[begin[some] + j % count[some]]
+        if not some.all():  # only with ``allowed``: the nearest of all allowed layouts
+            candidates = np.flatnonzero(allowed)
+            lonely = np.flatnonzero(~some)
+            distance = _squared_distances(targets[lonely], exact[candidates], exact[candidates].mean(axis=0))
+            starts[lonely] = candidates[np.argmin(distance, axis=1)][:, None]
+        return starts
 
     def nearest_clusters(self, targets: np.ndarray, count: int = 1, dims=slice(None)) -> np.ndarray:
         """The ``count`` final clusters nearest to each embedded target [n_q, D] by their representatives:
@@ -526,56 +579,57 @@ class Gamut:
             self._members = [order[bounds[c] : bounds[c + 1]] for c in range(len(self.final_centres))]
         return self._members[cluster]
 
-    def _bases(self, layouts: np.ndarray) -> list:
-        """bases[l] for l >= 2: reflectance pairs [n, 2, n_k, 3] of layers l .. N_l-1 of ``layouts``.
-
-        None where nothing is below; bases[0] and bases[1] are not needed by :meth:`refine`.
-        """
-        bases = [None] * (layouts.shape[1] + 1)
-        for layer in range(layouts.shape[1] - 1, 1, -1):
-            bases[layer] = self.layout_spectra(layouts, bases[layer + 1], depth=layer + 1, first=layer)
-        return bases
-
-    def refine(self, targets, layouts, errors, dims=slice(None)):
+    def refine(self, targets, layouts, errors, dims=slice(None), spectra=None):
         """Pattern search on layer boundaries with exact Eq. 5 errors, batched over targets.
 
         Each round tries moving every inner boundary up and down by the
         target's current step (z steps), keeps the best improvement, and halves
         the step when nothing improves; it ends when the step falls below one z
         step. Every candidate keeps the constraints (minimal thickness, total).
+        Targets near each other try the same layouts, round after round: each
+        layout's spectrum is computed once (:class:`_LayoutSpectra`), and targets
+        at the same layout and step share their candidates. ``spectra``: the
+        embedded spectra of ``layouts`` where known.
         """
         hw = self.hardware
         layouts, errors = layouts.copy(), errors.copy()
+        cache = _LayoutSpectra(self, dims)
+        current = cache.rows(layouts, spectra)  # each target's layout as a row of the cache
+        norms = np.sum(targets**2, axis=1)
         step = np.full(len(targets), 2 ** int(np.log2(max(hw.total_steps // 8, 1))))
-        moves = [(boundary, sign) for boundary in range(hw.n_layers - 1) for sign in (1, -1)]
+        moves = np.zeros((2 * (hw.n_layers - 1), hw.n_layers), dtype=layouts.dtype)  # steps each move adds
+        for boundary in range(hw.n_layers - 1):
+            moves[2 * boundary, boundary : boundary + 2] = (1, -1)
+            moves[2 * boundary + 1, boundary : boundary + 2] = (-1, 1)
         while True:
             idx = np.flatnonzero(step >= 1)
             if idx.size == 0:
                 break
-            cand = np.repeat(layouts[idx][:, None], len(moves), axis=1)  # [n_active, n_moves, N_l, 2]
-            for j, (boundary, sign) in enumerate(moves):
-                cand[:, j, boundary, 1] += sign * step[idx]
-                cand[:, j, boundary + 1, 1] -= sign * step[idx]
+            # the candidates of each distinct (layout, step) of the active targets
+            _, first, shared = np.unique(current[idx] * 64 + np.log2(step[idx]).astype(np.int64),
+                                         return_index=True, return_inverse=True)
+            shared = shared.ravel()  # each active target's (layout, step)
+            cand = np.repeat(layouts[idx[first]][:, None], len(moves), axis=1)  # [n_pairs, n_moves, N_l, 2]
+            cand[..., 1] += moves * step[idx[first]][:, None, None]
             present, steps = cand[..., 0] >= 0, cand[..., 1]
             valid = np.all(np.where(present, steps >= hw.min_steps, steps == 0), axis=-1)
-            err = np.full(valid.shape, np.inf)
-            bases = self._bases(layouts[idx])
-            for j, (boundary, _) in enumerate(moves):
-                rows = np.flatnonzero(valid[:, j])
-                if rows.size == 0:
-                    continue
-                depth = boundary + 2
-                base = None if bases[depth] is None else bases[depth][rows]
-                spectra = self.space.embed(self.layout_spectra(cand[rows, j], base, depth))[:, dims]
-                err[rows, j] = relative_errors(targets[idx[rows]], spectra)
+            rows = np.zeros(valid.shape, dtype=np.int64)
+            rows[valid] = cache.rows(cand[valid])
+            err = np.empty((idx.size, len(moves)))
+            for part in np.array_split(np.arange(idx.size), max(1, idx.size * len(moves) // ERROR_CHUNK)):
+                tried = cache.table[rows[shared[part]]]
+                tried -= targets[idx[part], None]
+                err[part] = np.sum(np.square(tried, out=tried), axis=-1) / norms[idx[part], None]
+            err[~valid[shared]] = np.inf
             pick = np.argmin(err, axis=1)
             best = err[np.arange(idx.size), pick]
             improved = best < errors[idx] * (1.0 - 1e-12)
-            rows = np.flatnonzero(improved)
-            layouts[idx[rows]] = cand[rows, pick[rows]]
-            errors[idx[rows]] = best[rows]
+            better = np.flatnonzero(improved)
+            layouts[idx[better]] = cand[shared[better], pick[better]]
+            current[idx[better]] = rows[shared[better], pick[better]]
+            errors[idx[better]] = best[better]
             step[idx[~improved]] //= 2
-            self.counts["refine_spectra"] = self.counts.get("refine_spectra", 0) + int(valid.sum())
+        self.counts["refine_spectra"] = self.counts.get("refine_spectra", 0) + cache.computed
         return layouts, errors
 
     # ----------------------------------------------------------------- persistence
@@ -611,6 +665,42 @@ class Gamut:
         gamut.final_exact = gamut.embed_layouts(gamut.final_layouts)
         gamut.counts = header["counts"]
         return gamut
+
+
+class _LayoutSpectra:
+    """Embedded spectra (``dims`` of :meth:`Gamut.embed_layouts`) of the layouts seen so far, each computed once:
+    :meth:`rows` gives each layout's row of :attr:`table`."""
+
+    def __init__(self, gamut: Gamut, dims):
+        self.gamut, self.dims = gamut, dims
+        self.index: dict[bytes, int] = {}  # a layout's bytes -> its row
+        self.table = np.zeros((0, gamut.final_exact[:, dims].shape[1]))
+        self.computed = 0  # spectra computed (not given)
+
+    def rows(self, layouts: np.ndarray, spectra: np.ndarray | None = None) -> np.ndarray:
+        """Rows [n] of :attr:`table` holding the spectra of layouts [n, N_l, 2]; new ones are taken from
+        ``spectra`` [n, D'] where given, else computed."""
+        if len(layouts) == 0:
+            return np.zeros(0, dtype=np.int64)
+        raw = np.ascontiguousarray(layouts).tobytes()
+        width = len(raw) // len(layouts)
+        before = len(self.index)
+        rows = np.array([self.index.setdefault(raw[at : at + width], len(self.index))  # a new layout: the next row
+                         for at in range(0, len(raw), width)], dtype=np.int64)
+        if len(self.index) > before:
+            if len(self.index) > len(self.table):
+                grown = np.zeros((max(2 * len(self.table), len(self.index)), self.table.shape[1]))
+                grown[:before] = self.table[:before]
+                self.table = grown
+            new, first = np.unique(rows[rows >= before], return_index=True)
+            first = np.flatnonzero(rows >= before)[first]
+            if spectra is not None:
+                self.table[new] = spectra[first]
+                return rows
+            for part in np.array_split(np.arange(new.size), max(1, new.size // SPECTRA_CHUNK)):
+                self.table[new[part]] = self.gamut.embed_layouts(layouts[first[part]])[:, self.dims]
+            self.computed += new.size
+        return rows
 
 
 def build_gamut(materials, hardware: Hardware, settings: GamutSettings, seed: int) -> Gamut:
