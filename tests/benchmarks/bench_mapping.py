@@ -13,7 +13,7 @@ Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_mapping.py [part ...]`
   needs to reach the paper method's final error;
 * ``evaluation:N``: one objective and one objective with its gradient of the N x N marble's
   initial volume (130: the paper's block; volumes over ``diffusion.direct_max_columns`` columns
-  are probed).
+  are probed), initialised from the sample's own profiles (its SubEdit form, not factorised).
 
 Prints figures, the machine, its load average and the memory bandwidth measured in the same run;
 asserts nothing.
@@ -73,12 +73,16 @@ class Mill:
         self.seconds[stage] = time.perf_counter() - started
         return result
 
-    def target(self):
+    def target(self, factorized: bool = True):
+        """The sample's windows and their profiles: factorised, or (``factorized`` False) the sample's own SubEdit
+        form, as a profiles atlas gives them."""
         spec = self.settings.target
         sample = self.timed("sample", lambda: samples.sample_target(spec.name, spec.size, spec.pitch_mm, spec.window,
                                                                     self.cfg["seed"], spec.preset_table,
                                                                     self.cfg["eta"]))
         windows = sample.profiles.windows()
+        if not factorized:
+            return windows, sample.profiles
         profiles = self.timed("factorize", lambda: factorize.factorize(windows))
         return windows, profiles
 
@@ -163,8 +167,9 @@ def part_methods(size: int) -> None:
 
 def part_evaluation(size: int) -> None:
     mill = Mill(size)
-    target, profiles = mill.target()
-    initial = mapping.initialize(profiles, mill.gamut(mill.settings.hardware), mill.settings.homogeneous).volume
+    target, profiles = mill.target(factorized=False)
+    gamut = mill.gamut(mill.settings.hardware)
+    initial = mill.timed("initialize", lambda: mapping.initialize(profiles, gamut, mill.settings.homogeneous)).volume
     basis = mapping.materials_of(initial, mill.materials)
     problem = mill.engine.depth_objective(initial, basis, target.windows, Boundaries(eta=basis[0].eta))
     started = time.perf_counter()
@@ -176,7 +181,8 @@ def part_evaluation(size: int) -> None:
     solver = "direct" if problem.direct else f"probed, spacing {problem.spacing}"
     print(f"evaluation {size} x {size} ({problem.grid.shape[0]} z cells, W = {problem.window}, {solver}): objective "
           f"{value_s:.1f} s, objective and gradient {gradient_s:.1f} s; target windows "
-          f"{target.windows.nbytes / 2**20:.0f} MB; peak RSS {peak_mb():.0f} MB")
+          f"{target.windows.nbytes / 2**20:.0f} MB; peak RSS {peak_mb():.0f} MB; before it (s): "
+          + ", ".join(f"{stage} {seconds:.0f}" for stage, seconds in mill.seconds.items()))
 
 
 PARTS = {"mapping": part_mapping, "grid": part_grid, "methods": part_methods, "evaluation": part_evaluation}

@@ -78,12 +78,14 @@ def _solve_class(n: int, i: np.ndarray, o: np.ndarray, r: np.ndarray, previous: 
     if previous is None:
         return scipy.sparse.linalg.spsolve(normal.tocsc(), rhs)
     eps = PULL * float(normal.diagonal().sum()) / n
-    # bordered by mu: [N + eps I, -eps 1; -eps 1^T, eps n] [p; mu] = [b + eps q; -eps sum q]
-    ones = np.ones((n, 1))
-    system = scipy.sparse.bmat([[normal + eps * scipy.sparse.identity(n), -eps * ones],
-                                [-eps * ones.T, np.array([[eps * n]])]], format="csc")
-    solution = scipy.sparse.linalg.spsolve(system, np.r_[rhs + eps * previous, -eps * previous.sum()])
-    return solution[:n]
+    # The optimum in p and mu: A p = b + eps q + eps mu 1 with A = N + eps I, and 1^T p - n mu = sum q.
+    # With u = A^-1 (b + eps q) and v = A^-1 1, p = u + eps mu v, so mu = (sum q - 1^T u) / (eps 1^T v - n)
+    # (the denominator is below 0 wherever there are data: A > eps I on 1). A stays as sparse as the pairs;
+    # the system bordered by mu has a dense row and column, which fill a sparse factorisation.
+    factor = scipy.sparse.linalg.splu((normal + eps * scipy.sparse.identity(n)).tocsc(), permc_spec="MMD_AT_PLUS_A")
+    u, v = factor.solve(np.stack([rhs + eps * previous, np.ones(n)], axis=1)).T
+    mu = (previous.sum() - u.sum()) / (eps * v.sum() - n)
+    return u + eps * mu * v
 
 
 def factorize(target: LocalBSSRDF) -> PixelProfiles:
