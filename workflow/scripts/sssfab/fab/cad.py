@@ -3,12 +3,10 @@
 For the mill, per piece: the exact B-rep solid as STEP (:mod:`.solids`,
 checked by BRepCheck, volume and probed heights), an STL, and the G-code
 program (:mod:`.gcode`) verified by material removal (:mod:`.machining`: no
-overcut, rapids cut nothing, passes within the stepdown); one assembly STEP
-of the stack coloured by material, and the tools the programs use as
-LinuxCNC's tool table (``tools.tbl``) and a JSON tool library (``tools.json``).
-Pieces are independent, so they are made by ``workers`` processes: first
-every piece's solid, then the assembly from them while the pieces' files are
-made beside it.
+overcut, rapids cut nothing, passes within the stepdown); then one assembly
+STEP of the stack coloured by material, and the tools the programs use as
+LinuxCNC's tool table (``tools.tbl``) and a JSON tool library (``tools.json``). Pieces are independent, so they are
+made by ``workers`` processes; their solids come back to build the assembly.
 For the printer: :func:`sssfab.fab.printer.write_printer_job`.
 """
 
@@ -45,11 +43,12 @@ def piece_files(name: str, post: str = "linuxcnc") -> dict[str, str]:
     return {"step": f"{name}.step", "stl": f"{name}.stl", "gcode": f"{name}.{PROGRAM_EXTENSIONS[post]}"}
 
 
-def _make_piece(piece: Piece, solid, mill: MillSettings, out_dir: Path, number: int) -> dict:
-    """The check of the piece's solid (:func:`solids.piece_solid`), its STEP, STL, program (program number
-    ``number``) and the program's verification; returns the piece's report."""
+def _make_piece(piece: Piece, mill: MillSettings, out_dir: Path, number: int):
+    """Solid, STEP, STL, program (program number ``number``) and its verification of one piece; returns (solid,
+    report)."""
     started = time.monotonic()
     files = piece_files(piece.name, mill.post)
+    solid = solids.piece_solid(piece)
     check = solids.check_solid(solid, piece)
     solids.require_valid(check, piece.name)
     solids.write_step(out_dir / files["step"], solid, piece.name)
@@ -74,9 +73,9 @@ def _make_piece(piece: Piece, solid, mill: MillSettings, out_dir: Path, number: 
         "verification": verification,
         "seconds": time.monotonic() - started,
     }
-    log.info("piece %s: solid checked, STEP, STL and program (%d lines, %.0f min at the feeds) verified in %.1f s",
+    log.info("piece %s: solid, STEP, STL and program (%d lines, %.0f min at the feeds) verified in %.1f s",
              piece.name, stats["lines"], stats["minutes"], report["seconds"])
-    return report
+    return solid, report
 
 
 @singledispatch
@@ -101,24 +100,20 @@ def mill_job(machine: MillSettings, volume: LayeredVolume, pieces: list[Piece], 
     made = {}
     progress = Progress("cad", len(pieces), "pieces (solid, STEP, STL, verified program)")
     with ProcessPoolExecutor(max_workers=max(1, workers)) as pool:
-        # The solids first: the assembly, the longest single file, is then written beside the pieces' files.
-        building = {pool.submit(solids.piece_solid, piece): piece.name for piece in pieces}
-        built = {building[future]: future.result() for future in as_completed(building)}
-        assembly = pool.submit(solids.write_assembly_step, out_dir / ASSEMBLY, pieces,
-                               material_colours(volume.material_names), built)
-        futures = {pool.submit(_make_piece, piece, built[piece.name], machine, out_dir, 1000 + number): piece.name
+        futures = {pool.submit(_make_piece, piece, machine, out_dir, 1000 + number): piece.name
                    for number, piece in enumerate(pieces, start=1)}
         for future in as_completed(futures):
             made[futures[future]] = future.result()
             progress.advance()
-        assembly.result()
+    solids.write_assembly_step(out_dir / ASSEMBLY, pieces, material_colours(volume.material_names),
+                               solids={name: solid for name, (solid, _) in made.items()})
     log.info("assembly STEP of %d pieces written", len(pieces))
-    used = [machine.tools[number] for number in sorted({n for report in made.values() for n in report["tools"]})]
+    used = [machine.tools[number] for number in sorted({n for _, report in made.values() for n in report["tools"]})]
     with atomic_path(out_dir / TOOL_TABLE) as temporary:
         temporary.write_text(tools.linuxcnc_tool_table(used))
     write_json(out_dir / TOOL_LIBRARY, tools.tool_library(used))
     return {"kind": "mill", "assembly": ASSEMBLY, "tool_table": TOOL_TABLE, "tool_library": TOOL_LIBRARY,
-            "pieces": [made[piece.name] for piece in pieces]}
+            "pieces": [made[piece.name][1] for piece in pieces]}
 
 
 @make_job_files.register
