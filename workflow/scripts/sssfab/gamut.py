@@ -53,6 +53,7 @@ from .volume import Hardware, LayeredVolume, Layout, check_layout
 log = logging.getLogger(__name__)
 
 ERROR_CHUNK = 8192  # (target, candidate) pairs whose Eq. 5 errors are evaluated together (~12 MB)
+DISTANCE_CHUNK = 2**22  # (target, layout) distances held at once by the query's starts (32 MB)
 SPECTRA_CHUNK = 4096  # layouts whose spectra are computed together (~40 MB of slab terms)
 
 
@@ -535,12 +536,13 @@ class Gamut:
                 continue
             members = members[np.argsort(codes[members], kind="stable")]
             heads = np.flatnonzero(np.r_[True, np.diff(codes[members]) != 0])
-            which = pairs[bounds[cluster] : bounds[cluster + 1]] // probed.shape[1]
-            distance = _squared_distances(targets[which], exact[members], self.final_centres[cluster, dims])
-            for head, tail in zip(heads, np.r_[heads[1:], members.size]):
-                nearest = members[head + np.argmin(distance[:, head:tail], axis=1)]
-                found.append((which, np.full(which.size, codes[nearest[0]]),
-                              np.sum((exact[nearest] - targets[which]) ** 2, axis=1), nearest))
+            probing = pairs[bounds[cluster] : bounds[cluster + 1]] // probed.shape[1]
+            for which in np.array_split(probing, max(1, probing.size * members.size // DISTANCE_CHUNK)):
+                distance = _squared_distances(targets[which], exact[members], self.final_centres[cluster, dims])
+                for head, tail in zip(heads, np.r_[heads[1:], members.size]):
+                    nearest = members[head + np.argmin(distance[:, head:tail], axis=1)]
+                    found.append((which, np.full(which.size, codes[nearest[0]]),
+                                  np.sum((exact[nearest] - targets[which]) ** 2, axis=1), nearest))
         target, code, distance, layout = (np.concatenate(column) for column in zip(*found))
         order = np.lexsort((distance, code, target))  # the nearest of each sequence of each target ...
         target, code, distance, layout = target[order], code[order], distance[order], layout[order]
