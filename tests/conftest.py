@@ -1,6 +1,9 @@
 """Test order, and the tiny config's run that the workflow tests share.
 
-The Monte Carlo tests (pmcxcl) run first.
+The tests run in one process per core (pytest-xdist, ``addopts`` in pyproject.toml), each
+module in one process (``--dist loadscope``: a module's fixtures are made once), the modules
+in the order below (``--no-loadscope-reorder``). The Monte Carlo tests (pmcxcl) run first,
+so the process that runs them has not loaded pyopencl.
 
 pmcxcl brings its own OpenCL loader. In one process, once pyopencl has set up
 PoCL (tests/test_diffusion_cl.py), a later pmcxcl simulation crashes the
@@ -8,21 +11,44 @@ interpreter (segmentation fault); the other order works. So the tests that
 run pmcxcl go before all others.
 """
 
+import fcntl
+import os
+import shutil
+
 import pytest
 
 MONTE_CARLO_MODULES = ("test_montecarlo.py",)
+# Modules that take minutes (whole-workflow runs), started next in this order so that the processes end
+# together; the first of them to need the tiny run (test_workflow_dag) makes it.
+LONG_MODULES = ("test_workflow_heterogeneous.py", "test_workflow_dag.py", "test_workflow_fabrication.py",
+                "test_slurm.py")
+
+
+def _rank(name: str) -> int:
+    if name in MONTE_CARLO_MODULES:
+        return 0
+    return 1 + LONG_MODULES.index(name) if name in LONG_MODULES else 1 + len(LONG_MODULES)
 
 
 def pytest_collection_modifyitems(session, config, items):
-    items.sort(key=lambda item: item.path.name not in MONTE_CARLO_MODULES)
+    items.sort(key=lambda item: _rank(item.path.name))
 
 
 @pytest.fixture(scope="session")
 def tiny_run(tmp_path_factory):
-    """A copy of the workflow in which the tiny config has run, once per session: tests read it, or run on in
-    a copy of it (``test_workflow_dag.copy_run``)."""
+    """A copy of the workflow in which the tiny config has run, once per test run (the first process that needs
+    it makes it while the others wait): tests read it, or run on in a copy of it (``test_workflow_dag.copy_run``)."""
     from test_workflow_dag import TINY, copy_workflow, snakemake
 
-    workdir = copy_workflow(tmp_path_factory.mktemp("tiny-run"))
-    snakemake(workdir, TINY, dry_run=False)
+    root = tmp_path_factory.getbasetemp()
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        root = root.parent  # this run's directory, shared by its processes
+    workdir, made = root / "tiny-run", root / "tiny-run.made"
+    with open(root / "tiny-run.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not made.exists():
+            shutil.rmtree(workdir, ignore_errors=True)  # what a process that failed left
+            copy_workflow(workdir)
+            snakemake(workdir, TINY, dry_run=False)
+            made.touch()
     return workdir
