@@ -3,10 +3,12 @@ target simulated by diffusion in a heterogeneous volume reports how far it is fr
 
 import numpy as np
 import scipy.ndimage
+import scipy.sparse
+import scipy.sparse.linalg
 from sssfab import samples
 from sssfab.bssrdf import PixelProfiles, WindowClasses
 from sssfab.diffusion import Engine
-from sssfab.factorize import factorize, target_profiles
+from sssfab.factorize import _conjugate_gradients, factorize, target_profiles
 from sssfab.material import Material
 from sssfab.volume import LayeredVolume
 
@@ -15,6 +17,25 @@ TABLE = "config/reference/jensen2001.csv"
 
 def relative_l2(found, truth):
     return float(np.sqrt(np.sum((found - truth) ** 2) / np.sum(truth**2)))
+
+
+def test_the_class_solves_equal_direct_solves():
+    """Systems like a class's (a signless Laplacian of random pairs, weights over six decades, plus a small
+    multiple of the identity), solved together, each equal to its sparse LU solution; a zero right-hand side
+    gives zero."""
+    rng = np.random.default_rng(3)
+    n, matrices, rights = 400, [], []
+    for _ in range(3):
+        i, o = rng.integers(0, n, 3000), rng.integers(0, n, 3000)
+        weight = 10.0 ** rng.uniform(-6, 0, i.size)
+        normal = scipy.sparse.coo_matrix((np.tile(weight, 4), (np.r_[i, o, i, o], np.r_[i, o, o, i])),
+                                         shape=(n, n)).tocsr()
+        matrices.append(normal + 1e-4 * normal.diagonal().mean() * scipy.sparse.identity(n, format="csr"))
+        rights.append(rng.normal(size=n))
+    rights[2] = np.zeros(n)
+    for found, matrix, rhs in zip(_conjugate_gradients(matrices, rights), matrices, rights):
+        exact = scipy.sparse.linalg.spsolve(matrix.tocsc(), rhs)
+        assert np.linalg.norm(found - exact) <= 1e-8 * max(np.linalg.norm(exact), 1e-300)
 
 
 def test_a_target_made_in_factored_form_is_recovered():

@@ -11,6 +11,8 @@ Run: ``nice -n 10 .venv/bin/python tests/benchmarks/bench_mapping.py [part ...]`
 * ``methods:N``: the paper method against ccsaq on the N x N marble on a machine of the mill's
   materials without a step limit (a printer's per-column constraints): the evaluations ccsaq
   needs to reach the paper method's final error;
+* ``factorize:N``: the SubEdit factorisation of the N x N marble's windows (130: the paper's block),
+  its Eq. 5 against the windows and how far its profiles are from the sample's own;
 * ``evaluation:N``: one objective and one objective with its gradient of the N x N marble's
   initial volume (130: the paper's block; volumes over ``diffusion.direct_max_columns`` columns
   are probed), initialised from the sample's own profiles (its SubEdit form, not factorised).
@@ -165,6 +167,16 @@ def part_methods(size: int) -> None:
           f"{sum(paper.evaluations.values())} evaluations" if reached else "  ccsaq does not reach it")
 
 
+def part_factorize(size: int) -> None:
+    mill = Mill(size)
+    target, truth = mill.target(factorized=False)
+    profiles = mill.timed("factorize", lambda: factorize.factorize(target))
+    difference = np.sqrt(np.sum((profiles.values - truth.values) ** 2) / np.sum(truth.values**2))
+    print(f"factorize {size} x {size} (W = {target.window}, {len(profiles.classes.classes)} classes): "
+          f"{mill.seconds['factorize']:.1f} s; Eq. 5 of the factored form {target.relative_error(profiles.windows()):.3g}, "
+          f"profiles' relative L2 from the sample's own {difference:.3g}; peak RSS {peak_mb():.0f} MB")
+
+
 def part_evaluation(size: int) -> None:
     mill = Mill(size)
     target, profiles = mill.target(factorized=False)
@@ -185,7 +197,8 @@ def part_evaluation(size: int) -> None:
           + ", ".join(f"{stage} {seconds:.0f}" for stage, seconds in mill.seconds.items()))
 
 
-PARTS = {"mapping": part_mapping, "grid": part_grid, "methods": part_methods, "evaluation": part_evaluation}
+PARTS = {"mapping": part_mapping, "grid": part_grid, "methods": part_methods, "factorize": part_factorize,
+         "evaluation": part_evaluation}
 
 
 def main(parts: list[str]) -> None:

@@ -50,6 +50,8 @@ from .bssrdf import CHANNELS, LocalBSSRDF, PixelProfiles, WindowClasses
 LOG = logging.getLogger(__name__)
 
 PULL = 1e-4  # weight of the pull towards the previous class's pattern, relative to the mean data weight per pixel
+CG_TOLERANCE = 1e-12  # residual of each class's solve, relative to its right-hand side
+CG_MAX_ITERATIONS = 20000
 
 
 def _class_pairs(shape: tuple[int, int], classes: WindowClasses):
@@ -68,24 +70,75 @@ def _class_pairs(shape: tuple[int, int], classes: WindowClasses):
     return pairs
 
 
-def _solve_class(n: int, i: np.ndarray, o: np.ndarray, r: np.ndarray, previous: np.ndarray | None) -> np.ndarray:
-    """The log profiles p [n] of one class and channel from its pairs (i, o) of values r > 0 (module docstring)."""
+def _normal_equations(n: int, i: np.ndarray, o: np.ndarray, r: np.ndarray):
+    """Matrix N [n, n] and right-hand side b [n] of the normal equations of sum w ((p_i + p_o) / 2 - log R)^2 over
+    one class and channel's pairs (i, o) of values r > 0 (at the centre o = i: (p_i - log R)^2; module docstring)."""
     weight, log_r = r**2, np.log(r)
-    # normal equations of sum w ((p_i + p_o) / 2 - log R)^2 (at the centre o = i: (p_i - log R)^2)
     normal = scipy.sparse.coo_matrix((np.tile(weight / 4.0, 4), (np.r_[i, o, i, o], np.r_[i, o, o, i])),
                                      shape=(n, n)).tocsr()
     rhs = np.bincount(i, weight * log_r / 2.0, n) + np.bincount(o, weight * log_r / 2.0, n)
-    if previous is None:
-        return scipy.sparse.linalg.spsolve(normal.tocsc(), rhs)
-    eps = PULL * float(normal.diagonal().sum()) / n
-    # The optimum in p and mu: A p = b + eps q + eps mu 1 with A = N + eps I, and 1^T p - n mu = sum q.
-    # With u = A^-1 (b + eps q) and v = A^-1 1, p = u + eps mu v, so mu = (sum q - 1^T u) / (eps 1^T v - n)
-    # (the denominator is below 0 wherever there are data: A > eps I on 1). A stays as sparse as the pairs;
-    # the system bordered by mu has a dense row and column, which fill a sparse factorisation.
-    factor = scipy.sparse.linalg.splu((normal + eps * scipy.sparse.identity(n)).tocsc(), permc_spec="MMD_AT_PLUS_A")
-    u, v = factor.solve(np.stack([rhs + eps * previous, np.ones(n)], axis=1)).T
-    mu = (previous.sum() - u.sum()) / (eps * v.sum() - n)
-    return u + eps * mu * v
+    return normal, rhs
+
+
+def _solve_pulled(n: int, systems: list) -> list[np.ndarray]:
+    """The log profiles p [n] of each (N, b, q) of ``systems`` (one class's channels; q the previous class's
+    profiles), pulled towards q up to a constant mu (module docstring), all by one conjugate-gradient solve.
+
+    The optimum in p and mu: A p = b + eps q + eps mu 1 with A = N + eps I, and 1^T p - n mu = sum q.
+    With u = A^-1 (b + eps q) and v = A^-1 1, p = u + eps mu v, so mu = (sum q - 1^T u) / (eps 1^T v - n)
+    (the denominator is below 0 wherever there are data: A > eps I on 1). A is as sparse as the pairs and
+    positive definite, which the system bordered by mu is not.
+    """
+    blocks, rights, pulls = [], [], []
+    for normal, rhs, previous in systems:
+        eps = PULL * float(normal.diagonal().sum()) / n
+        matrix = normal + eps * scipy.sparse.identity(n, format="csr")
+        blocks += [matrix, matrix]
+        rights += [rhs + eps * previous, np.ones(n)]
+        pulls.append(eps)
+    solutions = iter(_conjugate_gradients(blocks, rights))
+    profiles = []
+    for (_, _, previous), eps in zip(systems, pulls):
+        u, v = next(solutions), next(solutions)
+        mu = (previous.sum() - u.sum()) / (eps * v.sum() - n)
+        profiles.append(u + eps * mu * v)
+    return profiles
+
+
+def _conjugate_gradients(matrices: list, rights: list) -> list[np.ndarray]:
+    """The solutions of the symmetric positive definite systems matrices[k] x = rights[k] [n], each to a residual
+    of ``CG_TOLERANCE`` relative to its right-hand side, by conjugate gradients preconditioned by the diagonal.
+
+    A sparse factorisation fills: a class joins pixels by offsets up to the window's radius, so its graph
+    has no small separators (64 x 64 pixels: up to 1.5 million factor entries and 0.9 s for one class and
+    channel, against 10 to 45 ms for conjugate gradients; the two agree to 1e-9 of the largest profile).
+    The systems iterate together, each with its own step lengths (the iterates of separate solves), so that
+    one product with their block-diagonal matrix and a few array operations serve all of them.
+    """
+    k = len(rights)
+    matrix = scipy.sparse.block_diag(matrices, format="csr")
+    rhs = np.stack(rights)
+    inverse_diagonal = 1.0 / matrix.diagonal().reshape(rhs.shape)
+    goal = CG_TOLERANCE * np.linalg.norm(rhs, axis=1)
+    x, residual = np.zeros_like(rhs), rhs.copy()
+    direction = inverse_diagonal * residual
+    rz = np.einsum("kn,kn->k", residual, direction)
+    for _ in range(CG_MAX_ITERATIONS):
+        active = np.linalg.norm(residual, axis=1) > goal
+        if not active.any():
+            return list(x)
+        product = (matrix @ direction.ravel()).reshape(rhs.shape)
+        curvature = np.einsum("kn,kn->k", direction, product)
+        step = np.divide(rz, curvature, out=np.zeros(k), where=active)
+        x += step[:, None] * direction
+        residual -= step[:, None] * product
+        z = inverse_diagonal * residual
+        rz_next = np.einsum("kn,kn->k", residual, z)
+        direction = z + np.divide(rz_next, rz, out=np.zeros(k), where=active)[:, None] * direction
+        rz = rz_next
+    worst = float(np.max(np.linalg.norm(residual, axis=1) / np.linalg.norm(rhs, axis=1)))
+    raise RuntimeError(f"the profiles of a class did not converge in {CG_MAX_ITERATIONS} conjugate-gradient "
+                       f"iterations (relative residual {worst:.3g})")
 
 
 def factorize(target: LocalBSSRDF) -> PixelProfiles:
@@ -100,13 +153,21 @@ def factorize(target: LocalBSSRDF) -> PixelProfiles:
     for c in np.argsort(classes.radius_px, kind="stable"):
         lights, pixels, rows, cols = pairs[c]
         radius = classes.radius_px[c]
+        solved, pulled = {}, {}  # channel -> log profiles; channel -> (N, b, q) of those pulled towards a class before
         for channel in range(CHANNELS):
             entry = flat[lights, rows, cols, channel].astype(float)
             positive = entry > 0
             if not positive.any():
                 continue
-            nearest = min(found[channel], key=lambda item: abs(item[0] - radius))[1] if found[channel] else None
-            log_p = _solve_class(n, lights[positive], pixels[positive], entry[positive], nearest)
+            normal, rhs = _normal_equations(n, lights[positive], pixels[positive], entry[positive])
+            if found[channel]:
+                nearest = min(found[channel], key=lambda item: abs(item[0] - radius))[1]
+                pulled[channel] = (normal, rhs, nearest)
+            else:  # the channel's first class: nothing to pull towards (the centre's N is diagonal)
+                solved[channel] = scipy.sparse.linalg.spsolve(normal.tocsc(), rhs)
+        if pulled:
+            solved.update(zip(pulled, _solve_pulled(n, list(pulled.values()))))
+        for channel, log_p in solved.items():
             found[channel].append((radius, log_p))
             values[:, c, channel] = np.exp(log_p)
     profiles = PixelProfiles(values.reshape(ny, nx, len(classes.classes), CHANNELS), target.pitch_mm, target.window)
