@@ -17,6 +17,10 @@ import shutil
 
 import pytest
 
+if os.environ.get("PYTEST_XDIST_WORKER"):
+    # One process per core: BLAS threads of their own (here and in the workflows' jobs) would only contend.
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 MONTE_CARLO_MODULES = ("test_montecarlo.py",)
 # Modules that take minutes (whole-workflow runs), started next in this order so that the processes end
 # together; the first of them to need the tiny run (test_workflow_dag) makes it.
