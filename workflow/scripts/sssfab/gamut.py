@@ -52,7 +52,7 @@ from .volume import Hardware, LayeredVolume, Layout, check_layout
 
 log = logging.getLogger(__name__)
 
-ERROR_CHUNK = 8192  # (target, candidate) pairs whose Eq. 5 errors are evaluated together (~12 MB)
+ERROR_CHUNK = 8192  # (target, candidate) pairs compared together by the refinement (~12 MB of spectra)
 DISTANCE_CHUNK = 2**22  # (target, layout) distances held at once by the query's starts (32 MB)
 SPECTRA_CHUNK = 4096  # layouts whose spectra are computed together (~40 MB of slab terms)
 
@@ -617,18 +617,22 @@ class Gamut:
             valid = np.all(np.where(present, steps >= hw.min_steps, steps == 0), axis=-1)
             rows = np.zeros(valid.shape, dtype=np.int64)
             rows[valid] = cache.rows(cand[valid])
+            # Each target's move by |c|^2 - 2 c.t (|c - t|^2 less |t|^2, which all its moves share: no array of
+            # differences formed; round-off about 1e-13 of |t|^2), then the chosen move's error exactly.
             err = np.empty((idx.size, len(moves)))
             for part in np.array_split(np.arange(idx.size), max(1, idx.size * len(moves) // ERROR_CHUNK)):
-                tried = cache.table[rows[shared[part]]]
-                tried -= targets[idx[part], None]
-                err[part] = np.sum(np.square(tried, out=tried), axis=-1) / norms[idx[part], None]
+                tried = rows[shared[part]]
+                dots = np.einsum("pmd,pd->pm", cache.table[tried], targets[idx[part]])
+                err[part] = cache.norms[tried] - 2.0 * dots
             err[~valid[shared]] = np.inf
             pick = np.argmin(err, axis=1)
-            best = err[np.arange(idx.size), pick]
+            chosen = rows[shared, pick]
+            best = np.sum((cache.table[chosen] - targets[idx]) ** 2, axis=1) / norms[idx]
+            best[~valid[shared, pick]] = np.inf
             improved = best < errors[idx] * (1.0 - 1e-12)
             better = np.flatnonzero(improved)
             layouts[idx[better]] = cand[shared[better], pick[better]]
-            current[idx[better]] = rows[shared[better], pick[better]]
+            current[idx[better]] = chosen[better]
             errors[idx[better]] = best[better]
             step[idx[~improved]] //= 2
         self.counts["refine_spectra"] = self.counts.get("refine_spectra", 0) + cache.computed
@@ -677,6 +681,7 @@ class _LayoutSpectra:
         self.gamut, self.dims = gamut, dims
         self.index: dict[bytes, int] = {}  # a layout's bytes -> its row
         self.table = np.zeros((0, gamut.final_exact[:, dims].shape[1]))
+        self.norms = np.zeros(0)  # |spectrum|^2 of each row
         self.computed = 0  # spectra computed (not given)
 
     def rows(self, layouts: np.ndarray, spectra: np.ndarray | None = None) -> np.ndarray:
@@ -694,14 +699,16 @@ class _LayoutSpectra:
                 grown = np.zeros((max(2 * len(self.table), len(self.index)), self.table.shape[1]))
                 grown[:before] = self.table[:before]
                 self.table = grown
+                self.norms = np.concatenate([self.norms[:before], np.zeros(len(grown) - before)])
             new, first = np.unique(rows[rows >= before], return_index=True)
             first = np.flatnonzero(rows >= before)[first]
             if spectra is not None:
                 self.table[new] = spectra[first]
-                return rows
-            for part in np.array_split(np.arange(new.size), max(1, new.size // SPECTRA_CHUNK)):
-                self.table[new[part]] = self.gamut.embed_layouts(layouts[first[part]])[:, self.dims]
-            self.computed += new.size
+            else:
+                for part in np.array_split(np.arange(new.size), max(1, new.size // SPECTRA_CHUNK)):
+                    self.table[new[part]] = self.gamut.embed_layouts(layouts[first[part]])[:, self.dims]
+                self.computed += new.size
+            self.norms[new] = np.einsum("nd,nd->n", self.table[new], self.table[new])
         return rows
 
 
