@@ -7,8 +7,7 @@ so the process that runs them has not loaded pyopencl.
 
 pmcxcl brings its own OpenCL loader. In one process, once pyopencl has set up
 PoCL (tests/test_diffusion_cl.py), a later pmcxcl simulation crashes the
-interpreter (segmentation fault); the other order works. So the tests that
-run pmcxcl go before all others.
+interpreter (segmentation fault); the other order works.
 """
 
 import fcntl

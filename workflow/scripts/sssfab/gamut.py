@@ -618,7 +618,7 @@ class Gamut:
             rows = np.zeros(valid.shape, dtype=np.int64)
             rows[valid] = cache.rows(cand[valid])
             # Each target's move by |c|^2 - 2 c.t (|c - t|^2 less |t|^2, which all its moves share: no array of
-            # differences formed; round-off about 1e-13 of |t|^2), then the chosen move's error exactly.
+            # differences formed), then the chosen move's error exactly.
             err = np.empty((idx.size, len(moves)))
             for part in np.array_split(np.arange(idx.size), max(1, idx.size * len(moves) // ERROR_CHUNK)):
                 tried = rows[shared[part]]
