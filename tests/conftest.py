@@ -2,8 +2,8 @@
 
 The tests run in one process per core (pytest-xdist, ``addopts`` in pyproject.toml), each
 module in one process (``--dist loadscope``: a module's fixtures are made once), the modules
-in the order below (``--no-loadscope-reorder``). The Monte Carlo tests (pmcxcl) run first,
-so the process that runs them has not loaded pyopencl.
+in the order below (``--no-loadscope-reorder``). The modules that simulate with pmcxcl run
+first, so no process runs them after it has used pyopencl.
 
 pmcxcl brings its own OpenCL loader. In one process, once pyopencl has set up
 PoCL (tests/test_diffusion_cl.py), a later pmcxcl simulation crashes the
@@ -20,7 +20,7 @@ if os.environ.get("PYTEST_XDIST_WORKER"):
     # One process per core: BLAS threads of their own (here and in the workflows' jobs) would only contend.
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-MONTE_CARLO_MODULES = ("test_montecarlo.py",)
+MONTE_CARLO_MODULES = ("test_montecarlo.py", "test_verification.py")  # the modules that simulate with pmcxcl
 # Modules that take minutes (whole-workflow runs), started next in this order so that the processes end
 # together; the first of them to need the tiny run (test_workflow_dag) makes it.
 LONG_MODULES = ("test_workflow_heterogeneous.py", "test_workflow_dag.py", "test_workflow_fabrication.py",

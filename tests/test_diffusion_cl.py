@@ -187,6 +187,20 @@ def test_responses_are_reciprocal(double):
     assert max_relative(np.array(back), np.array(forth)) < 1e-6
 
 
+def test_the_column_gains_reach_the_device(double):
+    """Sources with column gains (:mod:`sssfab.diffusion.normalisation`): E and its gradient as the reference's."""
+    rng, grid, kappa, sigma_a = heterogeneous(4)
+    target = noisy_target(rng, kappa, sigma_a, grid, 2)
+    gains = rng.uniform(0.9, 1.1, grid.shape[1:] + (3,))
+    total, d_kappa, d_sigma = diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, precision=double,
+                                                                  gains=gains)
+    expected = diffusion.objective_and_gradient(kappa, sigma_a, grid, target, gains=gains)
+    assert total == pytest.approx(expected[0], rel=1e-4)
+    assert total != pytest.approx(diffusion.objective_and_gradient(kappa, sigma_a, grid, target)[0], rel=1e-3)
+    np.testing.assert_allclose(d_kappa, expected[1], rtol=1e-4)
+    np.testing.assert_allclose(d_sigma, expected[2], rtol=1e-4)
+
+
 @pytest.mark.parametrize("z_cells", [None, GRADED_CELLS], ids=["uniform", "graded"])
 def test_objective_and_gradient_agree_with_the_reference(double, z_cells):
     rng, grid, kappa, sigma_a = heterogeneous(4, z_cells=z_cells)

@@ -6,12 +6,12 @@ reflectance images, on 1 mm pixels around the lit one, of six lights on a block 
 base (sigma_s' 1, sigma_a 0.005 mm^-1) down to 10 mm, on a black backing with black sides far away.
 Diffusion (1 mm pixels, hz 0.1 mm, black sides 16 mm from the step) must match each image with
 Eq. 5 (area-weighted relative L2 over the 15 x 15 pixels) under 0.02 without the lit pixel
-(measured 0.008 for every light) and under 0.07 with it (measured 0.042 to 0.049: diffusion's lit
+(measured 0.0075 to 0.0084) and under 0.07 with it (measured 0.043 to 0.049: diffusion's lit
 pixel is 23 to 25 percent high), and reproduce how much more light emerges on the thin side.
 
 ``mc_step_absorbing.npz`` (``make_mc_step.py --absorbing``) is the same block with an absorbing top
 layer (sigma_s' 1.9, sigma_a 0.12 mm^-1, reduced albedo 0.94): on 0.5 mm cells every light's total
-within 3 percent of Monte Carlo, and the image's relative L2 error over the pixels more than 1 mm
+within 1.5 percent of Monte Carlo, and the image's relative L2 error over the pixels more than 1 mm
 from the lit one at most 0.2.
 """
 
@@ -19,7 +19,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from sssfab.diffusion import normalisation
 from sssfab.diffusion import reference as diffusion
+from sssfab.material import Material
+from sssfab.volume import LayeredVolume
 
 pytestmark = pytest.mark.slow  # Monte Carlo photon transport
 
@@ -44,15 +47,30 @@ def step_volume(data=DATA, pixels=PIXELS, pitch=1.0):
     return np.repeat(kappa[..., None], 3, axis=-1), np.repeat(sigma_a[..., None], 3, axis=-1)
 
 
+def step_gains(data, kappa, sigma_a, grid):
+    """The column gains [n, n, 3] of the reference's block as :func:`step_volume` voxelises it on ``grid``."""
+    n, pitch = grid.shape[1], grid.spacing[1]
+    x = (np.arange(n) + 0.5) * pitch - n * pitch / 2
+    boundaries = np.zeros((n, n, 3))
+    boundaries[..., 1] = np.where(x < 0, float(data["thin_mm"]), float(data["thick_mm"]))
+    boundaries[..., 2] = float(data["thickness_mm"])
+    materials = [Material(name, [a] * 3, [s] * 3) for name, (a, s) in (("top", data["top"]), ("base", data["base"]))]
+    volume = LayeredVolume(("top", "base"), np.broadcast_to(np.arange(2, dtype=np.int16), (n, n, 2)).copy(),
+                           boundaries, (pitch, pitch, HZ))
+    return normalisation.column_gains(volume, materials, kappa, sigma_a, grid, diffusion.Boundaries())
+
+
 def diffusion_images(data, pixels=PIXELS, pitch=1.0):
     """Diffusion's image [n_lights, 2W+1, 2W+1] of each light on the reference's 1 mm pixels, and its whole-face
     total [n_lights], on a block ``pixels`` mm wide of cells ``pitch`` mm wide (a light spread over the fine pixels
-    of its 1 mm pixel, detectors averaged over them; one channel, the block being grey)."""
+    of its 1 mm pixel, detectors averaged over them; one channel, the block being grey), with the column gains
+    the engine gives its sources (:mod:`sssfab.diffusion.normalisation`)."""
     kappa, sigma_a = step_volume(data, pixels, pitch)
     m, n = int(round(1.0 / pitch)), kappa.shape[1]
     grid = diffusion.Grid(kappa.shape[:3], (HZ, pitch, pitch))
     operator = diffusion.Operator(kappa[..., 0], sigma_a[..., 0], grid, diffusion.Boundaries())
-    sources = diffusion.column_sources(kappa[..., 0], sigma_a[..., 0], grid, operator.boundaries)
+    sources = diffusion.column_sources(kappa[..., 0], sigma_a[..., 0], grid, operator.boundaries,
+                                       step_gains(data, kappa, sigma_a, grid)[..., 0])
     images, totals = [], []
     for light_x in LIGHTS_X:
         y, x = pixels // 2, int(np.floor(light_x + pixels / 2))
@@ -90,7 +108,7 @@ def test_diffusion_matches_monte_carlo_away_from_the_lit_pixel(images, light):
     reference = DATA["images"][light]
     assert eq5(images[light], reference, skip_lit=True) < 0.02
     assert eq5(images[light], reference, skip_lit=False) < 0.07
-    assert images[light].sum() == pytest.approx(reference.sum(), rel=0.01)  # measured: within 0.4 percent
+    assert images[light].sum() == pytest.approx(reference.sum(), rel=0.01)  # measured: +0.1 to +0.5 percent
 
 
 def far_asymmetry(image):
@@ -105,7 +123,7 @@ def test_more_light_emerges_on_the_thin_side_as_in_monte_carlo(images):
     """Light reaching 3 mm and more from the lit pixel emerges more on the thin side, where the translucent
     base comes up to 1 mm. Monte Carlo: 0.095 to 0.145 for the four lights within 1.5 mm of the step
     (standard error 0.003), 0.010 and 0.016 for those 4.5 mm away; measured diffusion: 5 to 15 percent
-    more near the step (0.100 to 0.166), 0.013 and 0.015 away from it."""
+    more near the step (0.100 to 0.167), 0.013 and 0.015 away from it."""
     reference = np.array([far_asymmetry(image) for image in DATA["images"]])
     model = np.array([far_asymmetry(image) for image in images])
     near = np.abs(LIGHTS_X) < 2
@@ -118,15 +136,16 @@ def test_more_light_emerges_on_the_thin_side_as_in_monte_carlo(images):
 
 
 def test_with_an_absorbing_top_every_total_and_the_image_beyond_1mm_match_monte_carlo():
-    """On a block as wide as the reference's (black sides as far), cells 0.5 mm wide. Measured: totals -2.8 (the
-    thin side) to +0.3 percent, relative L2 over the pixels beyond 1 mm 0.038 to 0.048. On 1 mm cells the L2 is
+    """On a block as wide as the reference's (black sides as far), cells 0.5 mm wide. Measured: totals -0.7 to
+    +0.9 percent (without the column gains -2.8, on the thin side, to +0.3), relative L2 over the pixels beyond
+    1 mm 0.042 to 0.057 (without: 0.038 to 0.048). On 1 mm cells the L2 is
     0.22 to 0.23: the diagonal neighbours get 15 to 25 percent too little light where the top layer's diffusion
     length (1.2 mm) is near the cell width."""
     absorbing = np.load(Path(__file__).parent / "data" / "mc_step_absorbing.npz")
     model, totals = diffusion_images(absorbing, int(round(float(absorbing["lateral_mm"]))), pitch=0.5)
     dy, dx = np.mgrid[-WINDOW : WINDOW + 1, -WINDOW : WINDOW + 1]
     beyond = np.hypot(dy, dx) > 1.0
-    np.testing.assert_allclose(totals, absorbing["totals"], rtol=0.03)
+    np.testing.assert_allclose(totals, absorbing["totals"], rtol=0.015)
     for light, (image, expected) in enumerate(zip(model, absorbing["images"])):
         relative_l2 = np.sqrt(np.sum((image - expected)[beyond] ** 2) / np.sum(expected[beyond] ** 2))
         assert relative_l2 <= 0.2, (light, relative_l2)

@@ -306,12 +306,12 @@ def test_a_stopped_optimisation_resumes_from_its_checkpoint(tmp_path):
 
 
 @pytest.mark.slow  # hundreds of diffusion evaluations
-@pytest.mark.parametrize("method, evaluations", [("paper", 1500), ("ccsaq", 500)])
+@pytest.mark.parametrize("method, evaluations", [("paper", 1500), ("ccsaq", 700)])
 def test_a_target_made_by_a_known_volume_is_recovered_from_a_perturbed_start(method, evaluations):
     """The engine's responses of an 8 x 8 volume of three materials whose two inner boundaries vary smoothly (about
     0.8 and 1.8 mm deep, by up to 0.3 mm); the start: both flat, each column moved at random by up to 0.3 mm.
-    (The paper's method recovered 86 percent of the columns in 1000 evaluations, 90 in 1500, since the source
-    normalisation comes from the transport half-space.)"""
+    (Measured, one BLAS thread: the paper's method recovers 95 percent of the columns in 1500 evaluations, CCSAQ
+    89 percent in 500, 91 in 600 and 92 in 700.)"""
     from sssfab.diffusion import Engine
 
     n, window = 8, 4

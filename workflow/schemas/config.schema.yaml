@@ -631,6 +631,16 @@ properties:
         type: integer
         minimum: 0
         default: 2500
+      layered_totals:
+        description: >
+          Scale each column's sources and detectors so that the column,
+          laterally uniform, reflects the layered model's total (radiative
+          transfer at k = 0; sssfab.diffusion.normalisation), as the gamut
+          predicts it; an optimisation keeps the gains of its start volume.
+          false: the half-space normalisation alone, whose totals are up to
+          5 percent high on stacks with an absorbing top layer.
+        type: boolean
+        default: true
 
   fabrication:
     description: >

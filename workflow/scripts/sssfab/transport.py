@@ -92,18 +92,20 @@ def _layer(albedo: np.ndarray, tau: np.ndarray, mu: np.ndarray, w: np.ndarray) -
     doublings = np.maximum(np.ceil(np.log2(np.maximum(tau, DTAU_START) / DTAU_START)), 0).astype(int)
     dtau = tau / 2.0**doublings
     scatter = (albedo * dtau)[..., None, None] * (w[:, None] / 2.0) / mu[None, :]
-    n = len(mu)
     reflect = scatter
-    transmit = scatter + np.eye(n) * (1.0 - dtau[..., None, None] / mu[None, :])
-    eye = np.eye(n)
+    transmit = scatter + np.eye(len(mu)) * (1.0 - dtau[..., None, None] / mu[None, :])
     for step in range(int(doublings.max(initial=0))):
         active = (doublings > step)[..., None, None]
-        bounce = np.linalg.solve(eye - reflect @ reflect, transmit)  # (I - R R)^-1 T
-        new_reflect = reflect + transmit @ reflect @ bounce
-        new_transmit = transmit @ bounce
+        new_reflect, new_transmit = _double(reflect, transmit)
         reflect = np.where(active, new_reflect, reflect)
         transmit = np.where(active, new_transmit, transmit)
     return reflect, transmit
+
+
+def _double(reflect: np.ndarray, transmit: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The matrices [..., n, n] of two copies of a symmetric layer, one over the other (module docstring)."""
+    bounce = np.linalg.solve(np.eye(reflect.shape[-1]) - reflect @ reflect, transmit)  # (I - R R)^-1 T
+    return reflect + transmit @ reflect @ bounce, transmit @ bounce
 
 
 def _check_coefficients(sigma_a, sigma_s_prime, thickness):
@@ -145,8 +147,9 @@ def _layer_matrices(sigma_a, sigma_s_prime, thickness, eta: float):
     return tau, _layer(albedo, tau, mu, w)
 
 
-def _stack_total(reflect, transmit, eta: float) -> np.ndarray:
-    """The adding of the module docstring over layer matrices [..., n_layers, 3, n, n], then the air face."""
+def stack_total(reflect, transmit, eta: float) -> np.ndarray:
+    """Total reflectance [..., 3] by the adding of the module docstring over layer matrices [..., n_layers, 3, n, n]
+    (top first; as :func:`slab_matrices` gives them), then the air face."""
     mu, _ = quadrature(float(eta))
     n_layers = reflect.shape[-4]
     eye = np.eye(len(mu))
@@ -161,6 +164,45 @@ def _stack_total(reflect, transmit, eta: float) -> np.ndarray:
     return inside @ (1.0 - face)
 
 
+SLAB_TABLE_CHAINS = 4
+SLAB_TABLE_MM = 1e-4 * 2.0 ** (np.arange(SLAB_TABLE_CHAINS * 24) / SLAB_TABLE_CHAINS)
+"""Thicknesses (mm; 1e-4 to 1.4e3, each 2^(1/4) times the one before) at which :func:`slab_matrices`
+tabulates a material's layer matrices: four chains, each one doubling after another."""
+
+
+@lru_cache(maxsize=64)
+def _slab_table(sigma_a: tuple, sigma_s_prime: tuple, eta: float):
+    """A cubic spline over log(thickness) of one material's layer matrices (R, T) [2, 3, n, n]."""
+    from scipy.interpolate import CubicSpline
+
+    first = SLAB_TABLE_MM[:SLAB_TABLE_CHAINS, None]
+    _, matrices = _layer_matrices(np.broadcast_to(sigma_a, (SLAB_TABLE_CHAINS, 3)),
+                                  np.broadcast_to(sigma_s_prime, (SLAB_TABLE_CHAINS, 3)), first[:, 0], eta)
+    table = []
+    for _ in range(len(SLAB_TABLE_MM) // SLAB_TABLE_CHAINS):
+        table.append(np.stack(matrices, axis=1))  # [chains, 2, 3, n, n]
+        matrices = _double(*matrices)
+    return CubicSpline(np.log(SLAB_TABLE_MM), np.concatenate(table))
+
+
+def slab_matrices(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> tuple[np.ndarray, np.ndarray]:
+    """Reflection and transmission matrices [..., 3, n, n] of layers of one material (sigma_a, sigma_s_prime [3],
+    mm^-1) ``thickness`` [...] mm thick, interpolated (cubic in log thickness) from the doubling at
+    :data:`SLAB_TABLE_MM`, which is made once per material; a layer thinner than the table's first is none
+    (R = 0, T = I), one thicker than its last is an error."""
+    thickness = np.asarray(thickness, dtype=float)
+    if np.any(~(thickness <= SLAB_TABLE_MM[-1])) or np.any(thickness < 0):
+        raise ValueError(f"layer thickness must lie in [0, {SLAB_TABLE_MM[-1]}] mm")
+    sigma_a, sigma_s_prime = np.asarray(sigma_a, dtype=float), np.asarray(sigma_s_prime, dtype=float)
+    _check_coefficients(sigma_a, sigma_s_prime, np.ones(1))
+    spline = _slab_table(tuple(sigma_a.tolist()), tuple(sigma_s_prime.tolist()), float(eta))
+    present = thickness >= SLAB_TABLE_MM[0]
+    values = spline(np.log(np.where(present, thickness, SLAB_TABLE_MM[0])))
+    none = np.stack([np.zeros(values.shape[-2:]), np.eye(values.shape[-1])])[:, None]  # R = 0, T = I
+    values = np.where(present[..., None, None, None, None], values, none)
+    return values[..., 0, :, :, :], values[..., 1, :, :, :]
+
+
 def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np.ndarray:
     """Total reflectance [..., 3] of a stack per unit power entering (Fresnel at entry not included).
 
@@ -169,7 +211,7 @@ def total_reflectance(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> np
     Leading axes are independent stacks.
     """
     _, (reflect, transmit) = _layer_matrices(sigma_a, sigma_s_prime, thickness, eta)
-    return _stack_total(reflect, transmit, eta)
+    return stack_total(reflect, transmit, eta)
 
 
 def stack_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> tuple[list, np.ndarray]:
@@ -184,7 +226,7 @@ def stack_totals(sigma_a, sigma_s_prime, thickness, eta: float = 1.5) -> tuple[l
     if tau.ndim != 2:
         raise ValueError(f"one stack [n_layers, 3] expected, got sigma_a of shape {np.shape(sigma_a)}")
     layers = [_responses(reflect[j], transmit[j], tau[j], eta, air_facing=j == 0) for j in range(len(tau))]
-    return layers, _stack_total(reflect, transmit, eta)
+    return layers, stack_total(reflect, transmit, eta)
 
 
 @dataclass(frozen=True)

@@ -48,7 +48,17 @@ import scipy.linalg.lapack as lapack
 
 from ..bssrdf import window_gather
 from .multigrid import Stencil
-from .reference import CHANNELS, Boundaries, Grid, Operator, _conductance, _source_gradient, column_sources, face_conductance
+from .reference import (
+    CHANNELS,
+    Boundaries,
+    Grid,
+    Operator,
+    _conductance,
+    _source_gradient,
+    channel_gains,
+    column_sources,
+    face_conductance,
+)
 
 SOURCE_CUTOFF = 1e-12  # relative source weight below which a layer holds no source
 
@@ -56,16 +66,18 @@ SOURCE_CUTOFF = 1e-12  # relative source weight below which a layer holds no sou
 class LayeredFactor:
     """The block elimination of one channel's matrix, the responses of all its lights, and their fields.
 
-    ``kappa``, ``sigma_a``: [nz, ny, nx] (mm, mm^-1); ``keep``: the layers z <
+    ``kappa``, ``sigma_a``: [nz, ny, nx] (mm, mm^-1); ``gains`` [ny, nx]: the columns' source gains
+    (:mod:`sssfab.diffusion.normalisation`, default 1); ``keep``: the layers z <
     keep whose S_z^-1 are kept for :meth:`fields` (at least those holding sources and the one below, if any
     are kept). In float64: single precision is no faster here, its factorisations meeting subnormal numbers.
     """
 
-    def __init__(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries, keep: int = 0):
+    def __init__(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries, keep: int = 0,
+                 gains: np.ndarray | None = None):
         self.grid = grid
         self.operator = Operator(kappa, sigma_a, grid, boundaries)
         self.stencil = Stencil.from_matrix(self.operator.matrix, grid.shape)
-        self.sources = column_sources(self.operator.kappa, self.operator.sigma_a, grid, boundaries)
+        self.sources = column_sources(self.operator.kappa, self.operator.sigma_a, grid, boundaries, gains)
         nz, ny, nx = grid.shape
         self.n = ny * nx
         weights = self.sources.weights
@@ -225,20 +237,22 @@ def _groups(kappa: np.ndarray, sigma_a: np.ndarray) -> list[list[int]]:
 
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
-              boundaries: Boundaries = Boundaries()) -> np.ndarray:
+              boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None) -> np.ndarray:
     """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) of :func:`reference.responses`, by direct solves."""
     _, ny, nx = grid.shape
     out = np.zeros((ny, nx, 2 * window + 1, 2 * window + 1, CHANNELS))
     for group in _groups(kappa, sigma_a):
-        factor = LayeredFactor(kappa[..., group[0]], sigma_a[..., group[0]], grid, boundaries)
+        factor = LayeredFactor(kappa[..., group[0]], sigma_a[..., group[0]], grid, boundaries,
+                               gains=channel_gains(gains, group[0]))
         out[..., group] = to_windows(factor.response, (ny, nx), window)[..., None]
     return out
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                           boundaries: Boundaries = Boundaries(), layers=None):
+                           boundaries: Boundaries = Boundaries(), layers=None, gains: np.ndarray | None = None):
     """E (Eq. 3 over the windows of ``target`` [ny, nx, 2W+1, 2W+1, 3], mm^-2), dE/dkappa and dE/dsigma_a
-    [nz, ny, nx, 3] as :func:`reference.objective_and_gradient`, and the responses in the target's form.
+    [nz, ny, nx, 3] as :func:`reference.objective_and_gradient` (``gains`` held fixed), and the responses in the
+    target's form.
 
     The gradients are exact in the cell layers ``layers`` (default all) and 0 in the others.
     """
@@ -253,7 +267,8 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     layers = range(nz) if layers is None else [int(z) for z in layers]
     for group in _groups(kappa, sigma_a):
         c = group[0]
-        factor = LayeredFactor(kappa[..., c], sigma_a[..., c], grid, boundaries, keep=max(layers, default=0) + 2)
+        factor = LayeredFactor(kappa[..., c], sigma_a[..., c], grid, boundaries, keep=max(layers, default=0) + 2,
+                               gains=channel_gains(gains, c))
         windows = to_windows(factor.response, (ny, nx), window)
         d_responses = []
         for k in group:

@@ -19,12 +19,18 @@ that much deeper than the one above, up to ``simulation_z_max_mm`` (a graded gri
 fine where the light enters, coarse where the field is smooth). The accuracy each
 costs is stated in the schema.
 
-:meth:`Engine.objective_and_depth_gradient` is what an optimiser of a layered
-volume calls: E and its gradient with respect to the boundary depths, with the
-channels whose coefficients are equal in every material tied (one adjoint
-solve per pattern for all of them, :mod:`sssfab.diffusion.probing`, "Tied channels").
-The window W(tolerance) of a volume, which sets the probing spacing, is
-computed once per volume and kept for the next call on the same one.
+:meth:`Engine.objective_and_depth_gradient` gives E of a layered volume and
+its gradient with respect to the boundary depths, with the channels whose
+coefficients are equal in every material tied (one adjoint solve per pattern
+for all of them, :mod:`sssfab.diffusion.probing`, "Tied channels"); an
+optimiser calls :class:`DepthObjective`, which fixes what must not change
+between iterates. The window W(tolerance) of a volume, which sets the probing
+spacing, is computed once per volume and kept for the next call on the same one.
+
+With ``layered_totals`` (the default) each column's sources and detectors
+carry the gain that makes its laterally uniform total the layered model's
+(:mod:`sssfab.diffusion.normalisation`), those of the volume a
+:class:`DepthObjective` starts from.
 """
 
 from __future__ import annotations
@@ -36,7 +42,7 @@ import numpy as np
 
 from .. import config
 from ..volume import LayeredVolume, boundary_gradient, cell_tops, free_boundaries, voxelise
-from . import direct, probing
+from . import direct, normalisation, probing
 from .reference import Boundaries, Grid
 
 SECTION = "diffusion"
@@ -57,6 +63,7 @@ class Engine:
     tolerance: float = _DEFAULTS["tolerance"]
     workers: int = _DEFAULTS["workers"]
     direct_max_columns: int = _DEFAULTS["direct_max_columns"]
+    layered_totals: bool = _DEFAULTS["layered_totals"]
     _windows: dict = field(default_factory=dict, init=False, compare=False, repr=False)  # volume digest -> W
 
     def __post_init__(self):
@@ -115,19 +122,20 @@ class Engine:
         return probing.spacing_of(window, self.window(kappa, sigma_a, grid, boundaries))
 
     def responses(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
-                  boundaries: Boundaries = Boundaries()) -> np.ndarray:
+                  boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None) -> np.ndarray:
         """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.reference.responses`."""
         spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
             from . import opencl as diffusion_cl
 
-            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
+            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing, gains=gains,
                                           **self._opencl_options())
         return probing.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
-                                 tolerance=self.tolerance, workers=self.workers)
+                                 tolerance=self.tolerance, workers=self.workers, gains=gains)
 
     def objective_and_gradient(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                               boundaries: Boundaries = Boundaries(), *, tied: bool = False):
+                               boundaries: Boundaries = Boundaries(), *, tied: bool = False,
+                               gains: np.ndarray | None = None):
         """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.reference.objective_and_gradient`;
         ``tied``: per group of equal channels instead, as :func:`sssfab.diffusion.probing.objective_and_gradient`."""
         window = (target.shape[2] - 1) // 2 if target.ndim == 5 else 0
@@ -136,16 +144,18 @@ class Engine:
             from . import opencl as diffusion_cl
 
             return diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
-                                                       tied=tied, **self._opencl_options())
+                                                       tied=tied, gains=gains, **self._opencl_options())
         return probing.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
-                                              tolerance=self.tolerance, workers=self.workers, tied=tied)
+                                              tolerance=self.tolerance, workers=self.workers, tied=tied,
+                                              gains=gains)
 
     def objective_and_depth_gradient(self, volume: LayeredVolume, materials, target: np.ndarray,
                                      boundaries: Boundaries = Boundaries()):
         """E (Eq. 3, probed) of a layered volume against ``target`` [Ny, Nx, 2W+1, 2W+1, 3] (mm^-2) and
         dE/d(boundary depth) [Ny, Nx, N_l + 1] (per mm, :func:`sssfab.volume.boundary_gradient`) on the
         simulation grid; ``materials`` as :meth:`voxelise`. Channels whose coefficients are equal in every
-        material are tied (module docstring)."""
+        material are tied (module docstring). The sources have no column gains: this is the gradient of E in the
+        depths as it stands (:class:`DepthObjective` holds the gains of its start volume)."""
         kappa, sigma_a, grid = self.voxelise(volume, materials)
         coefficients = [np.array([getattr(m, name) for m in materials]) for name in ("sigma_t_prime", "sigma_a")]
         groups = probing.channel_groups(kappa, sigma_a)
@@ -174,8 +184,9 @@ class DepthObjective:
     What must not change between the iterates of one optimisation is fixed at
     construction from the start volume: the materials of every layer, the
     simulation grid (its z cells follow the volume's thickness, which is
-    kept), the target's window and, where lights are probed, their spacing, so
-    that E is one continuous function of the depths. Volumes of up to
+    kept), the target's window, where lights are probed their spacing, and
+    the columns' source gains (:attr:`gains`, with the engine's
+    ``layered_totals``; else None), so that E is one continuous function of the depths. Volumes of up to
     ``direct_max_columns`` columns are solved directly (every light at once,
     exact, :mod:`.direct`), larger ones by probing (:mod:`.probing`).
 
@@ -195,6 +206,8 @@ class DepthObjective:
         kappa, sigma_a, self.grid = engine.voxelise(volume, self.materials)
         self.direct = engine.uses_direct_solves(self.grid)
         self.spacing = None if self.direct else engine._spacing(kappa, sigma_a, self.grid, self.window, boundaries)
+        self.gains = (normalisation.column_gains(volume, self.materials, kappa, sigma_a, self.grid, boundaries)
+                      if engine.layered_totals else None)
         coefficients = [np.array([getattr(m, name) for m in self.materials]) for name in ("sigma_t_prime", "sigma_a")]
         self.groups = probing.channel_groups(*coefficients)
         self.norm = self.grid.pixel_area**2 * float(np.sum(self.target**2))
@@ -217,9 +230,9 @@ class DepthObjective:
         _, kappa, sigma_a = self._fields(depths)
         self.evaluations["objective"] += 1
         if self.direct:
-            return direct.responses(kappa, sigma_a, self.grid, self.window, self.boundaries)
+            return direct.responses(kappa, sigma_a, self.grid, self.window, self.boundaries, self.gains)
         return probing.responses(kappa, sigma_a, self.grid, self.window, self.boundaries, spacing=self.spacing,
-                                 tolerance=self.engine.tolerance, workers=self.engine.workers)
+                                 tolerance=self.engine.tolerance, workers=self.engine.workers, gains=self.gains)
 
     def value(self, depths: np.ndarray) -> float:
         """E at ``depths``."""
@@ -235,14 +248,14 @@ class DepthObjective:
                                     side="right") - 1
             layers = np.unique(np.concatenate([cells, cells - 1]))
             value, d_kappa, d_sigma, _ = direct.objective_and_gradient(kappa, sigma_a, self.grid, self.target,
-                                                                       self.boundaries, layers=layers)
+                                                                       self.boundaries, layers=layers, gains=self.gains)
             gradient = boundary_gradient(volume, self.materials, self.grid.hz, d_kappa, d_sigma)
         else:
             groups = probing.channel_groups(kappa, sigma_a)
             tied = self.groups == groups
             value, d_kappa, d_sigma = probing.objective_and_gradient(
                 kappa, sigma_a, self.grid, self.target, self.boundaries, spacing=self.spacing,
-                tolerance=self.engine.tolerance, workers=self.engine.workers, tied=tied)
+                tolerance=self.engine.tolerance, workers=self.engine.workers, tied=tied, gains=self.gains)
             gradient = boundary_gradient(volume, self.materials, self.grid.hz, d_kappa, d_sigma,
                                          groups if tied else None)
         return value, gradient

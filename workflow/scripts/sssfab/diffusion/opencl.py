@@ -89,7 +89,7 @@ import pyopencl.array as cla
 from ..optics import lambertian_boundary_coefficient
 from .multigrid import Stencil, column_factors
 from .probing import channel_groups, patterns
-from .reference import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, column_sources
+from .reference import CG_TOLERANCE, CHANNELS, POSITIVE_ABSORPTION, Boundaries, Grid, channel_gains, column_sources
 
 LOG = logging.getLogger(__name__)
 
@@ -218,12 +218,13 @@ class DiffusionSolver:
     kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1), as :func:`sssfab.diffusion.reference.responses`;
     ``preconditioner``: one of ``PRECONDITIONERS`` (module docstring); ``tolerance``: the relative residual
     of the solves (default ``diffusion.CG_TOLERANCE``, or ``SINGLE_CG_TOLERANCE`` in single precision, which
-    is also the least a single-precision solve is run to).
+    is also the least a single-precision solve is run to); ``gains`` [ny, nx, 3]: the columns' source gains
+    (:mod:`sssfab.diffusion.normalisation`, default 1).
     """
 
     def __init__(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries = Boundaries(),
                  *, device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
-                 preconditioner: str = "multigrid", tolerance: float | None = None):
+                 preconditioner: str = "multigrid", tolerance: float | None = None, gains: np.ndarray | None = None):
         expected = tuple(grid.shape) + (CHANNELS,)
         if kappa.shape != expected or sigma_a.shape != expected:
             raise ValueError(f"kappa {kappa.shape} and sigma_a {sigma_a.shape} must be [nz, ny, nx, 3] = {expected}")
@@ -258,7 +259,8 @@ class DiffusionSolver:
         self.compute.run("coefficients", (CHANNELS * self.n_cells,), self.kappa.data, sigma.data,
                          self.diagonal.data, self.cz.data, self.cy.data, self.cx.data,
                          *self._shape_args, *self._spacing_args, *self._boundary_args)
-        sources = [column_sources(kappa[..., c], sigma_a[..., c], grid, boundaries) for c in range(CHANNELS)]
+        sources = [column_sources(kappa[..., c], sigma_a[..., c], grid, boundaries, channel_gains(gains, c))
+                   for c in range(CHANNELS)]
         self.source, self.source_d_kappa, self.source_d_sigma, self.source_d_depth = (
             self.compute.to_device(np.stack([getattr(channel, field) for channel in sources]))
             for field in ("weights", "d_kappa", "d_sigma_a", "d_depth"))
@@ -640,25 +642,27 @@ class _Progress:
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
               boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
               device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
-              preconditioner: str = "multigrid", tolerance: float | None = None) -> np.ndarray:
+              preconditioner: str = "multigrid", tolerance: float | None = None,
+              gains: np.ndarray | None = None) -> np.ndarray:
     """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) on a device: as :func:`sssfab.diffusion.reference.responses`
     (``spacing`` None) or probed as :func:`sssfab.diffusion.probing.responses` (:meth:`DiffusionSolver.responses`);
     the solver's keywords as :class:`DiffusionSolver`."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
-                             preconditioner=preconditioner, tolerance=tolerance)
+                             preconditioner=preconditioner, tolerance=tolerance, gains=gains)
     return solver.responses(window, spacing)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
                            device: cl.Device | cl.Context | str | None = None, precision: str | None = None,
-                           tied: bool = False, preconditioner: str = "multigrid", tolerance: float | None = None):
+                           tied: bool = False, preconditioner: str = "multigrid", tolerance: float | None = None,
+                           gains: np.ndarray | None = None):
     """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3] on a device: as
     :func:`sssfab.diffusion.reference.objective_and_gradient` (``spacing`` None) or the probed E_p of
     :func:`sssfab.diffusion.probing.objective_and_gradient` (:meth:`DiffusionSolver.objective_and_gradient`;
     ``tied`` as there); the solver's keywords as :class:`DiffusionSolver`."""
     solver = DiffusionSolver(kappa, sigma_a, grid, boundaries, device=device, precision=precision,
-                             preconditioner=preconditioner, tolerance=tolerance)
+                             preconditioner=preconditioner, tolerance=tolerance, gains=gains)
     return solver.objective_and_gradient(target, spacing, tied)
 
 

@@ -366,10 +366,11 @@ def _check(kappa, sigma_a, grid, window, workers):
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
               boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
-              tolerance: float = TOLERANCE, workers: int = 1) -> np.ndarray:
+              tolerance: float = TOLERANCE, workers: int = 1, gains: np.ndarray | None = None) -> np.ndarray:
     """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2) of :func:`sssfab.diffusion.reference.responses`, by probing.
 
-    ``spacing``: of the lights that share a solve (default :func:`probing_spacing`);
+    ``gains``: the columns' source gains [ny, nx, 3] (default 1); ``spacing``: of the lights that share a
+    solve (default :func:`probing_spacing`);
     ``tolerance``: the probing error it is chosen for, and the solves' accuracy (module docstring);
     ``workers``: threads solving patterns at once (:func:`_walk`).
     """
@@ -385,7 +386,8 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
     for same in channels:
         c = same[0]
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries,
+                                           diffusion.channel_gains(gains, c))
 
         def solve(step, history):
             group, phi = _forward_fields(operator, sources, step, history, tolerance)
@@ -404,7 +406,8 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
                            boundaries: Boundaries = Boundaries(), *, spacing: int | None = None,
-                           tolerance: float = TOLERANCE, workers: int = 1, tied: bool = False):
+                           tolerance: float = TOLERANCE, workers: int = 1, tied: bool = False,
+                           gains: np.ndarray | None = None):
     """E_p and its gradient dE_p/dkappa, dE_p/dsigma_a [nz, ny, nx, 3] by probing (module docstring), for
     ``target`` [ny, nx, 2W+1, 2W+1, 3] as :func:`sssfab.diffusion.reference.objective_and_gradient` (sigma_a > 0);
     the keywords as :func:`responses`.
@@ -434,7 +437,8 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     lock = threading.Lock()
     for index, same in enumerate(channels):
         operator = Operator(kappa[..., same[0]], sigma_a[..., same[0]], grid, boundaries)
-        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+        sources = diffusion.column_sources(operator.kappa, operator.sigma_a, grid, boundaries,
+                                           diffusion.channel_gains(gains, same[0]))
         adjoints = [same] if tied else [[c] for c in same]  # the channels whose adjoint sources each field sums
         gradients = [diffusion.GradientSum(operator) for _ in adjoints]
 

@@ -75,7 +75,10 @@ density s(z) = nu q exp(-q z), q = 2 sigma_t', the total reflectance is
 and equating it to the half-space total R_t(alpha') of radiative transfer
 (:func:`sssfab.transport.semi_infinite_total`, which the optics' half-space has too) gives
 nu^2 = R_t (2 + x)^2 (1 + a x) / (3 (1 + 4 a + a x)); each cell takes the nu
-of its own albedo (:func:`source_normalisation`).
+of its own albedo (:func:`source_normalisation`). A stack of several
+materials is not a half-space: each column's weights can carry a gain that
+makes its laterally uniform total that of radiative transfer
+(:mod:`sssfab.diffusion.normalisation`), a constant of the sources here.
 
 Power balance. Physically the entering light first interacts at rate
 sigma_t': of the share exp(-tau_z) (1 - exp(-sigma_t'_z hz)) of cell z,
@@ -332,12 +335,16 @@ def source_normalisation(albedo: np.ndarray, eta: float):
         return nu, nu * d_log_nu
 
 
-def column_sources(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries) -> ColumnSources:
+def column_sources(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundaries: Boundaries,
+                   gains: np.ndarray | None = None) -> ColumnSources:
     """The weights b[z] = nu(alpha'_z) e^{-2 tau_z} (1 - e^{-2 sigma_t'_z hz}) of every column (module docstring)
-    for one channel's kappa, sigma_a [nz, ny, nx] (mm, mm^-1)."""
+    for one channel's kappa, sigma_a [nz, ny, nx] (mm, mm^-1), each column's times its gain ``gains`` [ny, nx]
+    (:mod:`sssfab.diffusion.normalisation`; constants here: default 1)."""
     hz = grid.hz[:, None]
     sigma_t, albedo, tau = _optical_depths(kappa, sigma_a, hz)
     nu, d_nu = source_normalisation(albedo, boundaries.eta)
+    if gains is not None:
+        nu, d_nu = nu * np.ravel(gains), d_nu * np.ravel(gains)
     reach = np.exp(-2.0 * tau)
     share = -np.expm1(-2.0 * sigma_t * hz)
     weights = nu * reach * share
@@ -347,6 +354,11 @@ def column_sources(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, boundarie
     d_kappa = -3.0 * sigma_a * d_nu * reach * share - 6.0 * hz * sigma_t**2 * nu * reach * (1.0 - share)
     d_sigma_a = -3.0 * kappa * d_nu * reach * share
     return ColumnSources(weights, d_kappa, d_sigma_a, 6.0 * hz * sigma_t**2)
+
+
+def channel_gains(gains: np.ndarray | None, channel: int) -> np.ndarray | None:
+    """Channel ``channel`` of source gains [ny, nx, 3] (None: none)."""
+    return None if gains is None else gains[..., channel]
 
 
 def lights_rhs(sources: ColumnSources | Operator, lights: np.ndarray) -> np.ndarray:
@@ -439,10 +451,11 @@ def _window_gather(grid: Grid, window: int, lights: np.ndarray | None = None):
 
 
 def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
-              boundaries: Boundaries = Boundaries()) -> np.ndarray:
+              boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None) -> np.ndarray:
     """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2): R'_d of a unit light at each pixel over its window.
 
-    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1). Entries outside the volume are 0.
+    kappa, sigma_a: [nz, ny, nx, 3] (mm, mm^-1); ``gains`` [ny, nx, 3]: the columns' source gains
+    (:mod:`sssfab.diffusion.normalisation`), default 1. Entries outside the volume are 0.
     """
     _, ny, nx = grid.shape
     flat, inside = _window_gather(grid, window)
@@ -450,15 +463,16 @@ def responses(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
     out = np.zeros((ny * nx,) + flat.shape[1:] + (CHANNELS,))
     for c in range(CHANNELS):
         operator = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        sources = column_sources(operator.kappa, operator.sigma_a, grid, boundaries)
+        sources = column_sources(operator.kappa, operator.sigma_a, grid, boundaries, channel_gains(gains, c))
         emergent = _emergent(sources, operator.solve(lights_rhs(sources, lights)))  # [pixel o, light i]
         out[..., c] = np.where(inside, emergent[flat, lights[:, None, None]], 0.0)
     return out.reshape(ny, nx, *flat.shape[1:], CHANNELS)
 
 
 def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                           boundaries: Boundaries = Boundaries()):
-    """E (Eq. 3 over the windows of ``target`` [ny, nx, 2W+1, 2W+1, 3]) and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3].
+                           boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None):
+    """E (Eq. 3 over the windows of ``target`` [ny, nx, 2W+1, 2W+1, 3]) and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3],
+    the source gains ``gains`` (as :func:`responses`) held fixed.
 
     sigma_a must be positive: the source normalisation's slope is infinite at sigma_a = 0.
     """
@@ -475,7 +489,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
     d_sigma = np.zeros(sigma_a.shape)
     for c in range(CHANNELS):
         op = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries)
+        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries, channel_gains(gains, c))
         phi = op.solve(lights_rhs(sources, lights))
         emergent = _emergent(sources, phi)
         residual = np.where(inside, emergent[flat, columns] - target.reshape(ny * nx, *flat.shape[1:], CHANNELS)[..., c], 0.0)
@@ -491,8 +505,9 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
 
 
 def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tuple[int, int],
-                   boundaries: Boundaries = Boundaries()):
-    """R'_d [ny, nx, 3] (mm^-2) of one unit-power light at ``pixel`` (y, x), and the power balance.
+                   boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None):
+    """R'_d [ny, nx, 3] (mm^-2) of one unit-power light at ``pixel`` (y, x), and the power balance
+    (``gains`` as :func:`responses`; the balance is of the physical source, which has none).
 
     Returns (response, balance) where balance [3] holds, per channel, the reflected
     (the response's total), absorbed and lost (through the bottom and sides) power,
@@ -506,7 +521,7 @@ def point_response(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, pixel: tu
     balance = np.zeros(CHANNELS)
     for c in range(CHANNELS):
         op = Operator(kappa[..., c], sigma_a[..., c], grid, boundaries)
-        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries)
+        sources = column_sources(op.kappa, op.sigma_a, grid, boundaries, channel_gains(gains, c))
         out[:, c] = _emergent(sources, op.solve(lights_rhs(sources, np.array([light]))))[:, 0]
         hz = grid.hz
         sigma_t, albedo, tau = (value[:, light] for value in _optical_depths(op.kappa, op.sigma_a, hz[:, None]))
