@@ -136,6 +136,30 @@ def test_a_series_of_slabs_matches_each_slab_alone():
                 np.testing.assert_allclose(getattr(series, name)[:, steps - 1], getattr(alone, name), atol=1e-6)
 
 
+def test_tabulated_layer_matrices_are_the_doubling_s():
+    """slab_matrices against a doubling of each thickness (0.05 to 200 mm, reduced albedo 0.9 to 0.999): every
+    entry within 1e-5, and the stacks' totals within 1e-5 relative (measured: 4e-6); thinner than the table:
+    no layer; thicker: an error."""
+    rng = np.random.default_rng(12)
+    for _ in range(3):
+        sigma_s_prime = rng.uniform(0.9, 3.7, 3)
+        albedo = rng.uniform(0.9, 0.999, 3)
+        sigma_a = sigma_s_prime * (1 - albedo) / albedo
+        thickness = np.exp(rng.uniform(np.log(0.05), np.log(200.0), 6))
+        reflect, transmit = transport.slab_matrices(sigma_a, sigma_s_prime, thickness)
+        _, (exact_r, exact_t) = transport._layer_matrices(np.broadcast_to(sigma_a, (6, 3)),
+                                                          np.broadcast_to(sigma_s_prime, (6, 3)), thickness, 1.5)
+        np.testing.assert_allclose(reflect, exact_r, atol=1e-5)
+        np.testing.assert_allclose(transmit, exact_t, atol=1e-5)
+        np.testing.assert_allclose(transport.stack_total(reflect[:, None], transmit[:, None], 1.5),
+                                   transport.stack_total(exact_r[:, None], exact_t[:, None], 1.5), rtol=1e-5)
+    none_r, none_t = transport.slab_matrices(sigma_a, sigma_s_prime, [0.0, 1e-5])
+    np.testing.assert_array_equal(none_r, 0.0)
+    np.testing.assert_array_equal(none_t, np.broadcast_to(np.eye(none_t.shape[-1]), none_t.shape))
+    with pytest.raises(ValueError, match="layer thickness"):
+        transport.slab_matrices(sigma_a, sigma_s_prime, [2000.0])
+
+
 @pytest.mark.parametrize(
     "sigma_a, sigma_s_prime, thickness, words",
     [

@@ -70,9 +70,11 @@ class Mill:
         self.engine = self.settings.diffusion
 
     def timed(self, stage, make):
+        """``make()``, its time kept under ``stage`` and printed as it ends (long runs show where they are)."""
         started = time.perf_counter()
         result = make()
         self.seconds[stage] = time.perf_counter() - started
+        print(f"  {stage}: {self.seconds[stage]:.1f} s, load average {os.getloadavg()[0]:.1f}", flush=True)
         return result
 
     def target(self, factorized: bool = True):

@@ -175,9 +175,9 @@ def _slab_table(sigma_a: tuple, sigma_s_prime: tuple, eta: float):
     """A cubic spline over log(thickness) of one material's layer matrices (R, T) [2, 3, n, n]."""
     from scipy.interpolate import CubicSpline
 
-    first = SLAB_TABLE_MM[:SLAB_TABLE_CHAINS, None]
     _, matrices = _layer_matrices(np.broadcast_to(sigma_a, (SLAB_TABLE_CHAINS, 3)),
-                                  np.broadcast_to(sigma_s_prime, (SLAB_TABLE_CHAINS, 3)), first[:, 0], eta)
+                                  np.broadcast_to(sigma_s_prime, (SLAB_TABLE_CHAINS, 3)),
+                                  SLAB_TABLE_MM[:SLAB_TABLE_CHAINS], eta)  # the chains' first layers
     table = []
     for _ in range(len(SLAB_TABLE_MM) // SLAB_TABLE_CHAINS):
         table.append(np.stack(matrices, axis=1))  # [chains, 2, 3, n, n]
