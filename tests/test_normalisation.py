@@ -49,7 +49,7 @@ def uniform_volume(pool, index, thickness, shape, pitch):
 def test_the_columns_totals_are_those_of_adding_doubling_with_absent_layers():
     """Each column of a volume of 20 different stacks, absent layers between and below the present ones: its
     total from the tabulated layer matrices equals transport.total_reflectance of its present layers
-    (measured: within 4e-6)."""
+    (measured: within 3e-6)."""
     rng = np.random.default_rng(11)
     pool = random_materials(rng, 4)
     stacks = [random_stack(rng, pool) for _ in range(20)]

@@ -638,7 +638,8 @@ properties:
           transfer at k = 0; sssfab.diffusion.normalisation), as the gamut
           predicts it; an optimisation keeps the gains of its start volume.
           false: the half-space normalisation alone, whose totals are up to
-          5 percent high on stacks with an absorbing top layer.
+          5 percent off radiative transfer (low under a 1 mm absorbing top
+          layer; tests/test_normalisation.py).
         type: boolean
         default: true
 

@@ -597,7 +597,6 @@ class Gamut:
         layouts, errors = layouts.copy(), errors.copy()
         cache = _LayoutSpectra(self, dims)
         current = cache.rows(layouts, spectra)  # each target's layout as a row of the cache
-        norms = np.sum(targets**2, axis=1)
         step = np.full(len(targets), 2 ** int(np.log2(max(hw.total_steps // 8, 1))))
         moves = np.zeros((2 * (hw.n_layers - 1), hw.n_layers), dtype=layouts.dtype)  # steps each move adds
         for boundary in range(hw.n_layers - 1):
@@ -627,7 +626,7 @@ class Gamut:
             err[~valid[shared]] = np.inf
             pick = np.argmin(err, axis=1)
             chosen = rows[shared, pick]
-            best = np.sum((cache.table[chosen] - targets[idx]) ** 2, axis=1) / norms[idx]
+            best = relative_errors(targets[idx], cache.table[chosen])
             best[~valid[shared, pick]] = np.inf
             improved = best < errors[idx] * (1.0 - 1e-12)
             better = np.flatnonzero(improved)

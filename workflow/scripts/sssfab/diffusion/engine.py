@@ -122,20 +122,19 @@ class Engine:
         return probing.spacing_of(window, self.window(kappa, sigma_a, grid, boundaries))
 
     def responses(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, window: int,
-                  boundaries: Boundaries = Boundaries(), gains: np.ndarray | None = None) -> np.ndarray:
+                  boundaries: Boundaries = Boundaries()) -> np.ndarray:
         """The local BSSRDF [ny, nx, 2W+1, 2W+1, 3] (mm^-2), as :func:`sssfab.diffusion.reference.responses`."""
         spacing = self._spacing(kappa, sigma_a, grid, window, boundaries)
         if self.implementation == "opencl":
             from . import opencl as diffusion_cl
 
-            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing, gains=gains,
+            return diffusion_cl.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
                                           **self._opencl_options())
         return probing.responses(kappa, sigma_a, grid, window, boundaries, spacing=spacing,
-                                 tolerance=self.tolerance, workers=self.workers, gains=gains)
+                                 tolerance=self.tolerance, workers=self.workers)
 
     def objective_and_gradient(self, kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, target: np.ndarray,
-                               boundaries: Boundaries = Boundaries(), *, tied: bool = False,
-                               gains: np.ndarray | None = None):
+                               boundaries: Boundaries = Boundaries(), *, tied: bool = False):
         """E and dE/dkappa, dE/dsigma_a [nz, ny, nx, 3], as :func:`sssfab.diffusion.reference.objective_and_gradient`;
         ``tied``: per group of equal channels instead, as :func:`sssfab.diffusion.probing.objective_and_gradient`."""
         window = (target.shape[2] - 1) // 2 if target.ndim == 5 else 0
@@ -144,10 +143,9 @@ class Engine:
             from . import opencl as diffusion_cl
 
             return diffusion_cl.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
-                                                       tied=tied, gains=gains, **self._opencl_options())
+                                                       tied=tied, **self._opencl_options())
         return probing.objective_and_gradient(kappa, sigma_a, grid, target, boundaries, spacing=spacing,
-                                              tolerance=self.tolerance, workers=self.workers, tied=tied,
-                                              gains=gains)
+                                              tolerance=self.tolerance, workers=self.workers, tied=tied)
 
     def objective_and_depth_gradient(self, volume: LayeredVolume, materials, target: np.ndarray,
                                      boundaries: Boundaries = Boundaries()):
