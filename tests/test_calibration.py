@@ -6,7 +6,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from sssfab import io, optics, render
+from sssfab import io, render
+from sssfab.beam_diffusion import beam_diffusion_profile
 from sssfab.calibration import (
     BasisMaterials,
     CalibrationResult,
@@ -35,7 +36,9 @@ def synthetic_spot(sigma_a, sigma_s_prime, eta, pitch_mm, size=SIZE, offset_px=(
     """A spot image [size, size, 3]: each pixel the model's exitance averaged over its area, times POWER.
 
     The spot sits ``offset_px`` (x, y) from the image centre; with ``quantum``, each pixel is a Poisson
-    count of quanta of ``quantum`` x POWER.
+    count of quanta of ``quantum`` x POWER. A pixel is averaged over ``supersample`` x ``supersample``
+    points, those within two pixels of the spot in polar coordinates about it (the model goes as 1 / r
+    there: r R(r) is smooth in r).
     """
     centre = ((size - 1) / 2 + offset_px[0], (size - 1) / 2 + offset_px[1])
     offsets = (np.arange(supersample) + 0.5) / supersample - 0.5
@@ -43,8 +46,17 @@ def synthetic_spot(sigma_a, sigma_s_prime, eta, pitch_mm, size=SIZE, offset_px=(
     sub_x = xs[..., None, None] + offsets[:, None] - centre[0]
     sub_y = ys[..., None, None] + offsets[None, :] - centre[1]
     radius = np.hypot(sub_x, sub_y).ravel() * pitch_mm
-    exitance = optics.semi_infinite_profile(sigma_a, sigma_s_prime, radius, eta)
-    image = exitance.reshape(size, size, supersample**2, 3).mean(axis=2) * POWER
+    exitance = beam_diffusion_profile(sigma_a, sigma_s_prime, radius, eta)
+    image = exitance.reshape(size, size, supersample**2, 3).mean(axis=2)
+    r = (np.arange(1000) + 0.5) / 1000 * 3.0  # px: every point of a pixel within two pixels of the spot
+    theta = (np.arange(1024) + 0.5) / 1024 * 2.0 * np.pi
+    profile = beam_diffusion_profile(sigma_a, sigma_s_prime, r * pitch_mm, eta)
+    for y, x in zip(*np.nonzero(np.hypot(xs - centre[0], ys - centre[1]) < 2.0)):
+        inside = ((np.abs(centre[0] + np.outer(r, np.cos(theta)) - x) <= 0.5)
+                  & (np.abs(centre[1] + np.outer(r, np.sin(theta)) - y) <= 0.5))
+        weight = r * inside.sum(axis=1)
+        image[y, x] = weight @ profile / weight.sum()
+    image = image * POWER
     if quantum is not None:
         quanta = quantum * POWER
         image = np.random.default_rng(seed).poisson(image / quanta) * quanta
@@ -90,14 +102,14 @@ def sample_truth():
 
 @pytest.mark.parametrize("name", ["white", "translucent", "red", "resin", "support"])
 def test_recovers_monte_carlo_samples(name):
-    """The shipped measurements are Monte Carlo transport plus camera noise: sigma_s' and sigma_a within 5 % of
-    the values they were made from (measured: within 1.6 and 3.2 %, but for the red's green and blue, at reduced
-    albedo 0.95 to 0.97: -2.3 and -4.5, -2.7 and -4.1 %)."""
+    """The shipped measurements are Monte Carlo transport plus camera noise (reduced albedo 0.95 to 0.998):
+    sigma_s' within 2 % and sigma_a within 5 % of the values they were made from (measured: sigma_s' -0.6 to
+    +0.7 %, sigma_a -3.5 to -0.9 %; with the dipole sigma_s' was -4.5 to +1.6 %)."""
     sigma_s_prime, sigma_a, _, _ = sample_truth()[name]
     result = calibrate(io.read_spot_measurement(SAMPLES / "measurements" / f"{name}.exr"))
     scattering_error, absorption_error = relative_errors(result.material, {"sigma_s_prime": sigma_s_prime,
                                                                            "sigma_a": sigma_a})
-    assert np.all(scattering_error < 0.05), (name, result.material.sigma_s_prime, scattering_error)
+    assert np.all(scattering_error < 0.02), (name, result.material.sigma_s_prime, scattering_error)
     assert np.all(absorption_error < 0.05), (name, result.material.sigma_a, absorption_error)
 
 
@@ -119,13 +131,15 @@ def test_result_profiles_and_fit_range(tmp_path):
     mfp = result.material.mfp_mm
     assert np.all(result.fit_range_mm[:, 0] >= 2.0 * mfp) and np.all(result.fit_range_mm[:, 0] < 2.0 * mfp + 0.2)
     assert np.all(result.fit_range_mm[:, 1] <= 6.0) and np.all(result.fit_range_mm[:, 1] > 5.7)
-    # The measured profile is the image over the power, azimuthally averaged: near the dipole there.
+    # The measured profile is the image over the power, azimuthally averaged: near the model there.
     inside = (result.measured.r > 1.0) & (result.measured.r < 6.0)
-    expected = optics.semi_infinite_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
+    expected = beam_diffusion_profile(truth["sigma_a"], truth["sigma_s_prime"], result.measured.r[inside], truth["eta"])
     np.testing.assert_allclose(result.measured.values[inside], expected, rtol=0.03)
 
 
 def test_spot_off_image_centre_is_found(tmp_path):
+    """An off-centre spot is found within 0.02 px (measured 0.008 and 0.017; the centroid of the peak's pixels
+    alone was 0.030 and 0.078 off), and the fit from it is within 1 %."""
     truth = JENSEN_2001["apple"]
     image = synthetic_spot(truth["sigma_a"], truth["sigma_s_prime"], truth["eta"], truth["pitch_mm"],
                            offset_px=(-9.6, 7.25))

@@ -114,9 +114,9 @@ properties:
 
   calibration:
     description: >
-      Fit of sigma_a and sigma_s_prime per channel of the dipole (Jensen et
-      al. 2001) to each measured spot profile; the materials' eta is the
-      top-level eta.
+      Fit of sigma_a and sigma_s_prime per channel of photon beam diffusion
+      (its total that of radiative transfer) to each measured spot profile;
+      the materials' eta is the top-level eta.
     type: object
     additionalProperties: false
     default: {}

@@ -4,8 +4,12 @@ A basis material is homogeneous: reduced scattering sigma_s' and absorption
 sigma_a per channel (mm^-1) and a refractive index eta. The paper measures
 them as Jensen et al. (2001) do: a laser spot at normal incidence on a thick
 block, the radial profile of the light leaving the surface around it, and a
-fit of the dipole (:func:`sssfab.optics.dipole_profile`) to that profile,
-with the dipole's total made exact (:func:`sssfab.optics.semi_infinite_profile`).
+fit of a diffusion model to that profile. The model here is photon beam
+diffusion with its total made exact by radiative transfer
+(:func:`sssfab.beam_diffusion.beam_diffusion_profile`), not the dipole: on
+Monte Carlo spot profiles the dipole's shape is off by up to a factor of 1.6
+within a few mean free paths of the spot, and with it the fitted sigma_s' came
+out 4.5 percent low at reduced albedo 0.95 (the red sample's blue channel).
 
 Calibration (:func:`calibrate`), per channel:
 
@@ -13,7 +17,7 @@ Calibration (:func:`calibrate`), per channel:
    (:func:`sssfab.io.spot_centre`); the image divided by the power entering
    is R(r) in mm^-2, averaged over one-pixel-wide annuli out to the largest
    circle inside the image (:func:`sssfab.bssrdf.radial_average`).
-2. The model of each annulus is :func:`sssfab.optics.semi_infinite_profile` averaged over the same
+2. The model of each annulus is the model profile averaged over the same
    pixels, each pixel integrated over its area (``SUPERSAMPLE`` x
    ``SUPERSAMPLE`` points): a pixel's value is the exitance averaged over the
    pixel, and near the spot the profile curves too much across a pixel for
@@ -25,14 +29,14 @@ Calibration (:func:`calibrate`), per channel:
    times the misfit of the power reflected inside the largest full circle
    (which gives the albedo). As Jensen et al. (2001) do, the level comes from
    the total diffuse reflectance and not from the profile near the source,
-   where the dipole is off by tens of percent. The dipole's own total is
-   about one percent below radiative transfer at the albedos of scattering
-   substrates (0.99 and above), which biased sigma_s' by +4 to +7 percent;
-   :func:`sssfab.optics.semi_infinite_profile` therefore scales the dipole to the exact total of
-   :func:`sssfab.transport.semi_infinite_total`. A coarse grid over the
-   bounds gives the start, nlopt's BOBYQA the optimum.
+   where diffusion is off. The beam diffusion's own total is 0.2 to 1.3
+   percent below radiative transfer at reduced albedos 0.95 to 0.999 (the
+   dipole's 0.1 to 11 percent above), and sigma_s' is about six times as
+   sensitive to it, so the model's total is that of
+   :func:`sssfab.transport.semi_infinite_total`. A coarse
+   grid over the bounds gives the start, nlopt's BOBYQA the optimum.
 4. The fit range starts at ``r_min_mfp`` transport mean free paths
-   1/sigma_t' (the dipole does not hold near the source; sigma_t' comes from
+   1/sigma_t' (diffusion does not hold near the source; sigma_t' comes from
    the fit, so fit and range are iterated until the range is stable), and at
    least ``MIN_FIT_RADIUS_PX`` pixels (inside that the centre estimate's error
    dominates). It ends where the signal drops into the noise: at the first
@@ -58,7 +62,8 @@ import nlopt
 import numpy as np
 import scipy.sparse
 
-from . import config, optics
+from . import config, transport
+from .beam_diffusion import beam_diffusion_profile
 from .bssrdf import RadialProfile, radial_average
 from .io import CHANNEL_NAMES, InputError, SpotMeasurement, full_circle_radius_px, read_spot_measurement
 from .material import Material
@@ -77,6 +82,7 @@ _NODES_PER_PIXEL = 8
 _GRID_STEP_DECADES = 0.2
 _MAX_RANGE_ITERATIONS = 6
 _MIN_NOISE_PIXELS = 8
+_TAIL_POINTS = 256
 
 
 @dataclass(frozen=True)
@@ -113,13 +119,16 @@ class _Footprint:
     r_nodes: [n_nodes] mm, evenly spaced; weights: sparse [n_bins, n_nodes]
     (linear interpolation of R between nodes, averaged over the supersampled
     pixels of each annulus); r: [n_bins] the mean pixel-centre radius of each
-    annulus, as :func:`radial_average` reports it; counts: [n_bins] pixels.
+    annulus, as :func:`radial_average` reports it; counts: [n_bins] pixels; pixel_mm2: a pixel's area;
+    disc_radius_mm: the radius of a circle of the annuli's area.
     """
 
     r_nodes: np.ndarray
     weights: scipy.sparse.csr_array
     r: np.ndarray
     counts: np.ndarray
+    pixel_mm2: float
+    disc_radius_mm: float
 
 
 def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSAMPLE) -> _Footprint:
@@ -152,14 +161,31 @@ def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSA
         weights=scipy.sparse.csr_array(weights.reshape(n_bins, n_nodes)[keep]),
         r=np.bincount(which, radius, n_bins)[keep] / counts[keep],
         counts=counts[keep],
+        pixel_mm2=pitch_mm**2,
+        disc_radius_mm=pitch_mm * math.sqrt(counts.sum() / math.pi),
     )
 
 
-def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: float) -> np.ndarray:
-    """Annulus means [n_bins] of the model (:func:`sssfab.optics.semi_infinite_profile`) of one channel (mm^-1)."""
-    nodes = optics.semi_infinite_profile(np.full(CHANNELS, sigma_a), np.full(CHANNELS, sigma_s_prime),
-                                         footprint.r_nodes, eta)[:, 0]
-    return footprint.weights @ nodes
+def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: float) -> tuple[np.ndarray, float]:
+    """The model (:func:`sssfab.beam_diffusion.beam_diffusion_profile`) of one channel (mm^-1): its annulus means
+    [n_bins] and the disc's sum of annulus mean times pixel count.
+
+    The profile goes as c / r at the beam, which no set of points per pixel integrates: the node at
+    r = 0 takes the value at a quarter of the node spacing h (which gives the linear interpolation
+    over [0, h] the integral 2 pi c h of c / r), and the disc's sum is not the annuli's but the
+    exact total (:func:`sssfab.transport.semi_infinite_total`) less the profile's power beyond the
+    disc's radius (that of a circle of the disc's area), over the pixel area.
+    """
+    r = footprint.r_nodes.copy()
+    r[0] = 0.25 * r[1]
+    means = footprint.weights @ beam_diffusion_profile(sigma_a, sigma_s_prime, r, eta)
+    decay = math.sqrt(3.0 * sigma_a * (sigma_a + sigma_s_prime))  # Grosjean's sigma_tr is at least decay / sqrt(2)
+    log_r = np.linspace(math.log(footprint.disc_radius_mm), math.log(footprint.disc_radius_mm + 60.0 / decay),
+                        _TAIL_POINTS)
+    r_tail = np.exp(log_r)
+    tail = np.trapezoid(beam_diffusion_profile(sigma_a, sigma_s_prime, r_tail, eta) * 2.0 * np.pi * r_tail**2, log_r)
+    total = transport.semi_infinite_total(sigma_s_prime / (sigma_a + sigma_s_prime), eta)
+    return means, float(total - tail) / footprint.pixel_mm2
 
 
 def _log_misfit(footprint, log_measured, in_range, x, eta, log_disc) -> float:
@@ -170,14 +196,14 @@ def _log_misfit(footprint, log_measured, in_range, x, eta, log_disc) -> float:
     the largest full circle (``log_disc``: log of sum over annuli of R times pixel
     count), which the model predicts well even where it misses the profile's shape.
     """
-    return _misfit(_model(footprint, math.exp(x[0]), math.exp(x[1]), eta), footprint, log_measured, in_range, log_disc)
+    return _misfit(*_model(footprint, math.exp(x[0]), math.exp(x[1]), eta), log_measured, in_range, log_disc)
 
 
-def _misfit(model, footprint, log_measured, in_range, log_disc) -> float:
-    """:func:`_log_misfit` of the model's annulus means ``model`` [n_bins] (one channel)."""
+def _misfit(model, disc, log_measured, in_range, log_disc) -> float:
+    """:func:`_log_misfit` of the model's annulus means ``model`` [n_bins] and disc sum ``disc`` (one channel)."""
     with np.errstate(divide="ignore", over="ignore", invalid="ignore"):
         residual = log_measured[in_range] - np.log(model[in_range])
-        disc = math.log(float(np.sum(model * footprint.counts))) - log_disc
+        disc = math.log(disc) - log_disc if disc > 0 else math.inf
         value = float(np.sum((residual - residual.mean()) ** 2) + TOTAL_WEIGHT * residual.size * disc**2)
     return value if math.isfinite(value) else 1e300
 
@@ -195,8 +221,8 @@ def _grid_start(footprint, log_measured, in_range, eta, log_disc) -> np.ndarray:
     start = np.zeros((CHANNELS, 2))
     for log_a in axes[0]:
         for log_s in axes[1]:
-            model = _model(footprint, math.exp(log_a), math.exp(log_s), eta)  # the same for every channel
-            cost = np.array([_misfit(model, footprint, log_measured[:, c], in_range[:, c], log_disc[c])
+            model, disc = _model(footprint, math.exp(log_a), math.exp(log_s), eta)  # the same for every channel
+            cost = np.array([_misfit(model, disc, log_measured[:, c], in_range[:, c], log_disc[c])
                              for c in range(CHANNELS)])
             better = cost < best
             best[better] = cost[better]
@@ -336,7 +362,7 @@ def calibrate(measurement: SpotMeasurement, r_min_mfp: float = _DEFAULTS["r_min_
 
     _warn_at_bounds(measurement.path, sigma_a, sigma_s_prime)
     _warn_undetermined_absorption(measurement.path, sigma_a, sigma_s_prime, r_high)
-    fitted = np.stack([_model(footprint, sigma_a[c], sigma_s_prime[c], measurement.eta) for c in range(CHANNELS)],
+    fitted = np.stack([_model(footprint, sigma_a[c], sigma_s_prime[c], measurement.eta)[0] for c in range(CHANNELS)],
                       axis=1)
     residual = np.array([
         math.sqrt(np.mean((log_measured[in_range[:, c], c] - np.log(fitted[in_range[:, c], c])) ** 2))

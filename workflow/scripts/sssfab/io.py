@@ -55,8 +55,12 @@ SATURATION_PLATEAU_PX = 4
 NEGATIVE_TOLERANCE = 1e-6
 #: The spot's full-circle profile must reach this fraction of the image half-width.
 MIN_PROFILE_FRACTION = 0.4
-#: The peak region used for the spot centroid: pixels above this fraction of the peak.
+#: The peak region used for the spot centroid's start: pixels above this fraction of the peak.
 PEAK_REGION_FRACTION = 0.25
+#: Radius (px) of the smooth window of the spot centroid, and the move (px) at which its iteration stops.
+CENTROID_WINDOW_PX = 10.0
+CENTROID_STOP_PX = 1e-6
+_CENTROID_ITERATIONS = 50
 MIN_SPOT_IMAGE_PX = 16
 
 _SPOT_KEYS = ("pitch_mm", "power_r", "power_g", "power_b", "eta", "material")
@@ -188,11 +192,18 @@ def write_exr(path, image, attributes: dict) -> None:
 def spot_centre(image: np.ndarray) -> tuple[float, float]:
     """Sub-pixel centre (x, y) in pixels of a laser spot in an image [H, W, 3].
 
-    Each channel is normalised by its maximum and the channels are summed; the
-    centre is the centroid, weighted by the value above ``PEAK_REGION_FRACTION``
-    of the peak, of the connected region above that level around the peak. The
-    weights fall to zero on the region's edge, so a symmetric spot gives its
-    centre without a bias towards the brightest pixel.
+    Each channel is normalised by its maximum and the channels are summed. The
+    start is the centroid, weighted by the value above ``PEAK_REGION_FRACTION``
+    of the peak, of the connected region above that level around the peak.
+    That region is a few pixels of a steep profile (diffusion's goes as 1 / r
+    at the spot), whose centroid is pulled towards the middle of the pixel
+    holding the spot, by up to 0.08 px on the calibration model's spots. So
+    the centre is then the centroid under the smooth window (1 - d^2 / w^2)^2
+    about the last estimate (d its distance from a pixel; w ``CENTROID_WINDOW_PX``,
+    or less where the image's edge is nearer), repeated until it moves less
+    than ``CENTROID_STOP_PX``: a symmetric spot is its own centroid under any
+    symmetric window centred on it, and the smooth window leaves no pixel
+    half in, half out (within 0.02 px there, tests/test_calibration.py).
     """
     peaks = image.reshape(-1, CHANNELS).max(axis=0)
     total = np.sum(image[..., peaks > 0] / peaks[peaks > 0], axis=-1)
@@ -201,7 +212,18 @@ def spot_centre(image: np.ndarray) -> tuple[float, float]:
     peak = np.unravel_index(np.argmax(total), total.shape)
     weights = np.where(labels == labels[peak], total - level, 0.0)
     ys, xs = np.indices(total.shape)
-    return float(np.sum(weights * xs) / weights.sum()), float(np.sum(weights * ys) / weights.sum())
+    x, y = float(np.sum(weights * xs) / weights.sum()), float(np.sum(weights * ys) / weights.sum())
+    height, width = total.shape
+    for _ in range(_CENTROID_ITERATIONS):
+        radius = max(1.0, min(CENTROID_WINDOW_PX, x + 0.5, y + 0.5, width - 0.5 - x, height - 0.5 - y))
+        window = np.clip(1.0 - ((xs - x) ** 2 + (ys - y) ** 2) / radius**2, 0.0, None) ** 2
+        weights = total * window
+        moved = float(np.sum(weights * xs) / weights.sum()), float(np.sum(weights * ys) / weights.sum())
+        done = math.hypot(moved[0] - x, moved[1] - y) < CENTROID_STOP_PX
+        x, y = moved
+        if done:
+            break
+    return x, y
 
 
 def full_circle_radius_px(shape, centre_px) -> float:

@@ -145,11 +145,23 @@ def lambertian_boundary_coefficient(eta: float) -> float:
 
 
 @lru_cache(maxsize=8)
+def fresnel_moments(eta: float) -> tuple[float, float]:
+    """(C_1, C_2), C_n = int_0^1 F(mu) mu^n dmu: the angular moments of the internal Fresnel reflectance F
+    (:func:`sssfab.transport.fresnel_internal`) of a medium of relative index eta."""
+    mu_c = math.sqrt(1.0 - 1.0 / eta**2) if eta > 1.0 else 0.0
+
+    def moment(n):
+        return scipy.integrate.quad(lambda mu: float(transport.fresnel_internal(mu, eta)) * mu**n, 0.0, 1.0,
+                                    points=[mu_c] if eta > 1.0 else None, limit=200, epsabs=1e-13)[0]
+
+    return moment(1), moment(2)
+
+
 def boundary_coefficient(eta: float) -> float:
     """A of the material/air boundary (paper's c, Eq. 8): z_b = 2 A D, A = (1 + 3 C_2) / (1 - 2 C_1).
 
-    C_n = int_0^1 F(mu) mu^n dmu are the angular moments of the internal
-    Fresnel reflectance F (:func:`sssfab.transport.fresnel_internal`). With
+    C_n are the angular moments of the internal Fresnel reflectance
+    (:func:`fresnel_moments`). With
     the diffusion (P1) radiance L = (phi + 3 E . w) / (4 pi) at the face (E
     the flux, E_n its outward component) the currents towards and away from
     the face are J+ = phi/4 + E_n/2 and J- = phi/4 - E_n/2, and the light
@@ -164,13 +176,8 @@ def boundary_coefficient(eta: float) -> float:
     (tests/test_optics_montecarlo.py); with that one the rule of this module
     was behind the classical rule on 4 of 20.
     """
-    mu_c = math.sqrt(1.0 - 1.0 / eta**2) if eta > 1.0 else 0.0
-
-    def moment(n):
-        return scipy.integrate.quad(lambda mu: float(transport.fresnel_internal(mu, eta)) * mu**n, 0.0, 1.0,
-                                    points=[mu_c] if eta > 1.0 else None, limit=200, epsabs=1e-13)[0]
-
-    return (1.0 + 3.0 * moment(2)) / (1.0 - 2.0 * moment(1))
+    c_1, c_2 = fresnel_moments(eta)
+    return (1.0 + 3.0 * c_2) / (1.0 - 2.0 * c_1)
 
 
 def _coefficients(sigma_a, sigma_s_prime):
