@@ -103,8 +103,8 @@ def sample_truth():
 @pytest.mark.parametrize("name", ["white", "translucent", "red", "resin", "support"])
 def test_recovers_monte_carlo_samples(name):
     """The shipped measurements are Monte Carlo transport plus camera noise (reduced albedo 0.95 to 0.998):
-    sigma_s' within 2 % and sigma_a within 5 % of the values they were made from (measured: sigma_s' -0.6 to
-    +0.7 %, sigma_a -3.5 to -0.9 %; with the dipole sigma_s' was -4.5 to +1.6 %)."""
+    sigma_s' within 2 % and sigma_a within 5 % of the values they were made from (measured: sigma_s' -1.5 to
+    -0.4 %, sigma_a -1.7 to +0.8 %; with the dipole sigma_s' was -4.5 to +1.6 %, sigma_a -4.1 to +3.2 %)."""
     sigma_s_prime, sigma_a, _, _ = sample_truth()[name]
     result = calibrate(io.read_spot_measurement(SAMPLES / "measurements" / f"{name}.exr"))
     scattering_error, absorption_error = relative_errors(result.material, {"sigma_s_prime": sigma_s_prime,
