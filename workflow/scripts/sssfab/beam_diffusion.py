@@ -43,11 +43,12 @@ As in :func:`sssfab.optics.semi_infinite_profile`, the profile is scaled to
 the total of radiative transfer (:func:`sssfab.transport.semi_infinite_total`):
 R(r) = R_PBD(r) T_RT / T_PBD, the beam diffusion's shape with the exact total.
 
-Why this and not the dipole. On Monte Carlo spot profiles (the shipped
-samples, reduced albedo 0.95 to 0.998) the dipole's log-profile, its mean
-removed, is off by up to 0.7 between one and three mean free paths; the beam
-diffusion's is within about 0.05 beyond two mean free paths, and the fitted
-coefficients follow (``config/samples/measurements/README.md``).
+Why this and not the dipole. On Monte Carlo spot profiles of two of the
+shipped samples' materials (red and white, reduced albedo 0.95 to 0.997,
+10^6 photons per channel, pmcxcl) the dipole's log-profile, its mean removed,
+is off by up to 0.7 between one and three mean free paths; the beam
+diffusion's stays within about 0.05 of a constant from 0.5 to 20 mean free
+paths, and the fitted coefficients follow (``config/samples/measurements/README.md``).
 
 Evaluation. In units of the mean free path (rho = sigma_t' r, x = sigma_t' t)
 R(r) = sigma_t'^2 f(rho; alpha'), so f is tabulated once per eta

@@ -116,7 +116,9 @@ class CalibrationResult:
 class _Footprint:
     """Which points each annulus averages: model annulus means = weights @ R(r_nodes).
 
-    r_nodes: [n_nodes] mm, evenly spaced; weights: sparse [n_bins, n_nodes]
+    r_nodes: [n_nodes] mm, evenly spaced by h, but the first at h / 4, not 0: the profile goes as
+    c / r at the beam, and its value at h / 4 gives the linear interpolation over [0, h] the integral
+    2 pi c h of c / r; weights: sparse [n_bins, n_nodes]
     (linear interpolation of R between nodes, averaged over the supersampled
     pixels of each annulus); r: [n_bins] the mean pixel-centre radius of each
     annulus, as :func:`radial_average` reports it; counts: [n_bins] pixels; pixel_mm2: a pixel's area;
@@ -157,7 +159,7 @@ def _pixel_footprint(shape, centre_px, pitch_mm, r_edges_mm, supersample=SUPERSA
         weights += np.bincount(flat.ravel() + 1, (fraction * share).ravel(), weights.size)
     keep = counts > 0
     return _Footprint(
-        r_nodes=spacing * np.arange(n_nodes),
+        r_nodes=spacing * np.concatenate([[0.25], np.arange(1, n_nodes)]),
         weights=scipy.sparse.csr_array(weights.reshape(n_bins, n_nodes)[keep]),
         r=np.bincount(which, radius, n_bins)[keep] / counts[keep],
         counts=counts[keep],
@@ -170,15 +172,12 @@ def _model(footprint: _Footprint, sigma_a: float, sigma_s_prime: float, eta: flo
     """The model (:func:`sssfab.beam_diffusion.beam_diffusion_profile`) of one channel (mm^-1): its annulus means
     [n_bins] and the disc's sum of annulus mean times pixel count.
 
-    The profile goes as c / r at the beam, which no set of points per pixel integrates: the node at
-    r = 0 takes the value at a quarter of the node spacing h (which gives the linear interpolation
-    over [0, h] the integral 2 pi c h of c / r), and the disc's sum is not the annuli's but the
-    exact total (:func:`sssfab.transport.semi_infinite_total`) less the profile's power beyond the
-    disc's radius (that of a circle of the disc's area), over the pixel area.
+    The profile goes as c / r at the beam, which no set of points per pixel integrates, so the disc's
+    sum is not the annuli's but the exact total (:func:`sssfab.transport.semi_infinite_total`) less
+    the profile's power beyond the disc's radius (that of a circle of the disc's area), over the
+    pixel area.
     """
-    r = footprint.r_nodes.copy()
-    r[0] = 0.25 * r[1]
-    means = footprint.weights @ beam_diffusion_profile(sigma_a, sigma_s_prime, r, eta)
+    means = footprint.weights @ beam_diffusion_profile(sigma_a, sigma_s_prime, footprint.r_nodes, eta)
     decay = math.sqrt(3.0 * sigma_a * (sigma_a + sigma_s_prime))  # Grosjean's sigma_tr is at least decay / sqrt(2)
     log_r = np.linspace(math.log(footprint.disc_radius_mm), math.log(footprint.disc_radius_mm + 60.0 / decay),
                         _TAIL_POINTS)
