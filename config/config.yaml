@@ -55,5 +55,5 @@ diffusion:
   simulation_z_mm: null        # null: the hardware's z voxel (the top cell's depth if graded)
   simulation_z_growth: 1.3     # above 1: each cell this many times deeper than the one above (1: equal cells)
   simulation_z_max_mm: null    # deepest cell of a graded grid
-  tolerance: 1.0e-3
+  tolerance: 1.0e-2
   workers: 2

@@ -227,6 +227,38 @@ def test_the_probed_gradient_approaches_the_exact_one():
         assert np.linalg.norm(mine - theirs) <= 1e-2 * np.linalg.norm(theirs)
 
 
+def test_adjoint_solves_start_from_the_previous_patterns_and_keep_the_gradient(monkeypatch):
+    """With the multigrid's solves (workers 1: each pattern's forward solve, then its adjoint one), every adjoint
+    solve after a run's first starts from a guess, they take fewer iterations than from 0, and the gradient is
+    the one of direct solves to the solves' accuracy."""
+    from sssfab.diffusion import multigrid
+
+    kappa, sigma_a, grid = layered(24, 24)
+    exact = probing.responses(kappa, sigma_a, grid, 3, spacing=24)
+    target = exact * (1 + 0.1 * np.random.default_rng(6).standard_normal(exact.shape))
+    direct = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=8, tolerance=1e-3)
+    monkeypatch.setattr(diffusion, "DIRECT_SOLVE_CELLS", 0)
+    original = multigrid.ColumnMultigrid.solve
+    calls = []
+
+    def spy(self, rhs, tolerance, max_iterations=multigrid.MAX_ITERATIONS, initial=None):
+        x, iterations = original(self, rhs, tolerance, max_iterations, initial)
+        calls.append((initial is not None, int(iterations.sum())))
+        return x, iterations
+
+    monkeypatch.setattr(multigrid.ColumnMultigrid, "solve", spy)
+    warm = probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=8, tolerance=1e-3)
+    adjoint = calls[1::2]  # one worker walks its runs in step: one cold step per channel
+    assert sum(started for started, _ in adjoint) == len(adjoint) - 3
+    assert warm[0] == pytest.approx(direct[0], rel=1e-4)
+    for mine, theirs in zip(warm[1:], direct[1:]):
+        assert np.linalg.norm(mine - theirs) <= 1e-3 * np.linalg.norm(theirs)
+    calls.clear()
+    monkeypatch.setattr(probing, "_warm_start", lambda *args: None)
+    probing.objective_and_gradient(kappa, sigma_a, grid, target, spacing=8, tolerance=1e-3)
+    assert sum(n for _, n in adjoint) < sum(n for _, n in calls[1::2])
+
+
 def test_grey_channels_share_their_solves_and_keep_their_own_targets():
     """Channels of equal kappa and sigma_a are solved once; each channel's result equals that of the same
     channel computed alone (as channel 0 of a volume whose other channels differ)."""

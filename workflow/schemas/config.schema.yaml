@@ -611,12 +611,18 @@ properties:
         default: null
       tolerance:
         description: >
-          Energy fraction of a light allowed outside its window, and the
-          probing error it bounds.
+          Energy fraction of a light allowed outside its window (on the
+          volume's most translucent column), and the probing error it
+          bounds. The default, 1e-2, probes the 64 x 64 mill marble's
+          lights 26 apart instead of 33 (1e-3): 1.6 times fewer solves.
+          Against lights 46 apart solved to 1e-5, its windows' Eq. 5 is
+          off by 5e-7 and their total by +0.16 percent (1e-3: 2e-9 and
+          +0.007 percent), below the default z grid's own error (above).
+          Volumes solved directly (direct_max_columns) are exact.
         type: number
         exclusiveMinimum: 0
         maximum: 0.1
-        default: 0.001
+        default: 0.01
       workers:
         description: Threads solving probing patterns at once (reference).
         type: integer

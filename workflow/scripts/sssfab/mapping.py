@@ -90,7 +90,8 @@ LOG = logging.getLogger(__name__)
 
 METHODS = ("paper", "ccsaq", "mma")
 FIT_GRID = 96  # table points per decade-spanning axis of the homogeneous fit's start
-FIT_ITERATIONS = 20  # Levenberg-Marquardt steps of the homogeneous fit
+FIT_ITERATIONS = 20  # Levenberg-Marquardt steps of the homogeneous fit at most
+FIT_STEP = 1e-7  # the fit stops when no pixel's step moves log sigma_a or log sigma_s' more
 GOLDEN = (math.sqrt(5.0) - 1.0) / 2.0
 PROBE_MM = 1e-3  # the move (mm) that probes the constraints' tangent cone for the descent direction
 
@@ -144,7 +145,8 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
     In x = (log sigma_a, log sigma_s') within the calibration's bounds: the best
     point of a table over the bounds starts a Levenberg-Marquardt minimisation
     of sum_c n_c (P[c] - R_dipole[c](x))^2 (n_c the offsets of class c), with
-    finite-difference derivatives. Equal profiles are fitted once.
+    finite-difference derivatives, until no profile's step exceeds ``FIT_STEP``. Equal profiles are fitted
+    once.
     """
     classes, pitch = profiles.classes, profiles.pitch_mm
     weight = classes.count.astype(float)
@@ -164,10 +166,10 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
                 + np.sum(weight * table**2, axis=1)[None, :])
     x = np.stack([grid_a, grid_s], axis=1)[np.argmin(distance, axis=1)]
     damping = np.full(len(unique), 1e-3)
-    current = misfit(_block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch))
+    model = _block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch)
+    current = misfit(model)
     step = 1e-6
     for _ in range(FIT_ITERATIONS):
-        model = _block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch)
         jacobian = np.stack([(_block_classes(np.exp(x[:, 0] + step * (k == 0)), np.exp(x[:, 1] + step * (k == 1)),
                                               eta, classes, pitch) - model) / step for k in range(2)], axis=-1)
         j = jacobian * scaled[None, :, None]
@@ -179,9 +181,13 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
         diagonal = np.einsum("fkk->fk", normal)[..., None] * np.eye(2) + 1e-300
         trial = x + np.linalg.solve(normal + damping[:, None, None] * diagonal, gradient[..., None])[..., 0]
         trial = np.clip(trial, lower, upper)
-        value = misfit(_block_classes(np.exp(trial[:, 0]), np.exp(trial[:, 1]), eta, classes, pitch))
+        if np.max(np.abs(trial - x)) < FIT_STEP:
+            break
+        trial_model = _block_classes(np.exp(trial[:, 0]), np.exp(trial[:, 1]), eta, classes, pitch)
+        value = misfit(trial_model)
         better = value < current
         x = np.where(better[:, None], trial, x)
+        model = np.where(better[:, None], trial_model, model)
         current = np.where(better, value, current)
         damping = np.where(better, damping / 3.0, damping * 4.0)
     relative = np.sqrt(current / np.maximum(misfit(np.zeros_like(unique)), 1e-300))
@@ -763,7 +769,7 @@ def _paper(problem, depths, constraints: Constraints, settings: MappingSettings,
     r = -np.where(free, gradient, 0.0)
     d, p_previous, r_previous = p, None, None
     bracket_mm = settings.max_step_mm
-    for _ in range(iterations):
+    for iteration in range(iterations):
         if p_previous is not None:
             beta = max(float(np.sum(p * (r - r_previous)) / max(np.sum(p_previous * r_previous), 1e-300)), 0.0)
             d = np.where(p == 0.0, 0.0, p + beta * d)
@@ -778,16 +784,18 @@ def _paper(problem, depths, constraints: Constraints, settings: MappingSettings,
                 found = _line_search(problem, depths, d, value, settings.max_step_mm, constraints, settings)
         if found is None:
             return "the line search found no lower error"
-        moved = found
+        moved, moved_value = found
         step = float(np.max(np.abs(moved - depths)))
         bracket_mm = min(settings.max_step_mm, 3.0 * step)
-        depths, previous_value = moved, value
-        value, gradient = problem.value_and_gradient(depths)
+        depths, previous_value, value = moved, value, moved_value
         run.record(depths, value, step)
         if previous_value - value < settings.tolerance * previous_value:
             return f"the error fell by less than mapping.tolerance = {settings.tolerance}"
+        if iteration == iterations - 1:  # the line search's value is the iterate's: no gradient is needed
+            break
         if sum(run.evaluations().values()) >= settings.max_evaluations:
             return f"mapping.max_evaluations = {settings.max_evaluations} reached"
+        value, gradient = problem.value_and_gradient(depths)
         p_previous, p = p, _descent(gradient * scale, depths, constraints)
         r_previous, r = r, -np.where(free, gradient, 0.0)
     return "mapping.max_iterations reached"
@@ -795,7 +803,8 @@ def _paper(problem, depths, constraints: Constraints, settings: MappingSettings,
 
 def _line_search(problem, depths, d, value, bracket_mm, constraints: Constraints, settings: MappingSettings):
     """The depths P(h + lambda d) of a golden-section search over lambda moving no boundary more than
-    ``bracket_mm`` (then a tenth of it, twice, while nothing lower is found); None if nothing is lower."""
+    ``bracket_mm`` (then a tenth of it, twice, while nothing lower is found) and their E; None if nothing is
+    lower."""
     largest = float(np.max(np.abs(d)))
 
     def along(lam):
@@ -805,7 +814,7 @@ def _line_search(problem, depths, d, value, bracket_mm, constraints: Constraints
         lam, found = _golden_section(lambda lam: problem.value(along(lam)), bracket_mm / largest, value,
                                      settings.line_search_steps)
         if found < value * (1.0 - 1e-12):
-            return along(lam)
+            return along(lam), found
         bracket_mm /= 10.0
     return None
 

@@ -53,8 +53,12 @@ residual of about 1e-2 (1e-1 at the sides, where lights enter and leave)
 instead of 1, and the extrapolation 2e-3 to 4e-3. The stopping rule is
 unchanged (relative to the right-hand side), and so is the accuracy.
 Each worker walks ``PATTERNS_PER_SOLVE`` runs in step, solving their next
-patterns together. The adjoint fields, whose sources hold the residuals of
-the windows, start from 0.
+patterns together. The adjoint fields start in the same way from those of
+the run's previous patterns: their sources, the residuals of the lights'
+windows, shift with the lights where the volume and the target change
+little over a pixel (on the 64 x 64 mill marble 2.9 iterations per adjoint
+solve instead of 3.4 from 0; a guess whose residual exceeds its right-hand
+side is dropped for 0).
 
 Channels. Channels whose kappa and sigma_a are equal everywhere (grey
 materials) have the same operator and sources: their lights' fields are
@@ -316,9 +320,9 @@ def _forward_fields(operator: Operator, sources: diffusion.ColumnSources, step: 
 def _walk(task, runs: list, workers: int) -> None:
     """Each worker walks ``PATTERNS_PER_SOLVE`` of the ``runs`` in step: fields = task(step, history) with
     step the list of (lights, shift) of their next patterns and history the last two steps as (step,
-    fields), the last one last (empty at the first step). The first step runs in this thread (it builds the
-    operator's solver), the workers on ``workers`` threads (NumPy releases the interpreter lock in its
-    loops)."""
+    fields), the last one last (empty at the first step); fields are whatever task returns. The first step
+    runs in this thread (it builds the operator's solver), the workers on ``workers`` threads (NumPy
+    releases the interpreter lock in its loops)."""
     sets = [runs[i : i + PATTERNS_PER_SOLVE] for i in range(0, len(runs), PATTERNS_PER_SOLVE)]
 
     def walk(chosen, history=()):
@@ -443,7 +447,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
         gradients = [diffusion.GradientSum(operator) for _ in adjoints]
 
         def solve(step, history):
-            group, phi = _forward_fields(operator, sources, step, history, tolerance)
+            group, phi = _forward_fields(operator, sources, step, [(s, f[0]) for s, f in history], tolerance)
             n = len(group)
             emergent = diffusion._emergent(sources, phi)
             d_response = np.zeros((ny * nx, n * len(adjoints)))  # dE_p/dR' on every pixel, per pattern and adjoint
@@ -457,13 +461,15 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                         d_response[:, k * n + column] += np.bincount(
                             flat[inside], 2.0 * area**2 * residual[inside], ny * nx)
             adjoint_rhs = (sources.weights[:, :, None] * d_response[None]).reshape(phi.shape[0], -1)
-            psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance)
+            guesses = [_warm_start([(s, f[1][k]) for s, f in history], step, grid.shape) for k in range(len(adjoints))]
+            psi = operator.solve(adjoint_rhs, SOLVE_FRACTION * tolerance,
+                                 None if guesses[0] is None else np.concatenate(guesses, axis=1))
+            psis = [psi[:, k * n : (k + 1) * n] for k in range(len(adjoints))]
             with lock:
-                for k, gradient in enumerate(gradients):
-                    part = slice(k * n, (k + 1) * n)
-                    gradient.add(phi, psi[:, part], d_response[:, part], group)
+                for gradient, part, k in zip(gradients, psis, range(len(adjoints))):
+                    gradient.add(phi, part, d_response[:, k * n : (k + 1) * n], group)
             progress.advance(n)
-            return phi
+            return phi, psis
 
         _walk(solve, runs, workers)
         for out, gradient in zip([index] if tied else same, gradients):
