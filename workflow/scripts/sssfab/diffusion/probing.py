@@ -466,7 +466,7 @@ def objective_and_gradient(kappa: np.ndarray, sigma_a: np.ndarray, grid: Grid, t
                                  None if guesses[0] is None else np.concatenate(guesses, axis=1))
             psis = [psi[:, k * n : (k + 1) * n] for k in range(len(adjoints))]
             with lock:
-                for gradient, part, k in zip(gradients, psis, range(len(adjoints))):
+                for k, (gradient, part) in enumerate(zip(gradients, psis)):
                     gradient.add(phi, part, d_response[:, k * n : (k + 1) * n], group)
             progress.advance(n)
             return phi, psis
