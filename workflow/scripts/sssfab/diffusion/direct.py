@@ -22,8 +22,10 @@ and the fields X = M^-1 B follow top down: X_0 = S_0^-1 G_0,
 X_{z+1} = S_{z+1}^-1 (G_{z+1} + C_z X_z). The sources fall as exp(-2 tau) with
 depth; the layers below the last one where some column's weight exceeds
 ``SOURCE_CUTOFF`` of the largest hold none (their share of any response is
-below 1e-12), so G starts there and only the layers above carry matrix
-products. Each layer costs one Cholesky factorisation and inverse of a dense
+below that; on the 32 x 32 mill marble's initial volume the responses move
+by 7e-10 of the largest against a cutoff of 1e-12, with 11 source layers
+instead of 13 of 23, a quarter faster), so G starts there and only the
+layers above carry matrix products. Each layer costs one Cholesky factorisation and inverse of a dense
 n x n matrix (LAPACK potrf, potri; only their lower triangles are formed and
 used): volumes of up to a couple of thousand columns, where the probed
 iterative solves of :mod:`sssfab.diffusion.probing` would solve every light
@@ -60,7 +62,7 @@ from .reference import (
     face_conductance,
 )
 
-SOURCE_CUTOFF = 1e-12  # relative source weight below which a layer holds no source
+SOURCE_CUTOFF = 1e-6  # relative source weight below which a layer holds no source
 
 
 class LayeredFactor:
