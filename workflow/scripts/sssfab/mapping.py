@@ -78,6 +78,7 @@ from pathlib import Path
 
 import nlopt
 import numpy as np
+from sklearn.neighbors import NearestNeighbors
 
 from . import config, io, optics
 from .bssrdf import CHANNELS, PixelProfiles, WindowClasses, pixel_windows
@@ -162,9 +163,10 @@ def fit_homogeneous(profiles: PixelProfiles, eta: float) -> HomogeneousFit:
         return np.sum(weight * (models - unique) ** 2, axis=-1)
 
     scaled = np.sqrt(weight)
-    distance = (np.sum(weight * unique**2, axis=1)[:, None] - 2.0 * (unique * weight) @ table.T
-                + np.sum(weight * table**2, axis=1)[None, :])
-    x = np.stack([grid_a, grid_s], axis=1)[np.argmin(distance, axis=1)]
+    # The table point of least misfit: the nearest in the metric of the weights (scikit-learn works in chunks,
+    # where the whole distance matrix would take some 7 GB at 130 x 130).
+    nearest = NearestNeighbors(n_neighbors=1, algorithm="brute").fit(table * scaled)
+    x = np.stack([grid_a, grid_s], axis=1)[nearest.kneighbors(unique * scaled, return_distance=False)[:, 0]]
     damping = np.full(len(unique), 1e-3)
     model = _block_classes(np.exp(x[:, 0]), np.exp(x[:, 1]), eta, classes, pitch)
     current = misfit(model)
